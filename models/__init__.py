@@ -1,0 +1,1 @@
+"""Physics and controllers of the barrel-cover hydraulic servo (the bottom layer)."""
