@@ -1,0 +1,83 @@
+"""Load terms on the piston (spec section 4): `F_L > 0` opposes opening; terms are summed.
+
+Each kind is a pure function of time `t` [s], angle `phi` [rad], angular rate `dphi` [rad/s],
+lever arm `r` [m] and its own parameters, written with CasADi operations so that the same
+expression serves simulation and gradients. Scenario terms are data (`models.scenario.Load`);
+`load_parameters` flattens them to the numeric vector that feeds the symbolic parameters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import casadi as ca
+
+from models.scenario import Load
+
+LoadFn = Callable[[Any, Any, Any, Any, Sequence[Any]], Any]
+
+
+def _gravity(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+    mass, cg, g = p
+    return mass * g * cg * ca.cos(phi) / r
+
+
+def _drag(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+    (k,) = p
+    return k * dphi * ca.fabs(dphi) / r
+
+
+def _decaying(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+    f0, tc = p
+    return f0 * ca.exp(-t / tc)
+
+
+def _sine(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+    amp, freq, phase = p
+    return amp * ca.sin(2 * ca.pi * freq * t + phase)
+
+
+def _constant(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+    (f,) = p
+    return f
+
+
+def _step(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+    f, t0 = p
+    return ca.if_else(t >= t0, f, 0)
+
+
+# kind -> (force function, parameter field names in order)
+LOAD_KINDS: dict[str, tuple[LoadFn, tuple[str, ...]]] = {
+    "gravity": (_gravity, ("net_mass_kg", "cg_distance_m", "gravity_m_per_s2")),
+    "drag": (_drag, ("coefficient_n_m_s2",)),
+    "decaying": (_decaying, ("force_n", "time_constant_s")),
+    "sine": (_sine, ("amplitude_n", "frequency_hz", "phase_rad")),
+    "constant": (_constant, ("force_n",)),
+    "step": (_step, ("force_n", "time_s")),
+}
+
+
+def load_kinds(loads: Sequence[Load]) -> tuple[str, ...]:
+    """The structure of a load list (what the compiled model depends on)."""
+    return tuple(term.kind for term in loads)
+
+
+def load_parameters(loads: Sequence[Load]) -> list[float]:
+    """The numeric parameters of a load list, in `LOAD_KINDS` field order."""
+    out: list[float] = []
+    for term in loads:
+        out += [float(getattr(term, f)) for f in LOAD_KINDS[term.kind][1]]
+    return out
+
+
+def load_force(kinds: Sequence[str], p: Sequence[Any], t: Any, phi: Any, dphi: Any, r: Any) -> Any:
+    """Total load force [N] of the terms `kinds` with flat parameters `p`."""
+    total: Any = 0
+    i = 0
+    for kind in kinds:
+        fn, fields = LOAD_KINDS[kind]
+        total = total + fn(t, phi, dphi, r, p[i : i + len(fields)])
+        i += len(fields)
+    return total

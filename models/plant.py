@@ -1,0 +1,105 @@
+"""The truth plant (spec section 3) and its fixed-step RK4 integration, pure SI units.
+
+State `x = (xp [m], vp [m/s], PL [Pa], xv [-])`. All functions are pure in explicit parameters
+and written with CasADi operations (they are evaluated symbolically, then compiled).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+
+from models.loads import load_force, load_kinds, load_parameters
+from models.scenario import Scenario
+
+# Numeric parameters of the truth plant, in vector order (true = nominal x truth factor).
+PLANT_FIELDS = ("Ap", "Bp", "be", "Vt", "m", "Ctp", "Ps", "Qr", "tv", "r")
+# Floor of the normalised pressure drop under the square root: keeps its derivative finite.
+SQRT_FLOOR = 1e-12
+
+
+@dataclass(frozen=True)
+class PlantStructure:
+    """What the compiled plant graph depends on (everything else is a numeric parameter)."""
+
+    load_kinds: tuple[str, ...]
+    valve_dynamic: bool  # tv > 0: the spool is a state; else xv = i
+    pressure_flow_nonlinearity: bool
+
+    @classmethod
+    def of(cls, sc: Scenario) -> PlantStructure:
+        return cls(load_kinds(sc.load), sc.valve.time_constant_s > 0, sc.valve.pressure_flow_nonlinearity)
+
+
+def plant_parameters(sc: Scenario) -> list[float]:
+    """`PLANT_FIELDS` values followed by the load parameters."""
+    n, f = sc.nominal, sc.truth_factors
+    values = {
+        "Ap": n.piston_area_m2,
+        "Bp": n.viscous_damping_n_s_per_m * f.viscous_damping,
+        "be": n.bulk_modulus_pa * f.bulk_modulus,
+        "Vt": n.total_volume_m3,
+        "m": n.mass_kg * f.mass,
+        "Ctp": n.leakage_m3_per_s_pa * f.leakage,
+        "Ps": n.supply_pressure_pa,
+        "Qr": sc.valve.rated_flow_m3_per_s,
+        "tv": sc.valve.time_constant_s,
+        "r": sc.kinematics.lever_arm_m,
+    }
+    return [float(values[k]) for k in PLANT_FIELDS] + load_parameters(sc.load)
+
+
+def unpack(p: Sequence[Any]) -> tuple[dict[str, Any], Sequence[Any]]:
+    """Split a plant parameter vector into named plant values and the load parameters."""
+    named = dict(zip(PLANT_FIELDS, p[: len(PLANT_FIELDS)], strict=True))
+    return named, p[len(PLANT_FIELDS) :]
+
+
+def load_at(st: PlantStructure, p: Sequence[Any], t: Any, xp: Any, vp: Any) -> Any:
+    """`F_L` [N] at time t for piston position/velocity."""
+    P, pl = unpack(p)
+    return load_force(st.load_kinds, pl, t, xp / P["r"], vp / P["r"], P["r"])
+
+
+def initial_state(st: PlantStructure, p: Sequence[Any]) -> list[Any]:
+    """The closed cover at rest, its load carried by the pressure: `PL = F_L(0,0,0)/Ap`."""
+    P, _ = unpack(p)
+    return [0, 0, load_at(st, p, 0, 0, 0) / P["Ap"], 0]
+
+
+def derivative(st: PlantStructure, p: Sequence[Any], t: Any, x: Sequence[Any], i: Any) -> list[Any]:
+    """`x'` for valve command `i` in [-1, 1]."""
+    P, _ = unpack(p)
+    xp, vp, PL, xv = x
+    spool = xv if st.valve_dynamic else i
+    if st.pressure_flow_nonlinearity:
+        drop = ca.fmax(P["Ps"] - ca.sign(spool) * PL, 0) / P["Ps"]
+        QL = P["Qr"] * spool * ca.sqrt(drop + SQRT_FLOOR)
+    else:
+        QL = P["Qr"] * spool
+    FL = load_at(st, p, t, xp, vp)
+    dvp = (P["Ap"] * PL - P["Bp"] * vp - FL) / P["m"]
+    dPL = 4 * P["be"] / P["Vt"] * (QL - P["Ap"] * vp - P["Ctp"] * PL)
+    dxv = (i - xv) / P["tv"] if st.valve_dynamic else 0
+    return [vp, dvp, dPL, dxv]
+
+
+def rk4_interval(
+    st: PlantStructure, p: Sequence[Any], t0: Any, x: Sequence[Any], i: Any, dt: float, substeps: int
+) -> list[Any]:
+    """Integrate over `[t0, t0 + dt]` with `i` held, `substeps` classic RK4 steps."""
+    h = dt / substeps
+    x = list(x)
+    if not st.valve_dynamic:
+        x[3] = i
+    for j in range(substeps):
+        t = t0 + j * h
+        k1 = derivative(st, p, t, x, i)
+        k2 = derivative(st, p, t + h / 2, [a + h / 2 * b for a, b in zip(x, k1, strict=True)], i)
+        k3 = derivative(st, p, t + h / 2, [a + h / 2 * b for a, b in zip(x, k2, strict=True)], i)
+        k4 = derivative(st, p, t + h, [a + h * b for a, b in zip(x, k3, strict=True)], i)
+        x = [a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+    return x

@@ -1,0 +1,276 @@
+"""The scenario contract (spec section 11): pydantic models, presets, JSON/YAML loading.
+
+Every field carries its unit in its name. Unknown fields and out-of-range values are rejected
+with `models.errors.InvalidInput` naming the field as a dotted path (``load.2.force_n``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from models.errors import InvalidInput, NotFound
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegFloat = Annotated[float, Field(ge=0)]
+
+
+class StrictModel(BaseModel):
+    """Frozen, no unknown fields, no NaN/inf."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class QuinticReference(StrictModel):
+    """Minimum-jerk rise of the angle from `start_deg` to `target_deg` in `move_time_s`, then hold."""
+
+    kind: Literal["quintic"] = "quintic"
+    start_deg: float = 0.0
+    target_deg: float = 95.0
+    move_time_s: PositiveFloat = 6.0
+
+
+class Limits(StrictModel):
+    max_angle_deg: float = 95.2
+    in_place_low_deg: float = 94.8
+    in_place_high_deg: float = 95.2
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Limits:
+        if not self.in_place_low_deg < self.in_place_high_deg:
+            raise ValueError("in_place_low_deg must be below in_place_high_deg")
+        return self
+
+
+class Nominal(StrictModel):
+    """Nominal (design-model) parameters, SI units (paper section 4)."""
+
+    piston_area_m2: PositiveFloat = 1.88e-3
+    viscous_damping_n_s_per_m: NonNegFloat = 7261.0
+    bulk_modulus_pa: PositiveFloat = 1.37e9
+    total_volume_m3: PositiveFloat = 3.8e-4
+    mass_kg: PositiveFloat = 350.0
+    leakage_m3_per_s_pa: NonNegFloat = 9.2e-13
+    supply_pressure_pa: PositiveFloat = 2e7
+
+
+class TruthFactors(StrictModel):
+    """True value = nominal value x factor (spec section 3)."""
+
+    viscous_damping: PositiveFloat = 1.3
+    bulk_modulus: PositiveFloat = 0.8
+    leakage: PositiveFloat = 2.0
+    mass: PositiveFloat = 1.0
+
+
+class Valve(StrictModel):
+    rated_flow_m3_per_s: PositiveFloat = 6.667e-4
+    time_constant_s: NonNegFloat = 0.005
+    pressure_flow_nonlinearity: bool = True
+
+
+class Kinematics(StrictModel):
+    lever_arm_m: PositiveFloat = 0.3
+
+
+class GravityLoad(StrictModel):
+    """`M g l cos(phi) / r` [N], net of buoyancy."""
+
+    kind: Literal["gravity"]
+    net_mass_kg: float = 304.3
+    cg_distance_m: NonNegFloat = 0.5
+    gravity_m_per_s2: PositiveFloat = 9.81
+
+
+class DragLoad(StrictModel):
+    """`K phi' |phi'| / r` [N] (hydrodynamic torque over the lever arm)."""
+
+    kind: Literal["drag"]
+    coefficient_n_m_s2: NonNegFloat = 200.0
+
+
+class DecayingLoad(StrictModel):
+    """`F0 exp(-t/T)` [N] (seal break-out impact at the start)."""
+
+    kind: Literal["decaying"]
+    force_n: float = 8000.0
+    time_constant_s: PositiveFloat = 0.3
+
+
+class SineLoad(StrictModel):
+    """`A sin(2 pi f t + p)` [N] (current, boat motion)."""
+
+    kind: Literal["sine"]
+    amplitude_n: float = 1500.0
+    frequency_hz: NonNegFloat = 0.5
+    phase_rad: float = 0.0
+
+
+class ConstantLoad(StrictModel):
+    kind: Literal["constant"]
+    force_n: float
+
+
+class StepLoad(StrictModel):
+    """`F` for `t >= time_s`, else 0 [N]."""
+
+    kind: Literal["step"]
+    force_n: float
+    time_s: NonNegFloat
+
+
+Load = Annotated[
+    GravityLoad | DragLoad | DecayingLoad | SineLoad | ConstantLoad | StepLoad,
+    Field(discriminator="kind"),
+]
+
+
+def _default_loads() -> list[Any]:
+    return [
+        GravityLoad(kind="gravity"),
+        DragLoad(kind="drag"),
+        DecayingLoad(kind="decaying"),
+        SineLoad(kind="sine"),
+    ]
+
+
+class Sensors(StrictModel):
+    """Encoder quantisation, pressure noise (seeded) and the velocity low-pass; 0 switches off."""
+
+    encoder_resolution_deg: NonNegFloat = 0.0027
+    pressure_noise_mpa: NonNegFloat = 0.01
+    velocity_filter_hz: NonNegFloat = 100.0
+    noise_seed: Annotated[int, Field(ge=0)] = 0
+
+
+class Scenario(StrictModel):
+    """One simulated situation: plant truth, valve, loads, sensors, reference, limits."""
+
+    name: str = "custom"
+    duration_s: PositiveFloat = 8.0
+    sample_time_s: Annotated[float, Field(gt=0, le=0.1)] = 0.001
+    reference: QuinticReference = QuinticReference()
+    limits: Limits = Limits()
+    nominal: Nominal = Nominal()
+    truth_factors: TruthFactors = TruthFactors()
+    valve: Valve = Valve()
+    kinematics: Kinematics = Kinematics()
+    load: list[Load] = Field(default_factory=_default_loads)
+    sensors: Sensors = Sensors()
+
+    @model_validator(mode="after")
+    def _grid(self) -> Scenario:
+        n = self.duration_s / self.sample_time_s
+        if abs(n - round(n)) > 1e-6 * max(1.0, n):
+            raise ValueError("duration_s must be a whole number of sample_time_s")
+        if round(n) > 200_000:
+            raise ValueError("duration_s / sample_time_s must not exceed 200000 samples")
+        return self
+
+    @property
+    def n_samples(self) -> int:
+        """N = duration/Ts; the simulation has N+1 samples k = 0..N."""
+        return round(self.duration_s / self.sample_time_s)
+
+    def document(self) -> dict[str, Any]:
+        """The JSON document of this scenario."""
+        return self.model_dump(mode="json")
+
+
+def _paper_30m() -> Scenario:
+    return Scenario(name="paper-30m")
+
+
+def _paper_50m() -> Scenario:
+    doc = _paper_30m().document()
+    doc["name"] = "paper-50m"
+    for term in doc["load"]:
+        if term["kind"] == "decaying":
+            term["force_n"] = 13300.0
+        if term["kind"] == "sine":
+            term["amplitude_n"] = 2000.0
+    return Scenario.model_validate(doc)
+
+
+def _paper_ideal() -> Scenario:
+    return Scenario(
+        name="paper-ideal",
+        truth_factors=TruthFactors(viscous_damping=1.0, bulk_modulus=1.0, leakage=1.0, mass=1.0),
+        valve=Valve(time_constant_s=0.0, pressure_flow_nonlinearity=False),
+        sensors=Sensors(encoder_resolution_deg=0.0, pressure_noise_mpa=0.0, velocity_filter_hz=0.0),
+    )
+
+
+_PRESETS = {"paper-30m": _paper_30m, "paper-50m": _paper_50m, "paper-ideal": _paper_ideal}
+PRESET_NAMES: tuple[str, ...] = tuple(_PRESETS)
+
+
+def preset(name: str) -> Scenario:
+    """A named preset scenario (`paper-30m`, `paper-50m`, `paper-ideal`)."""
+    try:
+        return _PRESETS[name]()
+    except KeyError:
+        raise NotFound(
+            f"scenario {name!r}", f"no preset scenario {name!r} (presets: {', '.join(PRESET_NAMES)})"
+        ) from None
+
+
+def first_error(exc: ValidationError, prefix: str = "") -> InvalidInput:
+    """Turn a pydantic error into `InvalidInput` naming the first bad field as a dotted path."""
+    err = exc.errors()[0]
+    loc = [str(p) for p in err["loc"] if not (isinstance(p, str) and p in _UNION_TAGS)]
+    field = ".".join(([prefix] if prefix else []) + loc)
+    msg = err["msg"]
+    if err["type"] == "extra_forbidden":
+        msg = "unknown field"
+    return InvalidInput(field or prefix or "document", msg)
+
+
+_UNION_TAGS = {"gravity", "drag", "decaying", "sine", "constant", "step"}
+
+
+def scenario_from_document(doc: Any, prefix: str = "") -> Scenario:
+    """Validate a scenario document (dict). Raises `InvalidInput` naming the bad field."""
+    if isinstance(doc, Scenario):
+        return doc
+    if not isinstance(doc, dict):
+        raise InvalidInput(prefix or "scenario", "must be a JSON/YAML object")
+    try:
+        return Scenario.model_validate(doc)
+    except ValidationError as exc:
+        raise first_error(exc, prefix) from None
+
+
+def read_document(path: Path) -> Any:
+    """Parse a JSON or YAML file (by extension; YAML is a superset, so it is the fallback)."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InvalidInput(str(path), f"cannot read file: {exc.strerror}") from None
+    try:
+        if path.suffix.lower() == ".json":
+            return json.loads(text)
+        return yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as exc:
+        raise InvalidInput(str(path), f"not valid JSON/YAML: {str(exc).splitlines()[0]}") from None
+
+
+def load_scenario(source: str | Path | dict[str, Any] | Scenario) -> Scenario:
+    """A scenario from a preset name, a JSON/YAML file path, or a document."""
+    if isinstance(source, Scenario):
+        return source
+    if isinstance(source, dict):
+        return scenario_from_document(source)
+    if str(source) in _PRESETS:
+        return preset(str(source))
+    path = Path(source)
+    if not path.exists():
+        raise NotFound(
+            f"scenario {str(source)!r}",
+            f"scenario {str(source)!r} is neither a preset ({', '.join(PRESET_NAMES)}) nor a file",
+        )
+    return scenario_from_document(read_document(path), prefix="")

@@ -1,0 +1,553 @@
+"""Independent plain-NumPy reference model of the closed-loop barrel-cover simulation.
+
+This module is the independent reference used by the acceptance tests and the benchmarks to
+check the product's CasADi rollout.  It is written only from the engineering specification
+(``shared/spec/PROBLEM.md``, sections 1-9 and 11) and the implementation conventions in
+``docs/simulation.md``; it deliberately imports nothing from the product.
+
+What it covers:
+
+* the truth plant of spec section 3 (piston position and velocity, load pressure in Pa,
+  normalised spool position), integrated in pure SI units between controller samples by
+  fixed-step RK4 (or, for a benchmark, by ``scipy.integrate.solve_ivp``);
+* the summed load terms of spec section 4 and the quintic reference of section 5;
+* the sensors of section 6 (quantised encoder, noisy pressure in MPa, low-pass filtered
+  backward-difference velocity);
+* the ABSMC controller with disturbance observer of section 7 (pressure in MPa), with the
+  optional boundary-layer term ``-eta*sat(s/phi_b)/th5`` (``eta = 0`` by default);
+* the metrics of section 9.
+
+It is written plainly on purpose: one Python loop over the samples, scalar ``math`` inside
+it, NumPy only for the recorded arrays and the metrics.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+G_ACCEL = 9.81  # m/s^2, spec section 4
+
+
+# ---------------------------------------------------------------------------------------------
+# Presets (spec section 11)
+# ---------------------------------------------------------------------------------------------
+
+
+def _paper_30m() -> dict[str, Any]:
+    """The ``paper-30m`` scenario document, exactly as in the spec's JSON example."""
+    return {
+        "name": "paper-30m",
+        "duration_s": 8.0,
+        "sample_time_s": 0.001,
+        "reference": {"kind": "quintic", "start_deg": 0, "target_deg": 95, "move_time_s": 6},
+        "limits": {"max_angle_deg": 95.2, "in_place_low_deg": 94.8, "in_place_high_deg": 95.2},
+        "nominal": {
+            "piston_area_m2": 1.88e-3,
+            "viscous_damping_n_s_per_m": 7261,
+            "bulk_modulus_pa": 1.37e9,
+            "total_volume_m3": 3.8e-4,
+            "mass_kg": 350,
+            "leakage_m3_per_s_pa": 9.2e-13,
+            "supply_pressure_pa": 2e7,
+        },
+        "truth_factors": {"viscous_damping": 1.3, "bulk_modulus": 0.8, "leakage": 2.0, "mass": 1.0},
+        "valve": {
+            "rated_flow_m3_per_s": 6.667e-4,
+            "time_constant_s": 0.005,
+            "pressure_flow_nonlinearity": True,
+        },
+        "kinematics": {"lever_arm_m": 0.3},
+        "load": [
+            {"kind": "gravity", "net_mass_kg": 304.3, "cg_distance_m": 0.5},
+            {"kind": "drag", "coefficient_n_m_s2": 200},
+            {"kind": "decaying", "force_n": 8000, "time_constant_s": 0.3},
+            {"kind": "sine", "amplitude_n": 1500, "frequency_hz": 0.5, "phase_rad": 0},
+        ],
+        "sensors": {
+            "encoder_resolution_deg": 0.0027,
+            "pressure_noise_mpa": 0.01,
+            "velocity_filter_hz": 100,
+            "noise_seed": 0,
+        },
+    }
+
+
+def _paper_50m() -> dict[str, Any]:
+    """``paper-30m`` with the larger seal break-out impact and current (spec section 4)."""
+    sc = _paper_30m()
+    sc["name"] = "paper-50m"
+    for term in sc["load"]:
+        if term["kind"] == "decaying":
+            term["force_n"] = 13300
+        elif term["kind"] == "sine":
+            term["amplitude_n"] = 2000
+    return sc
+
+
+def _paper_ideal() -> dict[str, Any]:
+    """Truth = nominal, ideal valve (rated flow unchanged), ideal sensors, paper-30m loads."""
+    sc = _paper_30m()
+    sc["name"] = "paper-ideal"
+    sc["truth_factors"] = {"viscous_damping": 1.0, "bulk_modulus": 1.0, "leakage": 1.0, "mass": 1.0}
+    sc["valve"]["time_constant_s"] = 0
+    sc["valve"]["pressure_flow_nonlinearity"] = False
+    sc["sensors"]["encoder_resolution_deg"] = 0
+    sc["sensors"]["pressure_noise_mpa"] = 0
+    sc["sensors"]["velocity_filter_hz"] = 0
+    return sc
+
+
+PRESETS: dict[str, dict] = {
+    "paper-30m": _paper_30m(),
+    "paper-50m": _paper_50m(),
+    "paper-ideal": _paper_ideal(),
+}
+
+# Paper gain sets (spec section 7), pressure in MPa, position in m, flow in m^3/s.
+PAPER_SIM_GAINS: dict[str, float] = dict(
+    k1=400, k2=250, k3=200, c1=120, c2=100, b=800, tau2=0, tau3=0, tau4=0
+)
+PAPER_EXP_GAINS: dict[str, float] = dict(
+    k1=240, k2=150, k3=60, c1=40, c2=80, b=500, tau2=0, tau3=0, tau4=0
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# Building blocks
+# ---------------------------------------------------------------------------------------------
+
+
+def design_thetas(nominal: dict[str, Any]) -> tuple[float, float, float, float, float]:
+    """th1..th5 of the design model (spec section 2) from the NOMINAL parameters, MPa units."""
+    ap = float(nominal["piston_area_m2"])
+    bp = float(nominal["viscous_damping_n_s_per_m"])
+    be = float(nominal["bulk_modulus_pa"])
+    vt = float(nominal["total_volume_m3"])
+    m = float(nominal["mass_kg"])
+    ctp = float(nominal["leakage_m3_per_s_pa"])
+    th1 = ap / m * 1e6
+    th2 = bp / m
+    th3 = 4.0 * be * ap / vt / 1e6
+    th4 = 4.0 * be * ctp / vt
+    th5 = 4.0 * be / vt / 1e6
+    return th1, th2, th3, th4, th5
+
+
+def quintic_reference(t: float, ref: dict[str, Any]) -> tuple[float, float, float, float]:
+    """Reference angle [deg] and its first three time derivatives [deg/s^n] (spec section 5).
+
+    Minimum-jerk rise ``start + (target-start)*(10 s^3 - 15 s^4 + 6 s^5)``, ``s = t/T``
+    clipped to [0, 1]; for ``t >= T`` the angle holds at the target and all derivatives are 0.
+    """
+    if ref.get("kind", "quintic") != "quintic":
+        raise ValueError(f"reference.kind: unsupported kind {ref.get('kind')!r}")
+    start = float(ref["start_deg"])
+    delta = float(ref["target_deg"]) - start
+    big_t = float(ref["move_time_s"])
+    if t >= big_t:
+        return start + delta, 0.0, 0.0, 0.0
+    s = max(t / big_t, 0.0)
+    phi = start + delta * (10.0 * s**3 - 15.0 * s**4 + 6.0 * s**5)
+    dphi = delta / big_t * (30.0 * s**2 - 60.0 * s**3 + 30.0 * s**4)
+    ddphi = delta / big_t**2 * (60.0 * s - 180.0 * s**2 + 120.0 * s**3)
+    dddphi = delta / big_t**3 * (60.0 - 360.0 * s + 360.0 * s**2)
+    return phi, dphi, ddphi, dddphi
+
+
+def load_force(t: float, phi: float, dphi: float, terms: list[dict[str, Any]], r: float) -> float:
+    """Total load force on the piston [N], F_L > 0 opposes opening (spec section 4).
+
+    ``phi`` [rad] and ``dphi`` [rad/s] are the lever angle and angular rate.
+    """
+    total = 0.0
+    for term in terms:
+        kind = term["kind"]
+        if kind == "gravity":
+            total += term["net_mass_kg"] * G_ACCEL * term["cg_distance_m"] * math.cos(phi) / r
+        elif kind == "drag":
+            total += term["coefficient_n_m_s2"] * dphi * abs(dphi) / r
+        elif kind == "decaying":
+            total += term["force_n"] * math.exp(-t / term["time_constant_s"])
+        elif kind == "sine":
+            total += term["amplitude_n"] * math.sin(
+                2.0 * math.pi * term["frequency_hz"] * t + term["phase_rad"]
+            )
+        elif kind == "constant":
+            total += term["force_n"]
+        elif kind == "step":
+            if t >= term["time_s"]:
+                total += term["force_n"]
+        else:
+            raise ValueError(f"load.kind: unknown load kind {kind!r}")
+    return float(total)
+
+
+def _round_half_away(x: float) -> float:
+    """Round half away from zero (docs/simulation.md)."""
+    return math.copysign(math.floor(abs(x) + 0.5), x)
+
+
+def _sign(x: float) -> float:
+    if x > 0.0:
+        return 1.0
+    return -1.0 if x < 0.0 else 0.0
+
+
+class _Plant:
+    """Truth plant of spec section 3 in pure SI units (pressure in Pa)."""
+
+    def __init__(self, scenario: dict[str, Any]) -> None:
+        nom = scenario["nominal"]
+        tf = scenario["truth_factors"]
+        valve = scenario["valve"]
+        self.ap = float(nom["piston_area_m2"])
+        self.vt = float(nom["total_volume_m3"])
+        self.ps = float(nom["supply_pressure_pa"])
+        self.bp = float(nom["viscous_damping_n_s_per_m"]) * float(tf["viscous_damping"])
+        self.be = float(nom["bulk_modulus_pa"]) * float(tf["bulk_modulus"])
+        self.ctp = float(nom["leakage_m3_per_s_pa"]) * float(tf["leakage"])
+        self.m = float(nom["mass_kg"]) * float(tf["mass"])
+        self.qr = float(valve["rated_flow_m3_per_s"])
+        self.tv = float(valve["time_constant_s"])
+        self.nonlinear = bool(valve["pressure_flow_nonlinearity"])
+        self.r = float(scenario["kinematics"]["lever_arm_m"])
+        self.loads = list(scenario["load"])
+        self.kc = 4.0 * self.be / self.vt  # PL' = kc*(Q_L - Ap vp - Ctp PL)
+
+    def flow(self, xv: float, pl: float) -> float:
+        """Load flow Q_L [m^3/s] for spool position ``xv`` and load pressure ``pl`` [Pa]."""
+        if self.nonlinear:
+            return self.qr * xv * math.sqrt(max(self.ps - _sign(xv) * pl, 0.0) / self.ps)
+        return self.qr * xv
+
+    def deriv(
+        self, t: float, xp: float, vp: float, pl: float, xv: float, i_cmd: float
+    ) -> tuple[float, float, float, float]:
+        """Time derivative of (xp, vp, PL, xv); dxv = 0 when tv = 0 (xv = i held)."""
+        f_load = load_force(t, xp / self.r, vp / self.r, self.loads, self.r)
+        dxp = vp
+        dvp = (self.ap * pl - self.bp * vp - f_load) / self.m
+        dpl = self.kc * (self.flow(xv, pl) - self.ap * vp - self.ctp * pl)
+        dxv = (i_cmd - xv) / self.tv if self.tv > 0.0 else 0.0
+        return dxp, dvp, dpl, dxv
+
+
+# ---------------------------------------------------------------------------------------------
+# Simulation
+# ---------------------------------------------------------------------------------------------
+
+
+def _finite_or_none(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _time_in_window(t: np.ndarray, phi: np.ndarray, low: float, high: float) -> float | None:
+    """Smallest t_k such that phi_j is in [low, high] for every j >= k; None if phi_N is out."""
+    inside = (phi >= low) & (phi <= high)  # NaN compares False -> outside
+    if not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    k = 0 if outside.size == 0 else int(outside[-1]) + 1
+    return float(t[k])
+
+
+def simulate_reference(
+    scenario: dict,
+    gains: dict[str, float],
+    substeps: int = 4,
+    integrator: str = "rk4",
+) -> dict:
+    """Simulate the ABSMC closed loop on ``scenario`` with ``gains``.
+
+    Returns {"t": ndarray (N+1,), "phi_deg": (N+1,) true angle, "phi_d_deg": (N+1,),
+    "u": (N+1,) flow demand, "xp": (N+1,), "PL_pa": (N+1,),
+    "metrics": {rmse_deg, rmse_pct, max_deg, final_err_deg, max_abs_err_deg, t_in_place_s,
+    time_err_pct, u_tv, sat_frac, diverged}}   (spec section 9; None where undefined)
+
+    integrator="rk4": fixed-step RK4 with ``substeps`` steps per sample interval.
+    integrator="solve_ivp": scipy.integrate.solve_ivp (RK45, rtol=1e-6, per-state atol) over
+    each sample interval with u held (slow; a benchmark).  The valve state xv is in the ODE
+    when tv > 0; when tv == 0, xv = i algebraically.
+
+    Once the state leaves the envelope (|xp| > 10*r*pi) or goes non-finite the integration
+    stops, the remaining samples are NaN, ``diverged`` is True and the non-finite metrics are
+    None.  Divergence never raises.
+    """
+    if integrator not in ("rk4", "solve_ivp"):
+        raise ValueError(f"integrator: expected 'rk4' or 'solve_ivp', got {integrator!r}")
+    if substeps < 1:
+        raise ValueError("substeps: must be >= 1")
+
+    # --- scenario ------------------------------------------------------------------------
+    ts = float(scenario["sample_time_s"])
+    n = int(round(float(scenario["duration_s"]) / ts))
+    ref = scenario["reference"]
+    limits = scenario["limits"]
+    sensors = scenario["sensors"]
+    plant = _Plant(scenario)
+    r = plant.r
+    qr = plant.qr
+    envelope = 10.0 * r * math.pi
+
+    q_deg = float(sensors["encoder_resolution_deg"])
+    fc = float(sensors["velocity_filter_hz"])
+    a_filt = ts / (ts + 1.0 / (2.0 * math.pi * fc)) if fc > 0.0 else 0.0
+    noise = np.random.default_rng(sensors["noise_seed"]).standard_normal(n + 1) * float(
+        sensors["pressure_noise_mpa"]
+    )
+
+    # --- controller constants ------------------------------------------------------------
+    th1, th2, th3, th4, th5 = design_thetas(scenario["nominal"])
+    k1 = float(gains["k1"])
+    k2 = float(gains["k2"])
+    k3 = float(gains["k3"])
+    c1 = float(gains["c1"])
+    c2 = float(gains["c2"])
+    b = float(gains["b"])
+    tau2 = float(gains.get("tau2", 0.0))
+    tau3 = float(gains.get("tau3", 0.0))
+    tau4 = float(gains.get("tau4", 0.0))
+    eta = float(gains.get("eta", 0.0))
+    phi_b = float(gains.get("phi_b", 1.0))
+    ebt = math.exp(-b * ts)
+    h_lo = (0.2 * th2, 0.2 * th3, 0.2 * th4)
+    h_hi = (5.0 * th2, 5.0 * th3, 5.0 * th4)
+
+    # --- recorded arrays -----------------------------------------------------------------
+    t_arr = np.arange(n + 1, dtype=float) * ts
+    phi_deg = np.full(n + 1, np.nan)
+    phi_d_deg = np.full(n + 1, np.nan)
+    u_arr = np.full(n + 1, np.nan)
+    xp_arr = np.full(n + 1, np.nan)
+    pl_arr = np.full(n + 1, np.nan)
+
+    # --- initial state -------------------------------------------------------------------
+    xp = 0.0
+    vp = 0.0
+    xv = 0.0
+    pl = load_force(0.0, 0.0, 0.0, plant.loads, r) / plant.ap
+    h2, h3, h4 = th2, th3, th4
+    z = 0.0  # set from the first measurement below
+    x1m_prev = 0.0
+    v_filt = 0.0
+    diverged = False
+
+    deg = 180.0 / math.pi
+    rad = math.pi / 180.0
+
+    for k in range(n + 1):
+        t = k * ts
+        phi_d, dphi_d, ddphi_d, dddphi_d = quintic_reference(t, ref)
+        phi_d_deg[k] = phi_d
+        phi_deg[k] = xp / r * deg
+        xp_arr[k] = xp
+        pl_arr[k] = pl
+
+        # ---- measurement (docs/simulation.md) ----
+        x1m = xp  # ideal encoder
+        if q_deg > 0.0:
+            x1m = r * (_round_half_away((xp / r * deg) / q_deg) * q_deg) * rad
+        x3m = pl / 1e6 + float(noise[k])
+        if fc > 0.0:
+            v_raw = 0.0 if k == 0 else (x1m - x1m_prev) / ts
+            v_filt = v_filt + a_filt * (v_raw - v_filt)
+            x2m = v_filt
+        else:
+            x2m = vp
+        x1m_prev = x1m
+        if k == 0:
+            z = -th1 * x3m + h2 * x2m - b * x2m  # rest-consistent observer start
+
+        # ---- ABSMC control law (spec section 7) ----
+        x1, x2, x3 = x1m, x2m, x3m
+        x1d = r * phi_d * rad
+        dx1d = r * dphi_d * rad
+        ddx1d = r * ddphi_d * rad
+        dddx1d = r * dddphi_d * rad
+
+        dh = z + b * x2
+        e1 = x1 - x1d
+        x2d = -k1 * e1 + dx1d
+        e2 = x2 - x2d
+        a2 = th1 * x3 - h2 * x2 + dh
+        dx2d = ddx1d - k1 * (x2 - dx1d)
+        x3d = (-e1 - k2 * e2 + h2 * x2 + dx2d - dh) / th1
+        e3 = x3 - x3d
+        s = c1 * e1 + c2 * e2 + e3
+        dh2 = -tau2 * x2 * (e2 + (c2 + (k1 + k2 - h2) / th1) * s)
+        dh3 = -tau3 * x2 * s
+        dh4 = -tau4 * x3 * s
+        de1 = x2 - dx1d
+        de2 = a2 - dx2d
+        ddx2d = dddx1d - k1 * (a2 - ddx1d)
+        dx3d = (-de1 - k2 * de2 + dh2 * x2 + h2 * a2 + ddx2d) / th1
+        u = (-k3 * s - c1 * de1 - c2 * de2 + h3 * x2 + h4 * x3 + dx3d) / th5
+        if eta != 0.0:
+            u += -eta * max(-1.0, min(1.0, s / phi_b)) / th5
+        u_arr[k] = u
+
+        if k == n:
+            break
+        if not math.isfinite(u):
+            diverged = True
+            break
+
+        # ---- controller state update (uses sample-k values) ----
+        w = b * x2 + th1 * x3 - h2 * x2
+        z = ebt * z - (1.0 - ebt) * w
+        h2 = min(max(h2 + ts * dh2, h_lo[0]), h_hi[0])
+        h3 = min(max(h3 + ts * dh3, h_lo[1]), h_hi[1])
+        h4 = min(max(h4 + ts * dh4, h_lo[2]), h_hi[2])
+
+        # ---- plant over [t_k, t_k + Ts] with u_k held ----
+        i_cmd = max(-1.0, min(1.0, u / qr))
+        if plant.tv <= 0.0:
+            xv = i_cmd
+        try:
+            if integrator == "rk4":
+                state = _rk4_interval(plant, t, ts, substeps, (xp, vp, pl, xv), i_cmd, envelope)
+            else:
+                state = _ivp_interval(plant, t, ts, (xp, vp, pl, xv), i_cmd)
+        except (OverflowError, ValueError, ZeroDivisionError, FloatingPointError):
+            state = None
+        if state is None or not _sane(state, envelope):
+            diverged = True
+            break
+        xp, vp, pl, xv = state
+
+    # --- metrics (spec section 9, docs/simulation.md) -------------------------------------
+    err = phi_deg - phi_d_deg
+    target = float(ref["target_deg"])
+    span = abs(target - float(ref["start_deg"]))
+    low = float(limits["in_place_low_deg"])
+    high = float(limits["in_place_high_deg"])
+    with np.errstate(invalid="ignore", over="ignore"):
+        rmse = float(np.sqrt(np.mean(err**2)))
+        t_in = _time_in_window(t_arr, phi_deg, low, high)
+        t_ref = _time_in_window(t_arr, phi_d_deg, low, high)
+        if t_in is not None and t_ref is not None:
+            time_err = 100.0 * abs(t_in - t_ref) / float(ref["move_time_s"])
+        else:
+            time_err = None
+        u_tv = float(np.sum(np.abs(np.diff(u_arr))))
+        sat = float(np.mean(np.abs(u_arr) >= qr)) if np.all(np.isfinite(u_arr)) else math.nan
+        metrics = {
+            "rmse_deg": _finite_or_none(rmse),
+            "rmse_pct": _finite_or_none(100.0 * rmse / span) if span > 0 else None,
+            "max_deg": _finite_or_none(np.max(phi_deg)),
+            "final_err_deg": _finite_or_none(phi_deg[-1] - target),
+            "max_abs_err_deg": _finite_or_none(np.max(np.abs(err))),
+            "t_in_place_s": t_in,
+            "time_err_pct": time_err,
+            "u_tv": _finite_or_none(u_tv),
+            "sat_frac": _finite_or_none(sat),
+            "diverged": bool(diverged),
+        }
+    return {
+        "t": t_arr,
+        "phi_deg": phi_deg,
+        "phi_d_deg": phi_d_deg,
+        "u": u_arr,
+        "xp": xp_arr,
+        "PL_pa": pl_arr,
+        "metrics": metrics,
+    }
+
+
+def _sane(state: tuple[float, ...], envelope: float) -> bool:
+    """True while every state is finite and the piston is inside the envelope."""
+    return all(math.isfinite(x) for x in state) and abs(state[0]) <= envelope
+
+
+def _rk4_interval(
+    plant: _Plant,
+    t0: float,
+    ts: float,
+    substeps: int,
+    state: tuple[float, float, float, float],
+    i_cmd: float,
+    envelope: float,
+) -> tuple[float, float, float, float] | None:
+    """Classic fixed-step RK4 over one sample interval; None as soon as the state is insane."""
+    h = ts / substeps
+    xp, vp, pl, xv = state
+    f = plant.deriv
+    for j in range(substeps):
+        t = t0 + j * h
+        a1 = f(t, xp, vp, pl, xv, i_cmd)
+        a2 = f(
+            t + 0.5 * h,
+            xp + 0.5 * h * a1[0],
+            vp + 0.5 * h * a1[1],
+            pl + 0.5 * h * a1[2],
+            xv + 0.5 * h * a1[3],
+            i_cmd,
+        )
+        a3 = f(
+            t + 0.5 * h,
+            xp + 0.5 * h * a2[0],
+            vp + 0.5 * h * a2[1],
+            pl + 0.5 * h * a2[2],
+            xv + 0.5 * h * a2[3],
+            i_cmd,
+        )
+        a4 = f(t + h, xp + h * a3[0], vp + h * a3[1], pl + h * a3[2], xv + h * a3[3], i_cmd)
+        xp += h / 6.0 * (a1[0] + 2.0 * a2[0] + 2.0 * a3[0] + a4[0])
+        vp += h / 6.0 * (a1[1] + 2.0 * a2[1] + 2.0 * a3[1] + a4[1])
+        pl += h / 6.0 * (a1[2] + 2.0 * a2[2] + 2.0 * a3[2] + a4[2])
+        xv += h / 6.0 * (a1[3] + 2.0 * a2[3] + 2.0 * a3[3] + a4[3])
+        if not _sane((xp, vp, pl, xv), envelope):
+            return None
+    return xp, vp, pl, xv
+
+
+# Absolute tolerances for solve_ivp, per state: xp [m], vp [m/s], PL [Pa], xv [-].
+# (The encoder quantum is r*0.0027 deg ~ 1.4e-5 m; PL is of order 1e6..1e7 Pa.)
+_IVP_RTOL = 1e-6
+_IVP_ATOL = (1e-9, 1e-8, 1e-2, 1e-9)
+
+
+def _ivp_interval(
+    plant: _Plant,
+    t0: float,
+    ts: float,
+    state: tuple[float, float, float, float],
+    i_cmd: float,
+) -> tuple[float, float, float, float] | None:
+    """One sample interval by scipy's RK45 with u held; None if the solver fails."""
+    xp, vp, pl, xv = state
+    if plant.tv > 0.0:
+
+        def rhs4(t: float, y: np.ndarray) -> list[float]:
+            xp_, vp_, pl_, xv_ = (float(v) for v in y)
+            return list(plant.deriv(float(t), xp_, vp_, pl_, xv_, i_cmd))
+
+        sol = solve_ivp(
+            rhs4,
+            (t0, t0 + ts),
+            [xp, vp, pl, xv],
+            method="RK45",
+            rtol=_IVP_RTOL,
+            atol=list(_IVP_ATOL),
+        )
+        if not sol.success:
+            return None
+        y = sol.y[:, -1]
+        return float(y[0]), float(y[1]), float(y[2]), float(y[3])
+
+    def rhs3(t: float, y: np.ndarray) -> list[float]:
+        xp_, vp_, pl_ = (float(v) for v in y)
+        return list(plant.deriv(float(t), xp_, vp_, pl_, i_cmd, i_cmd)[:3])
+
+    sol = solve_ivp(
+        rhs3, (t0, t0 + ts), [xp, vp, pl], method="RK45", rtol=_IVP_RTOL, atol=list(_IVP_ATOL[:3])
+    )
+    if not sol.success:
+        return None
+    y = sol.y[:, -1]
+    return float(y[0]), float(y[1]), float(y[2]), i_cmd

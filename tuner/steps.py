@@ -1,0 +1,97 @@
+"""The closed-loop sample step of one controller over one scenario structure, as a CasADi SX
+function built once: measure -> control law -> valve command -> RK4 over one sample.
+
+    step(X[nx], col[ncol], g[ng], p[np]) -> (X_next[nx], y[ny])
+
+`X = (xp, vp, PL, xv, controller state..., x1m_prev, v_prev)`; `col` holds the per-sample inputs
+(`t, x1d, x1d', x1d'', x1d''', pressure noise`); `g` the gains in `law.all_gains` order; `p` the
+numeric parameters (`PARAM_LAYOUT`: plant, sensors, design model, loads).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+from models.controllers import CONTROLLERS, ControllerLaw, Measurement, Reference, Theta
+from models.plant import PLANT_FIELDS, PlantStructure, initial_state, rk4_interval, unpack
+from models.sensors import SENSOR_FIELDS, SensorStructure, measure
+
+COLUMN_ROWS = ("t", "x1d", "x1d_1", "x1d_2", "x1d_3", "noise_mpa")
+THETA_FIELDS = ("th1", "th2", "th3", "th4", "th5")
+BASE_OUTPUTS = ("phi_deg", "u", "x1m", "x2m", "x3m", "xp", "vp", "PL_pa", "xv")
+
+
+@dataclass(frozen=True)
+class ModelKey:
+    """Everything the symbolic graph depends on; numeric values are inputs."""
+
+    controller: str
+    plant: PlantStructure
+    sensors: SensorStructure
+    n_samples: int
+    sample_time_s: float
+    substeps: int
+
+    @property
+    def law(self) -> ControllerLaw:
+        return CONTROLLERS[self.controller]
+
+    @property
+    def n_params(self) -> int:
+        from models.loads import LOAD_KINDS
+
+        n_load = sum(len(LOAD_KINDS[k][1]) for k in self.plant.load_kinds)
+        return len(PLANT_FIELDS) + len(SENSOR_FIELDS) + len(THETA_FIELDS) + n_load
+
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        return BASE_OUTPUTS + self.law.diagnostics
+
+
+def _split(key: ModelKey, p: ca.SX) -> tuple[list[ca.SX], tuple[ca.SX, ca.SX], Theta]:
+    """Plant parameter list (plant fields + loads), sensor parameters, design model."""
+    el = ca.vertsplit(p)
+    n_pl = len(PLANT_FIELDS)
+    n_s = len(SENSOR_FIELDS)
+    sens = (el[n_pl], el[n_pl + 1])
+    th = Theta(*el[n_pl + n_s : n_pl + n_s + 5])
+    plant_p = el[:n_pl] + el[n_pl + n_s + 5 :]
+    return plant_p, sens, th
+
+
+def build_step(key: ModelKey) -> tuple[ca.Function, ca.Function]:
+    """(step, init): the sample step above and `init(g, p, noise0) -> X0`."""
+    law = key.law
+    ng, nc = len(law.all_gains), len(law.state_names)
+    nx = 4 + nc + 2
+    X = ca.SX.sym("X", nx)
+    col = ca.SX.sym("col", len(COLUMN_ROWS))
+    g_vec = ca.SX.sym("g", ng)
+    p = ca.SX.sym("p", key.n_params)
+    gains = dict(zip(law.all_gains, ca.vertsplit(g_vec), strict=True))
+    plant_p, sens, th = _split(key, p)
+    P, _ = unpack(plant_p)
+    ts = key.sample_time_s
+
+    t, x1d, d1, d2, d3, noise = ca.vertsplit(col)
+    xs = ca.vertsplit(X)
+    plant_x, cstate, x1m_prev, v_prev = xs[:4], xs[4 : 4 + nc], xs[4 + nc], xs[5 + nc]
+    x1m, x2m, x3m = measure(key.sensors, sens, P["r"], ts, plant_x[0], plant_x[1], plant_x[2], noise, x1m_prev, v_prev)
+    u, c_next, diag = law.step(gains, th, Measurement(x1m, x2m, x3m), Reference(x1d, d1, d2, d3), cstate, ts)
+    i_cmd = ca.fmin(ca.fmax(u / P["Qr"], -1), 1)
+    x_next = rk4_interval(key.plant, plant_p, t, plant_x, i_cmd, ts, key.substeps)
+    X_next = ca.vertcat(*x_next, *c_next, x1m, x2m)
+    phi_deg = plant_x[0] / P["r"] * (180 / ca.pi)
+    y = ca.vertcat(phi_deg, u, x1m, x2m, x3m, *plant_x, *(diag[n] for n in law.diagnostics))
+    step = ca.Function("step", [X, col, g_vec, p], [X_next, y], ["X", "col", "g", "p"], ["X_next", "y"])
+
+    noise0 = ca.SX.sym("noise0")
+    x0 = initial_state(key.plant, plant_p)
+    x1m0, _, x3m0 = measure(key.sensors, sens, P["r"], ts, x0[0], x0[1], x0[2], noise0, 0, 0)
+    # The measured velocity at k = 0 is 0 (v_raw_0 = 0, v_-1 = 0), or the true one (0) unfiltered.
+    c0 = law.init(gains, th, Measurement(x1m0, 0, x3m0))
+    X0 = ca.vertcat(*x0, *c0, x1m0, 0)
+    init = ca.Function("init", [g_vec, p, noise0], [X0], ["g", "p", "noise0"], ["X0"])
+    return step, init
