@@ -72,9 +72,9 @@ def certify(controller: str, gains: Mapping[str, float], th1: float) -> Certific
     if controller != "absmc":
         reason = None if positive else f"gains must be positive: {', '.join(bad)}"
         return Certificate(None, None, positive, positive, reason)
-    k = [float(gains[n]) for n in ("k1", "k2", "k3", "c1", "c2")]
-    minors = q_minors(*k, th1=th1)
-    eig = float(np.linalg.eigvalsh(q_matrix(*k, th1=th1)).min())
+    k1, k2, k3, c1, c2 = (float(gains[n]) for n in ("k1", "k2", "k3", "c1", "c2"))
+    minors = q_minors(k1, k2, k3, c1, c2, th1)
+    eig = float(np.linalg.eigvalsh(q_matrix(k1, k2, k3, c1, c2, th1)).min())
     pd = all(m > 0 for m in minors)
     reason = None
     if not positive:

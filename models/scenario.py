@@ -7,6 +7,7 @@ with `models.errors.InvalidInput` naming the field as a dotted path (``load.2.fo
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -42,7 +43,7 @@ class Limits(StrictModel):
     @model_validator(mode="after")
     def _ordered(self) -> Limits:
         if not self.in_place_low_deg < self.in_place_high_deg:
-            raise ValueError("in_place_low_deg must be below in_place_high_deg")
+            raise ValueError("in_place_low_deg: must be below in_place_high_deg")
         return self
 
 
@@ -166,9 +167,9 @@ class Scenario(StrictModel):
     def _grid(self) -> Scenario:
         n = self.duration_s / self.sample_time_s
         if abs(n - round(n)) > 1e-6 * max(1.0, n):
-            raise ValueError("duration_s must be a whole number of sample_time_s")
+            raise ValueError("duration_s: must be a whole number of sample_time_s")
         if round(n) > 200_000:
-            raise ValueError("duration_s / sample_time_s must not exceed 200000 samples")
+            raise ValueError("duration_s: duration_s / sample_time_s must not exceed 200000 samples")
         return self
 
     @property
@@ -223,11 +224,15 @@ def first_error(exc: ValidationError, prefix: str = "") -> InvalidInput:
     """Turn a pydantic error into `InvalidInput` naming the first bad field as a dotted path."""
     err = exc.errors()[0]
     loc = [str(p) for p in err["loc"] if not (isinstance(p, str) and p in _UNION_TAGS)]
-    field = ".".join(([prefix] if prefix else []) + loc)
     msg = err["msg"]
     if err["type"] == "extra_forbidden":
         msg = "unknown field"
-    return InvalidInput(field or prefix or "document", msg)
+    # Cross-field validators raise "field: message"; pydantic prefixes "Value error, ".
+    if m := re.fullmatch(r"Value error, ([A-Za-z_][\w.]*): (.*)", msg, flags=re.S):
+        loc.append(m.group(1))
+        msg = m.group(2)
+    field = ".".join(([prefix] if prefix else []) + loc)
+    return InvalidInput(field or "document", msg)
 
 
 _UNION_TAGS = {"gravity", "drag", "decaying", "sine", "constant", "step"}

@@ -67,8 +67,5 @@ def measure(
     """Measured `(x1 [m], x2 [m/s], x3 [MPa])`; `x1m_prev`, `v_prev` are the previous sample's."""
     q_deg, a = s
     x1 = quantise_position(st, q_deg, r, xp)
-    if st.filtered:
-        x2 = v_prev + a * ((x1 - x1m_prev) / ts - v_prev)
-    else:
-        x2 = vp
+    x2 = v_prev + a * ((x1 - x1m_prev) / ts - v_prev) if st.filtered else vp
     return x1, x2, pl_pa / 1e6 + noise_mpa

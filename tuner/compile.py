@@ -44,7 +44,7 @@ def compile_functions(name: str, functions: list[ca.Function]) -> list[ca.Functi
             cg.add(f)
         cg.generate(tmp + os.sep)
         source = Path(tmp, f"{name}.c").read_bytes()
-    digest = hashlib.sha256(source + " ".join(CFLAGS).encode() + ca.__version__.encode()).hexdigest()[:20]
+    digest = hashlib.sha256(source + " ".join(CFLAGS).encode() + str(ca.CasadiMeta.version()).encode()).hexdigest()[:20]
     directory = cache_dir()
     lib = directory / f"{name}-{digest}.so"
     if not lib.exists():

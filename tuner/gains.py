@@ -20,8 +20,8 @@ PAPER_EXPERIMENT_GAINS = {"k1": 240.0, "k2": 150.0, "k3": 60.0, "c1": 40.0, "c2"
 # Hand-tuned starting points for the baselines (documented defaults, not tuned results).
 DEFAULT_GAINS: dict[str, dict[str, float]] = {
     "absmc": PAPER_EXPERIMENT_GAINS,
-    "smc_dob": {"c1": 400.0, "c2": 40.0, "k": 40.0, "b": 500.0},
-    "smc": {"c1": 400.0, "c2": 40.0, "k": 40.0},
+    "smc_dob": {"c1": 2500.0, "c2": 100.0, "k": 100.0, "b": 200.0},
+    "smc": {"c1": 2500.0, "c2": 100.0, "k": 100.0},
     "pi": {"kp": 0.04, "ki": 0.04},
 }
 

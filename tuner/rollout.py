@@ -48,7 +48,7 @@ def parameter_vector(sc: Scenario) -> NDArray[np.float64]:
 
 def input_columns(sc: Scenario) -> NDArray[np.float64]:
     """Per-sample inputs, shape (6, N+1): time, reference x1d and derivatives [m...], noise [MPa]."""
-    t = np.arange(sc.n_samples + 1) * sc.sample_time_s
+    t: NDArray[np.float64] = np.arange(sc.n_samples + 1, dtype=float) * sc.sample_time_s
     ref = quintic_deg(sc.reference, t) * (np.pi / 180 * sc.kinematics.lever_arm_m)
     cols = np.vstack([t, ref, pressure_noise_mpa(sc)])
     assert cols.shape[0] == len(COLUMN_ROWS)
@@ -150,11 +150,13 @@ class CompiledModel:
                 self._maps[size] = self.summary.map("summaries", "serial", size, [1, 2, 3], [])
             return self._maps[size]
 
-    def summaries(self, G: NDArray[np.float64], p: ca.DM, cols: ca.DM, lim: ca.DM) -> NDArray[np.float64]:
-        """`summary` of every gain column of `G` (ng x B) -> (len(SUMMARY), B), on 2 threads
-        (CasADi releases the GIL inside compiled code)."""
+    def summaries(
+        self, G: NDArray[np.float64], p: ca.DM, cols: ca.DM, lim: ca.DM, threads: int = BATCH_THREADS
+    ) -> NDArray[np.float64]:
+        """`summary` of every gain column of `G` (ng x B) -> (len(SUMMARY), B), split over
+        `threads` (at most 2) threads; CasADi releases the GIL inside compiled code."""
         B = G.shape[1]
-        parts = [c for c in np.array_split(np.arange(B), BATCH_THREADS) if c.size]
+        parts = [c for c in np.array_split(np.arange(B), max(1, min(threads, BATCH_THREADS))) if c.size]
         jobs = [self._pool.submit(self._serial_map(c.size), ca.DM(G[:, c]), p, cols, lim) for c in parts]
         return np.hstack([np.array(j.result()) for j in jobs])
 

@@ -24,7 +24,15 @@ from typing import Any
 
 import casadi as ca
 
-from models.controllers.base import ControllerLaw, Gains, Measurement, Reference, Theta, observer_update, sat
+from models.controllers.base import (
+    ControllerLaw,
+    Gains,
+    Measurement,
+    Reference,
+    Theta,
+    observer_update,
+    sat,
+)
 
 PROJECTION = (0.2, 5.0)
 

@@ -20,7 +20,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from models.controllers.base import ControllerLaw, Gains, Measurement, Reference, Theta, observer_update, sat
+from models.controllers.base import (
+    ControllerLaw,
+    Gains,
+    Measurement,
+    Reference,
+    Theta,
+    observer_update,
+    sat,
+)
 
 
 def _law(g: Gains, th: Theta, m: Measurement, r: Reference, dh: Any) -> tuple[Any, Any]:

@@ -1,0 +1,51 @@
+import json
+
+import pytest
+import yaml
+
+from models.errors import InvalidInput, NotFound
+from models.scenario import PRESET_NAMES, load_scenario, preset, scenario_from_document
+
+
+def test_presets_follow_the_spec():
+    assert set(PRESET_NAMES) == {"paper-30m", "paper-50m", "paper-ideal"}
+    s30, s50, ideal = preset("paper-30m"), preset("paper-50m"), preset("paper-ideal")
+    assert s30.n_samples == 8000
+    loads50 = {t.kind: t for t in s50.load}
+    assert loads50["decaying"].force_n == 13300 and loads50["sine"].amplitude_n == 2000
+    assert ideal.valve.time_constant_s == 0 and not ideal.valve.pressure_flow_nonlinearity
+    assert ideal.valve.rated_flow_m3_per_s == s30.valve.rated_flow_m3_per_s
+    assert ideal.sensors.encoder_resolution_deg == 0 and ideal.truth_factors.leakage == 1.0
+
+
+def test_spec_example_document_round_trips():
+    doc = preset("paper-30m").document()
+    assert scenario_from_document(json.loads(json.dumps(doc))) == preset("paper-30m")
+
+
+@pytest.mark.parametrize(
+    ("doc", "field"),
+    [
+        ({"bogus": 1}, "bogus"),
+        ({"nominal": {"mass_kg": -1}}, "nominal.mass_kg"),
+        ({"nominal": {"mass_kg": float("nan")}}, "nominal.mass_kg"),
+        ({"load": [{"kind": "step", "force_n": 1, "time_s": 1, "extra": 2}]}, "load.0.extra"),
+        ({"load": [{"kind": "gravity"}, {"kind": "sine", "frequency_hz": -1}]}, "load.1.frequency_hz"),
+        ({"load": [{"kind": "wind"}]}, "load.0"),
+        ({"sensors": {"noise_seed": -3}}, "sensors.noise_seed"),
+        ({"duration_s": 8.0005}, "duration_s"),
+    ],
+)
+def test_bad_fields_are_named(doc, field):
+    with pytest.raises(InvalidInput) as exc:
+        scenario_from_document(doc)
+    assert exc.value.field.startswith(field), exc.value
+
+
+def test_yaml_and_json_files(tmp_path):
+    doc = preset("paper-50m").document()
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(doc))
+    (tmp_path / "s.json").write_text(json.dumps(doc))
+    assert load_scenario(tmp_path / "s.yaml") == load_scenario(str(tmp_path / "s.json")) == preset("paper-50m")
+    with pytest.raises(NotFound):
+        load_scenario("no-such-preset")

@@ -1,0 +1,49 @@
+"""The notebook API and the batch path."""
+
+import numpy as np
+import pytest
+
+import tuner
+from models.errors import InvalidInput
+from models.scenario import preset, scenario_from_document
+
+
+def test_batch_equals_single_runs():
+    sets = [tuner.PAPER_EXPERIMENT_GAINS, tuner.PAPER_SIMULATION_GAINS, dict(tuner.PAPER_EXPERIMENT_GAINS, k3=90.0)]
+    batch = tuner.simulate_many("paper-30m", sets)
+    for g, m in zip(sets, batch, strict=True):
+        single = tuner.simulate("paper-30m", g).metrics
+        assert m == pytest.approx(single, rel=1e-12)
+
+
+def test_every_controller_runs_and_tracks():
+    from tuner.gains import DEFAULT_GAINS
+
+    for controller, gains in DEFAULT_GAINS.items():
+        r = tuner.simulate("paper-30m", gains, controller)
+        assert not r.metrics["diverged"], controller
+        assert r.metrics["rmse_deg"] < 5.0, controller
+        assert r.phi_deg.shape == r.u.shape == (8001,)
+
+
+def test_diverging_run_reports_diverged_without_raising():
+    doc = preset("paper-30m").document()
+    doc["load"].append({"kind": "step", "force_n": -5e7, "time_s": 1.0})
+    sc = scenario_from_document(doc)
+    r = tuner.simulate(sc, tuner.PAPER_EXPERIMENT_GAINS)
+    assert r.metrics["diverged"] is True
+    assert all(v is None for k, v in r.metrics.items() if k != "diverged")
+
+
+def test_bad_gains_name_the_field():
+    with pytest.raises(InvalidInput, match=r"gains\.k2: missing"):
+        tuner.simulate("paper-30m", {"k1": 1.0})
+    with pytest.raises(InvalidInput, match=r"gains\.b: must be finite"):
+        tuner.simulate("paper-30m", dict(tuner.PAPER_EXPERIMENT_GAINS, b=float("nan")))
+    with pytest.raises(InvalidInput, match=r"gains\.zz"):
+        tuner.simulate("paper-30m", dict(tuner.PAPER_EXPERIMENT_GAINS, zz=1.0))
+
+
+def test_gain_set_document_is_accepted():
+    doc = {"schema": "gainset/v1", "controller": "absmc", "gains": tuner.PAPER_EXPERIMENT_GAINS}
+    assert np.isclose(tuner.simulate("paper-30m", doc).metrics["rmse_deg"], 0.02477, rtol=1e-3)

@@ -1,0 +1,149 @@
+"""The `tuner` command: the composition root, the one module that wires every layer.
+
+Exit codes: 0 success, 1 failure of the work itself, 2 bad input (a one-line message naming the
+field on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from models.errors import InvalidInput, NotFound, TunerError
+
+Registrar = Callable[[Any], None]
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def _read_gains(text: str) -> dict[str, Any]:
+    from models.scenario import read_document
+    from tuner.gains import parse_gain_string
+
+    path = Path(text)
+    if path.suffix.lower() in (".json", ".yaml", ".yml") or path.exists():
+        if not path.exists():
+            raise InvalidInput("--gains", f"file not found: {text}")
+        doc = read_document(path)
+        if not isinstance(doc, dict):
+            raise InvalidInput("--gains", "the gains file must hold an object")
+        return doc
+    return parse_gain_string(text)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from tuner.gains import DEFAULT_GAINS
+    from tuner.plots import plot_result
+    from tuner.simulate import simulate
+
+    gains = _read_gains(args.gains) if args.gains else DEFAULT_GAINS[args.controller]
+    result = simulate(args.scenario, gains, args.controller, substeps=args.substeps)
+    if args.plot:
+        plot_result(result, args.plot)
+    if args.json:
+        print(json.dumps(result.to_dict()))
+        return 0
+    cert = result.certificate
+    print(f"scenario {result.scenario.name}   controller {result.controller}")
+    print("gains    " + " ".join(f"{k}={_fmt(v)}" for k, v in result.gains.items()))
+    for name, value in result.metrics.items():
+        print(f"  {name:<16} {_fmt(value)}")
+    adm = "admissible" if cert.admissible else f"NOT admissible: {cert.reason}"
+    extra = f" (q_min_eig {_fmt(cert.q_min_eig)})" if cert.q_min_eig is not None else ""
+    print(f"certificate {adm}{extra}")
+    if args.plot:
+        print(f"plot written to {args.plot}")
+    return 0
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from models.scenario import PRESET_NAMES, load_scenario
+
+    if args.name:
+        print(json.dumps(load_scenario(args.name).document(), indent=2))
+    else:
+        for name in PRESET_NAMES:
+            print(name)
+    return 0
+
+
+def build_parser(registrars: Sequence[Registrar] = ()) -> argparse.ArgumentParser:
+    from tuner.rollout import DEFAULT_SUBSTEPS
+
+    parser = argparse.ArgumentParser(prog="tuner", description="Gain tuning for the barrel-cover servo controllers.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("simulate", help="simulate one gain set and print the metrics")
+    p.add_argument("--scenario", default="paper-30m", help="preset name or JSON/YAML file (default paper-30m)")
+    p.add_argument("--controller", default="absmc", choices=["absmc", "smc_dob", "smc", "pi"])
+    p.add_argument("--gains", help="FILE (bare {name: value} or a gain-set document) or k1=...,k2=...; "
+                   "default: the paper's experimental gains (absmc) or the documented baseline defaults")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", metavar="OUT.png", help="write angle / error / control plot")
+    p.add_argument("--substeps", type=int, default=DEFAULT_SUBSTEPS, help="RK4 steps per sample")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("scenarios", help="list the presets, or print one as JSON")
+    p.add_argument("name", nargs="?", help="preset name or file")
+    p.set_defaults(func=cmd_scenarios)
+
+    for register in registrars:
+        register(sub)
+    return parser
+
+
+def _registrars() -> list[Registrar]:
+    """The other layers' subcommands (tuning, worker, service)."""
+    out: list[Registrar] = []
+    try:
+        from tuner import tune_cli  # type: ignore[attr-defined,unused-ignore]
+
+        out.append(tune_cli.register)
+    except ImportError:
+        pass
+    try:
+        from jobs import cli as jobs_cli
+
+        out.append(jobs_cli.register)
+    except ImportError:
+        pass
+    try:
+        from api import cli as api_cli
+
+        out.append(api_cli.register)
+    except ImportError:
+        pass
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser(_registrars())
+    args = parser.parse_args(argv)
+    try:
+        code = args.func(args)
+    except (InvalidInput, NotFound) as exc:
+        print(f"tuner: error: {exc}", file=sys.stderr)
+        return 2
+    except TunerError as exc:
+        print(f"tuner: failed: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("tuner: interrupted", file=sys.stderr)
+        return 130
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
