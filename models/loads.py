@@ -59,6 +59,11 @@ LOAD_KINDS: dict[str, tuple[LoadFn, tuple[str, ...]]] = {
 }
 
 
+# Kinds whose force depends on the motion (the others are functions of time alone, which the
+# rollout evaluates once per RK4 stage time outside the compiled loop).
+STATE_DEPENDENT = frozenset({"gravity", "drag"})
+
+
 def load_kinds(loads: Sequence[Load]) -> tuple[str, ...]:
     """The structure of a load list (what the compiled model depends on)."""
     return tuple(term.kind for term in loads)
@@ -72,12 +77,16 @@ def load_parameters(loads: Sequence[Load]) -> list[float]:
     return out
 
 
-def load_force(kinds: Sequence[str], p: Sequence[Any], t: Any, phi: Any, dphi: Any, r: Any) -> Any:
-    """Total load force [N] of the terms `kinds` with flat parameters `p`."""
+def load_force(
+    kinds: Sequence[str], p: Sequence[Any], t: Any, phi: Any, dphi: Any, r: Any, part: str = "all"
+) -> Any:
+    """Load force [N] of the terms `kinds` with flat parameters `p`: all of them, or only the
+    `"time"` (functions of t alone) or `"state"` (functions of phi, phi') ones."""
     total: Any = 0
     i = 0
     for kind in kinds:
         fn, fields = LOAD_KINDS[kind]
-        total = total + fn(t, phi, dphi, r, p[i : i + len(fields)])
+        if part == "all" or (part == "state") == (kind in STATE_DEPENDENT):
+            total = total + fn(t, phi, dphi, r, p[i : i + len(fields)])
         i += len(fields)
     return total

@@ -58,10 +58,10 @@ def unpack(p: Sequence[Any]) -> tuple[dict[str, Any], Sequence[Any]]:
     return named, p[len(PLANT_FIELDS) :]
 
 
-def load_at(st: PlantStructure, p: Sequence[Any], t: Any, xp: Any, vp: Any) -> Any:
-    """`F_L` [N] at time t for piston position/velocity."""
+def load_at(st: PlantStructure, p: Sequence[Any], t: Any, xp: Any, vp: Any, part: str = "all") -> Any:
+    """`F_L` [N] at time t for piston position/velocity (or only its time/state part)."""
     P, pl = unpack(p)
-    return load_force(st.load_kinds, pl, t, xp / P["r"], vp / P["r"], P["r"])
+    return load_force(st.load_kinds, pl, t, xp / P["r"], vp / P["r"], P["r"], part)
 
 
 def initial_state(st: PlantStructure, p: Sequence[Any]) -> list[Any]:
@@ -70,8 +70,8 @@ def initial_state(st: PlantStructure, p: Sequence[Any]) -> list[Any]:
     return [0, 0, load_at(st, p, 0, 0, 0) / P["Ap"], 0]
 
 
-def derivative(st: PlantStructure, p: Sequence[Any], t: Any, x: Sequence[Any], i: Any) -> list[Any]:
-    """`x'` for valve command `i` in [-1, 1]."""
+def derivative(st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, f_time: Any) -> list[Any]:
+    """`x'` for valve command `i` in [-1, 1]; `f_time` [N] is the time-only part of `F_L` now."""
     P, _ = unpack(p)
     xp, vp, PL, xv = x
     spool = xv if st.valve_dynamic else i
@@ -80,26 +80,33 @@ def derivative(st: PlantStructure, p: Sequence[Any], t: Any, x: Sequence[Any], i
         QL = P["Qr"] * spool * ca.sqrt(drop + SQRT_FLOOR)
     else:
         QL = P["Qr"] * spool
-    FL = load_at(st, p, t, xp, vp)
+    FL = f_time + load_at(st, p, 0, xp, vp, part="state")
     dvp = (P["Ap"] * PL - P["Bp"] * vp - FL) / P["m"]
     dPL = 4 * P["be"] / P["Vt"] * (QL - P["Ap"] * vp - P["Ctp"] * PL)
     dxv = (i - xv) / P["tv"] if st.valve_dynamic else 0
     return [vp, dvp, dPL, dxv]
 
 
+def stage_times(t0: Any, dt: float, substeps: int) -> list[Any]:
+    """The RK4 stage times of one interval: `t0 + m h/2`, m = 0..2*substeps, `h = dt/substeps`."""
+    h = dt / substeps
+    return [t0 + m * h / 2 for m in range(2 * substeps + 1)]
+
+
 def rk4_interval(
-    st: PlantStructure, p: Sequence[Any], t0: Any, x: Sequence[Any], i: Any, dt: float, substeps: int
+    st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, dt: float, substeps: int, f_stage: Sequence[Any]
 ) -> list[Any]:
-    """Integrate over `[t0, t0 + dt]` with `i` held, `substeps` classic RK4 steps."""
+    """Integrate over one interval of `dt` with `i` held: `substeps` classic RK4 steps;
+    `f_stage[m]` is the time-only load at `stage_times(...)[m]`."""
     h = dt / substeps
     x = list(x)
     if not st.valve_dynamic:
         x[3] = i
     for j in range(substeps):
-        t = t0 + j * h
-        k1 = derivative(st, p, t, x, i)
-        k2 = derivative(st, p, t + h / 2, [a + h / 2 * b for a, b in zip(x, k1, strict=True)], i)
-        k3 = derivative(st, p, t + h / 2, [a + h / 2 * b for a, b in zip(x, k2, strict=True)], i)
-        k4 = derivative(st, p, t + h, [a + h * b for a, b in zip(x, k3, strict=True)], i)
+        f0, fh, f1 = f_stage[2 * j], f_stage[2 * j + 1], f_stage[2 * j + 2]
+        k1 = derivative(st, p, x, i, f0)
+        k2 = derivative(st, p, [a + h / 2 * b for a, b in zip(x, k1, strict=True)], i, fh)
+        k3 = derivative(st, p, [a + h / 2 * b for a, b in zip(x, k2, strict=True)], i, fh)
+        k4 = derivative(st, p, [a + h * b for a, b in zip(x, k3, strict=True)], i, f1)
         x = [a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
     return x

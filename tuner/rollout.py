@@ -22,12 +22,12 @@ from numpy.typing import NDArray
 
 from models.design import DesignModel
 from models.metrics import reference_entry_s, summary_expr
-from models.plant import PLANT_FIELDS, PlantStructure, plant_parameters
+from models.plant import PLANT_FIELDS, PlantStructure, plant_parameters, stage_times
 from models.reference import quintic_deg
 from models.scenario import Scenario
 from models.sensors import SensorStructure, pressure_noise_mpa, sensor_parameters
 from tuner.compile import compile_functions
-from tuner.steps import COLUMN_ROWS, ModelKey, build_step
+from tuner.steps import ModelKey, build_step, build_time_load
 
 SIGNALS = ("rmse_deg", "max_deg", "final_deg")
 DEFAULT_SUBSTEPS = 2
@@ -46,13 +46,14 @@ def parameter_vector(sc: Scenario) -> NDArray[np.float64]:
     return np.array(plant[:n] + sensor_parameters(sc) + list(th) + plant[n:], dtype=float)
 
 
-def input_columns(sc: Scenario) -> NDArray[np.float64]:
-    """Per-sample inputs, shape (6, N+1): time, reference x1d and derivatives [m...], noise [MPa]."""
+def input_columns(sc: Scenario, key: ModelKey, p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per-sample inputs, shape (6 + 2*substeps + 1, N+1): time, reference x1d and derivatives
+    [m...], pressure noise [MPa], and the time-only load [N] at the interval's RK4 stage times."""
     t: NDArray[np.float64] = np.arange(sc.n_samples + 1, dtype=float) * sc.sample_time_s
     ref = quintic_deg(sc.reference, t) * (np.pi / 180 * sc.kinematics.lever_arm_m)
-    cols = np.vstack([t, ref, pressure_noise_mpa(sc)])
-    assert cols.shape[0] == len(COLUMN_ROWS)
-    return cols
+    stages = np.vstack(stage_times(t, sc.sample_time_s, key.substeps))
+    f = np.array(build_time_load(key).map(stages.size)(stages.reshape(1, -1, order="F"), p))
+    return np.vstack([t, ref, pressure_noise_mpa(sc), f.reshape(stages.shape, order="F")])
 
 
 @dataclass(frozen=True)
@@ -67,12 +68,13 @@ class Inputs:
     t_ref_s: float | None
 
     @classmethod
-    def of(cls, sc: Scenario) -> Inputs:
-        cols = input_columns(sc)
+    def of(cls, sc: Scenario, key: ModelKey) -> Inputs:
+        p = parameter_vector(sc)
+        cols = input_columns(sc, key, p)
         phi_d = cols[1] / sc.kinematics.lever_arm_m * (180 / np.pi)
         lim = ca.DM([sc.limits.in_place_low_deg, sc.limits.in_place_high_deg])
         t_ref = reference_entry_s(sc, cols[0], phi_d)
-        return cls(ca.DM(parameter_vector(sc)), ca.DM(cols), lim, cols[0], phi_d, t_ref)
+        return cls(ca.DM(p), ca.DM(cols), lim, cols[0], phi_d, t_ref)
 
 
 class CompiledModel:
@@ -95,7 +97,7 @@ class CompiledModel:
         nx, ng, np_ = step.size1_in(0), step.size1_in(2), step.size1_in(3)
         g = ca.MX.sym("g", ng)
         p = ca.MX.sym("p", np_)
-        cols = ca.MX.sym("cols", len(COLUMN_ROWS), n)
+        cols = ca.MX.sym("cols", step.size1_in(1), n)
         lim = ca.MX.sym("lim", 2)
         X0 = init(g, p, cols[5, 0])
         Xs, Y = step.mapaccum("loop", n)(X0, cols, g, p)

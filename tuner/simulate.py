@@ -57,7 +57,8 @@ def prepare(scenario: ScenarioLike, controller: str = "absmc", substeps: int = D
         return hit
     if len(_PREPARED) >= _PREPARED_MAX:
         _PREPARED.pop(next(iter(_PREPARED)))
-    prep = Prepared(sc, controller, compiled(model_key(sc, controller, substeps)), Inputs.of(sc))
+    key = model_key(sc, controller, substeps)
+    prep = Prepared(sc, controller, compiled(key), Inputs.of(sc, key))
     _PREPARED[cache_key] = prep
     return prep
 

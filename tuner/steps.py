@@ -4,8 +4,9 @@ function built once: measure -> control law -> valve command -> RK4 over one sam
     step(X[nx], col[ncol], g[ng], p[np]) -> (X_next[nx], y[ny])
 
 `X = (xp, vp, PL, xv, controller state..., x1m_prev, v_prev)`; `col` holds the per-sample inputs
-(`t, x1d, x1d', x1d'', x1d''', pressure noise`); `g` the gains in `law.all_gains` order; `p` the
-numeric parameters (`PARAM_LAYOUT`: plant, sensors, design model, loads).
+(`t, x1d` and its derivatives 1-3, pressure noise, then the time-only load at the 2*substeps+1
+RK4 stage times of the interval); `g` the gains in `law.all_gains` order; `p` the numeric
+parameters (plant, sensors, design model, loads).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 import casadi as ca
 
 from models.controllers import CONTROLLERS, ControllerLaw, Measurement, Reference, Theta
-from models.plant import PLANT_FIELDS, PlantStructure, initial_state, rk4_interval, unpack
+from models.plant import PLANT_FIELDS, PlantStructure, initial_state, load_at, rk4_interval, unpack
 from models.sensors import SENSOR_FIELDS, SensorStructure, measure
 
 COLUMN_ROWS = ("t", "x1d", "x1d_1", "x1d_2", "x1d_3", "noise_mpa")
@@ -67,7 +68,7 @@ def build_step(key: ModelKey) -> tuple[ca.Function, ca.Function]:
     ng, nc = len(law.all_gains), len(law.state_names)
     nx = 4 + nc + 2
     X = ca.SX.sym("X", nx)
-    col = ca.SX.sym("col", len(COLUMN_ROWS))
+    col = ca.SX.sym("col", len(COLUMN_ROWS) + 2 * key.substeps + 1)
     g_vec = ca.SX.sym("g", ng)
     p = ca.SX.sym("p", key.n_params)
     gains = dict(zip(law.all_gains, ca.vertsplit(g_vec), strict=True))
@@ -75,16 +76,18 @@ def build_step(key: ModelKey) -> tuple[ca.Function, ca.Function]:
     P, _ = unpack(plant_p)
     ts = key.sample_time_s
 
-    t, x1d, d1, d2, d3, noise = ca.vertsplit(col)
+    t, x1d, d1, d2, d3, noise, *f_stage = ca.vertsplit(col)
     xs = ca.vertsplit(X)
     plant_x, cstate, x1m_prev, v_prev = xs[:4], xs[4 : 4 + nc], xs[4 + nc], xs[5 + nc]
     x1m, x2m, x3m = measure(key.sensors, sens, P["r"], ts, plant_x[0], plant_x[1], plant_x[2], noise, x1m_prev, v_prev)
     u, c_next, diag = law.step(gains, th, Measurement(x1m, x2m, x3m), Reference(x1d, d1, d2, d3), cstate, ts)
     i_cmd = ca.fmin(ca.fmax(u / P["Qr"], -1), 1)
-    x_next = rk4_interval(key.plant, plant_p, t, plant_x, i_cmd, ts, key.substeps)
+    x_next = rk4_interval(key.plant, plant_p, plant_x, i_cmd, ts, key.substeps, f_stage)
     X_next = ca.vertcat(*x_next, *c_next, x1m, x2m)
     phi_deg = plant_x[0] / P["r"] * (180 / ca.pi)
     y = ca.vertcat(phi_deg, u, x1m, x2m, x3m, *plant_x, *(diag[n] for n in law.diagnostics))
+    both = ca.cse(ca.vertcat(X_next, y))  # merge repeated parameter-only subexpressions
+    X_next, y = both[:nx], both[nx:]
     step = ca.Function("step", [X, col, g_vec, p], [X_next, y], ["X", "col", "g", "p"], ["X_next", "y"])
 
     noise0 = ca.SX.sym("noise0")
@@ -95,3 +98,11 @@ def build_step(key: ModelKey) -> tuple[ca.Function, ca.Function]:
     X0 = ca.vertcat(*x0, *c0, x1m0, 0)
     init = ca.Function("init", [g_vec, p, noise0], [X0], ["g", "p", "noise0"], ["X0"])
     return step, init
+
+
+def build_time_load(key: ModelKey) -> ca.Function:
+    """`time_load(t, p) -> F`: the time-only load terms [N] at time t (map it over many)."""
+    t = ca.SX.sym("t")
+    p = ca.SX.sym("p", key.n_params)
+    plant_p, _, _ = _split(key, p)
+    return ca.Function("time_load", [t, p], [load_at(key.plant, plant_p, t, 0, 0, part="time")])
