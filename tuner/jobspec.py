@@ -1,0 +1,199 @@
+"""The tuning job spec (pydantic; JSON or YAML): what to tune, on what, within which budget.
+
+Every field has a documented default, so `{}` is a valid job: ABSMC on `paper-30m`, mean
+aggregation, the default search bounds, 4000 simulations or 120 s, seed 0.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from models.errors import InvalidInput
+from models.scenario import Scenario, first_error, load_scenario, scenario_from_document
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+Fraction = Annotated[float, Field(gt=0, le=1)]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Bound(Strict):
+    """Search range of one gain. `log`: sample log-uniformly. `allow_zero`: the decade below
+    `low` maps to exactly 0 (e.g. "no adaptation" for a `tau`)."""
+
+    low: PositiveFloat
+    high: PositiveFloat
+    log: bool = True
+    allow_zero: bool = False
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Bound:
+        if not self.low < self.high:
+            raise ValueError("low: must be below high")
+        return self
+
+
+# Defaults chosen from the model's scales (spec sections 2 and 7): the paper's gains sit inside,
+# the tau ranges span many decades because their scale is unknown (the paper's are unusable).
+DEFAULT_BOUNDS: dict[str, dict[str, Bound]] = {
+    "absmc": {
+        "k1": Bound(low=10, high=5000),
+        "k2": Bound(low=10, high=5000),
+        "k3": Bound(low=1, high=5000),
+        "c1": Bound(low=1, high=2000),
+        "c2": Bound(low=1, high=2000),
+        "tau2": Bound(low=1e-2, high=1e5, allow_zero=True),
+        "tau3": Bound(low=1, high=1e8, allow_zero=True),
+        "tau4": Bound(low=1e-4, high=1e3, allow_zero=True),
+        "b": Bound(low=10, high=1e4),
+    },
+    "smc_dob": {
+        "c1": Bound(low=10, high=1e5),
+        "c2": Bound(low=1, high=2000),
+        "k": Bound(low=1, high=2000),
+        "b": Bound(low=10, high=1e4),
+    },
+    "smc": {"c1": Bound(low=10, high=1e5), "c2": Bound(low=1, high=2000), "k": Bound(low=1, high=2000)},
+    "pi": {"kp": Bound(low=1e-3, high=10), "ki": Bound(low=1e-4, high=10)},
+}
+
+
+class Aggregation(Strict):
+    """How per-scenario rmse_deg values become one objective: mean, worst (max), or CVaR_alpha
+    (mean of the worst ceil(alpha*n) scenarios)."""
+
+    kind: Literal["mean", "worst", "cvar"] = "mean"
+    alpha: Fraction = 0.25
+
+
+class Range(Strict):
+    low: float
+    high: float
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Range:
+        if self.low > self.high:
+            raise ValueError("low: must not exceed high")
+        return self
+
+
+class MonteCarlo(Strict):
+    """`draws` scenarios around `base`, each factor drawn uniformly from its range (seeded).
+    `load_scale` multiplies every load amplitude except gravity (the cover's own weight)."""
+
+    base: str | dict[str, Any] = "paper-30m"
+    draws: Annotated[int, Field(ge=1, le=1000)] = 50
+    seed: Annotated[int, Field(ge=0)] = 12345
+    truth_factors: Range = Range(low=0.7, high=1.3)
+    valve_time_constant_s: Range = Range(low=0.003, high=0.008)
+    load_scale: Range = Range(low=0.7, high=1.3)
+    encoder_resolution_deg: Range = Range(low=0.0027, high=0.01)
+    pressure_noise_mpa: Range = Range(low=0.005, high=0.02)
+
+
+class Validation(Strict):
+    scenarios: list[str | dict[str, Any]] = Field(default_factory=list)
+    monte_carlo: MonteCarlo | None = None
+
+
+class Budget(Strict):
+    """Both limits are enforced: the search stops at whichever comes first."""
+
+    max_simulations: Annotated[int, Field(ge=1, le=10_000_000)] = 4000
+    max_wall_s: Annotated[float, Field(gt=0, le=7 * 24 * 3600)] = 120.0
+
+
+class Strategy(Strict):
+    """`global_`: Optuna sampler (`tpe` constrained TPE, `cmaes` CMA-ES on a feasibility-penalised
+    objective, `random`); `local`: gradient phase with the exact CasADi gradients (`slsqp`) or
+    none. `local_fraction` of the budget is kept for the local phase."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+    global_: Literal["cmaes", "tpe", "random"] = Field("cmaes", alias="global")
+    local: Literal["slsqp", "none"] = "slsqp"
+    local_fraction: Annotated[float, Field(ge=0, lt=1)] = 0.1
+    batch_size: Annotated[int, Field(ge=1, le=256)] = 16
+
+
+class Constraints(Strict):
+    """Optional user constraints on every tuning scenario (None: unconstrained), and a margin kept
+    to the structural angle limit."""
+
+    u_tv_max: PositiveFloat | None = None
+    sat_frac_max: Annotated[float, Field(ge=0, le=1)] | None = None
+    t_in_place_max_s: PositiveFloat | None = None
+    angle_margin_deg: Annotated[float, Field(ge=0, le=5)] = 0.0
+
+
+class JobSpec(Strict):
+    name: str = "tuning-job"
+    controller: Literal["absmc", "smc_dob", "smc", "pi"] = "absmc"
+    scenarios: list[str | dict[str, Any]] = Field(default_factory=lambda: ["paper-30m"], min_length=1)
+    variations: MonteCarlo | None = None
+    aggregation: Aggregation = Aggregation()
+    validation: Validation = Validation()
+    bounds: dict[str, Bound] = Field(default_factory=dict)
+    fixed: dict[str, float] = Field(default_factory=dict)
+    budget: Budget = Budget()
+    seed: Annotated[int, Field(ge=0)] = 0
+    strategy: Strategy = Strategy()
+    warm_start: list[dict[str, float]] = Field(default_factory=list)
+    constraints: Constraints = Constraints()
+    substeps: Annotated[int, Field(ge=1, le=16)] | None = None
+
+    def search_bounds(self) -> dict[str, Bound]:
+        """Default bounds of the controller, overridden by `bounds`, minus the `fixed` gains."""
+        merged = DEFAULT_BOUNDS[self.controller] | self.bounds
+        return {k: v for k, v in merged.items() if k not in self.fixed}
+
+
+def _check_names(spec: JobSpec) -> None:
+    from tuner.gains import law
+
+    names = set(law(spec.controller).all_gains)
+    for where, keys in (("bounds", spec.bounds), ("fixed", spec.fixed)):
+        for k in keys:
+            if k not in names:
+                raise InvalidInput(f"{where}.{k}", f"not a gain of {spec.controller} ({', '.join(sorted(names))})")
+    for i, ws in enumerate(spec.warm_start):
+        for k, v in ws.items():
+            if k not in names:
+                raise InvalidInput(f"warm_start.{i}.{k}", f"not a gain of {spec.controller}")
+            if not math.isfinite(v):
+                raise InvalidInput(f"warm_start.{i}.{k}", "must be finite")
+
+
+def parse_job(doc: Any) -> JobSpec:
+    """Validate a job document; scenarios are resolved too, so a bad one names its field."""
+    if not isinstance(doc, dict):
+        raise InvalidInput("spec", "must be a JSON/YAML object")
+    try:
+        spec = JobSpec.model_validate(doc)
+    except ValidationError as exc:
+        raise first_error(exc) from None
+    _check_names(spec)
+    for i, s in enumerate(spec.scenarios):
+        resolve_scenario(s, f"scenarios.{i}")
+    for i, s in enumerate(spec.validation.scenarios):
+        resolve_scenario(s, f"validation.scenarios.{i}")
+    for where, mc in (("variations", spec.variations), ("validation.monte_carlo", spec.validation.monte_carlo)):
+        if mc is not None:
+            resolve_scenario(mc.base, f"{where}.base")
+    return spec
+
+
+def resolve_scenario(s: str | dict[str, Any], field: str) -> Scenario:
+    if isinstance(s, dict):
+        return scenario_from_document(s, prefix=field)
+    try:
+        return load_scenario(s)
+    except InvalidInput as exc:
+        raise InvalidInput(field, exc.message) from None
+    except Exception as exc:  # NotFound and friends: still name the field
+        raise InvalidInput(field, str(exc)) from None

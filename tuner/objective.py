@@ -1,0 +1,162 @@
+"""Evaluation of candidate gain sets over a scenario set: hard constraints, user constraints,
+aggregated objective, and the simulation count (the budget's currency).
+
+A gain set failing the certificate (non-positive gain, Q not positive definite) is rejected
+before any simulation. Admissible candidates are simulated in batches on both cores.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from models.certificate import certify
+from models.design import DesignModel
+from models.scenario import Scenario
+from tuner.gains import gain_vector, law, parse_gains
+from tuner.jobspec import Aggregation, Constraints
+from tuner.rollout import DEFAULT_SUBSTEPS
+from tuner.simulate import Prepared, prepare
+
+# A gradient evaluation (forward loop + adjoint) counts as this many simulations in the budget
+# (bench/rollout.py measures the ratio; this is its upper bound, so the count is conservative).
+GRADIENT_COST = 5
+INFEASIBLE = 100.0  # penalised objective offset for infeasible (simulated) candidates [deg]
+NOT_ADMISSIBLE = 1000.0  # ... and for candidates rejected by the certificate
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    gains: dict[str, float]
+    admissible: bool
+    objective: float | None  # aggregated rmse_deg (None: not simulated or diverged)
+    violations: dict[str, float]  # name -> amount (> 0 violated), over all scenarios
+    metrics: list[dict[str, Any]] = field(repr=False)
+
+    @property
+    def feasible(self) -> bool:
+        return self.admissible and self.objective is not None and not any(v > 0 for v in self.violations.values())
+
+    @property
+    def violation(self) -> float:
+        return float(sum(max(v, 0.0) for v in self.violations.values()))
+
+    @property
+    def penalised(self) -> float:
+        """Objective for samplers without constraint support (feasible values stay as they are)."""
+        if not self.admissible:
+            return NOT_ADMISSIBLE + self.violation
+        if self.feasible:
+            return float(self.objective)  # type: ignore[arg-type]
+        return INFEASIBLE + min(self.objective or INFEASIBLE, INFEASIBLE) + 10 * self.violation
+
+
+def aggregate(values: Sequence[float], agg: Aggregation) -> float:
+    v = np.sort(np.asarray(values, dtype=float))[::-1]
+    if agg.kind == "mean":
+        return float(v.mean())
+    if agg.kind == "worst":
+        return float(v[0])
+    k = max(1, math.ceil(agg.alpha * v.size))
+    return float(v[:k].mean())
+
+
+def scenario_violations(sc: Scenario, m: Mapping[str, Any], c: Constraints) -> dict[str, float]:
+    """Amounts by which one run violates the hard and user constraints (<= 0: met)."""
+    if m["diverged"]:
+        return {"diverged": 1.0}
+    lim = sc.limits
+    final = m["final_err_deg"] + sc.reference.target_deg
+    out = {
+        "max_angle": m["max_deg"] - (lim.max_angle_deg - c.angle_margin_deg),
+        "final_angle": max(lim.in_place_low_deg - final, final - lim.in_place_high_deg),
+    }
+    if c.u_tv_max is not None:
+        out["u_tv"] = (m["u_tv"] - c.u_tv_max) / c.u_tv_max
+    if c.sat_frac_max is not None:
+        out["sat_frac"] = m["sat_frac"] - c.sat_frac_max
+    if c.t_in_place_max_s is not None:
+        t = m["t_in_place_s"]
+        out["t_in_place"] = 10.0 if t is None else t - c.t_in_place_max_s
+    return out
+
+
+class Objective:
+    """Evaluates gain sets over the tuning scenarios and counts simulations."""
+
+    def __init__(
+        self,
+        controller: str,
+        scenarios: Sequence[Scenario],
+        aggregation: Aggregation = Aggregation(),
+        constraints: Constraints = Constraints(),
+        substeps: int | None = None,
+    ) -> None:
+        self.controller = controller
+        self.law = law(controller)
+        self.scenarios = list(scenarios)
+        self.aggregation = aggregation
+        self.constraints = constraints
+        self.preps: list[Prepared] = [prepare(sc, controller, substeps or DEFAULT_SUBSTEPS) for sc in scenarios]
+        self.th1 = [DesignModel.from_nominal(sc.nominal).th1 for sc in scenarios]
+        self.simulations = 0  # rollouts + GRADIENT_COST x gradient evaluations
+        self.rollouts = 0
+        self.gradients = 0
+        self.rejected = 0  # candidates refused by the certificate, never simulated
+        self.started = time.monotonic()
+
+    def certify(self, gains: Mapping[str, float]) -> bool:
+        return all(certify(self.controller, gains, th1).admissible for th1 in self.th1)
+
+    def evaluate(self, candidates: Sequence[Mapping[str, float]]) -> list[Evaluation]:
+        parsed = [parse_gains(self.controller, g) for g in candidates]
+        ok = [i for i, g in enumerate(parsed) if self.certify(g)]
+        self.rejected += len(parsed) - len(ok)
+        per: dict[int, list[dict[str, Any]]] = {i: [] for i in ok}
+        if ok:
+            G = np.column_stack([gain_vector(self.controller, parsed[i]) for i in ok])
+            for prep in self.preps:
+                S = prep.model.summaries(G, prep.inputs.p, prep.inputs.cols, prep.inputs.lim)
+                for j, i in enumerate(ok):
+                    per[i].append(prep.metrics(S[:, j]))
+            self.rollouts += len(ok) * len(self.preps)
+            self.simulations += len(ok) * len(self.preps)
+        out = []
+        for i, g in enumerate(parsed):
+            if i not in per:
+                cert = certify(self.controller, g, self.th1[0])
+                minors = cert.q_minors or (0.0,)
+                amount = 1.0 + (max(0.0, -min(minors)) if cert.gains_positive else 1.0)
+                out.append(Evaluation(g, False, None, {"certificate": amount}, []))
+                continue
+            out.append(self._score(g, per[i]))
+        return out
+
+    def _score(self, g: dict[str, float], metrics: list[dict[str, Any]]) -> Evaluation:
+        viol: dict[str, float] = {}
+        for sc, m in zip(self.scenarios, metrics, strict=True):
+            for k, v in scenario_violations(sc, m, self.constraints).items():
+                viol[k] = max(viol.get(k, -math.inf), v)
+        rmse = [m["rmse_deg"] for m in metrics]
+        obj = None if any(r is None for r in rmse) else aggregate(rmse, self.aggregation)
+        return Evaluation(g, True, obj, viol, metrics)
+
+    def jacobians(self, gains: Mapping[str, float]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per scenario: (signals [rmse, max, final], J [3 x n_gains]) of one gain set."""
+        g = gain_vector(self.controller, parse_gains(self.controller, gains))
+        out = []
+        for prep in self.preps:
+            s, J = prep.model.jacobian(g, prep.inputs.p, prep.inputs.cols, prep.inputs.lim)
+            out.append((np.array(s).ravel(), np.array(J)))
+        self.gradients += len(self.preps)
+        self.simulations += GRADIENT_COST * len(self.preps)
+        return out
+
+    @property
+    def elapsed_s(self) -> float:
+        return time.monotonic() - self.started

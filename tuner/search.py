@@ -1,0 +1,322 @@
+"""The search: a global phase with Optuna (CMA-ES on the feasibility-penalised objective,
+constrained TPE, or random), then a local phase with the exact CasADi gradients (SLSQP in log
+gains, under the same constraints). Candidates are evaluated in batches on both cores.
+
+Determinism: the same spec and seed give the same result whenever the simulation budget, not
+the wall-clock budget, ends the search.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import optuna
+from optuna.distributions import FloatDistribution
+from scipy.optimize import minimize
+
+from models.certificate import q_minors
+from tuner.jobspec import Bound, JobSpec
+from tuner.objective import Evaluation, Objective
+from tuner.gains import PAPER_EXPERIMENT_GAINS
+
+log = logging.getLogger(__name__)
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+ProgressFn = Callable[..., None]
+StopFn = Callable[[], bool]
+
+
+class BudgetExhausted(Exception):
+    """Internal: the local phase ran out of budget."""
+
+
+class Stopped(Exception):
+    """The caller asked the search to stop (cancel, drain)."""
+
+
+@dataclass
+class SearchResult:
+    best: Evaluation
+    history: list[tuple[int, float]]  # (simulations so far, best feasible objective so far)
+    importances: dict[str, float]
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Space:
+    """Search space: the searched gains with their bounds, plus fixed values."""
+
+    bounds: dict[str, Bound]
+    fixed: dict[str, float]
+
+    def distributions(self) -> dict[str, FloatDistribution]:
+        return {
+            n: FloatDistribution(b.low / 10 if b.allow_zero else b.low, b.high, log=b.log) for n, b in self.bounds.items()
+        }
+
+    def decode(self, params: Mapping[str, float]) -> dict[str, float]:
+        out = dict(self.fixed)
+        for n, b in self.bounds.items():
+            v = float(params[n])
+            out[n] = 0.0 if b.allow_zero and v < b.low else min(max(v, b.low), b.high)
+        return out
+
+    def encode(self, gains: Mapping[str, float]) -> dict[str, float] | None:
+        """Optuna params of a gain set, or None when it lies outside the space."""
+        out = {}
+        for n, b in self.bounds.items():
+            v = float(gains.get(n, 0.0))
+            if v == 0.0 and b.allow_zero:
+                v = b.low / math.sqrt(10)
+            if not (b.low / 10 if b.allow_zero else b.low) <= v <= b.high:
+                return None
+            out[n] = v
+        return out
+
+
+def _sampler(spec: JobSpec) -> optuna.samplers.BaseSampler:
+    seed = spec.seed
+    kind = spec.strategy.global_
+    if kind == "tpe":
+        return optuna.samplers.TPESampler(
+            seed=seed, n_startup_trials=min(40, max(10, spec.budget.max_simulations // 50)), multivariate=True,
+            constraints_func=lambda t: t.user_attrs.get("constraints", [1.0]),
+        )
+    if kind == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    # The warm starts are enqueued as the first trials; CMA-ES starts at the centre of the
+    # (log) box with a step of a sixth of its width, and adapts from there.
+    return optuna.samplers.CmaEsSampler(
+        seed=seed, popsize=max(spec.strategy.batch_size, 8), warn_independent_sampling=False
+    )
+
+
+class Search:
+    def __init__(
+        self,
+        spec: JobSpec,
+        objective: Objective,
+        *,
+        storage: str | None = None,
+        study_name: str | None = None,
+        progress: ProgressFn | None = None,
+        should_stop: StopFn | None = None,
+    ) -> None:
+        self.spec = spec
+        self.obj = objective
+        self.space = Space(spec.search_bounds(), dict(spec.fixed))
+        self.storage = storage
+        self.study_name = study_name or f"{spec.name}-{spec.seed}"
+        self.progress = progress or (lambda *a, **k: None)
+        self.should_stop = should_stop or (lambda: False)
+        self.best: Evaluation | None = None
+        self.history: list[tuple[int, float]] = []
+        self.phase = "global"
+
+    # -- bookkeeping -------------------------------------------------------------------------
+    def _better(self, e: Evaluation) -> bool:
+        if self.best is None:
+            return True
+        if e.feasible != self.best.feasible:
+            return e.feasible
+        return e.penalised < self.best.penalised
+
+    def _consider(self, evals: list[Evaluation]) -> None:
+        for e in evals:
+            if self._better(e):
+                self.best = e
+        if self.best is not None and self.best.feasible:
+            val = float(self.best.objective)  # type: ignore[arg-type]
+            if not self.history or val < self.history[-1][1]:
+                self.history.append((self.obj.simulations, val))
+        self._report()
+
+    def _report(self) -> None:
+        best = self.best.objective if self.best is not None and self.best.feasible else None
+        self.progress(self.obj.simulations, best, phase=self.phase, rejected=self.obj.rejected)
+        if self.should_stop():
+            raise Stopped()
+
+    def _out_of_budget(self, fraction: float) -> bool:
+        b = self.spec.budget
+        return self.obj.simulations >= b.max_simulations * fraction or self.obj.elapsed_s >= b.max_wall_s * fraction
+
+    # -- phases ------------------------------------------------------------------------------
+    def run(self) -> SearchResult:
+        local_frac = self.spec.strategy.local_fraction if self.spec.strategy.local != "none" else 0.0
+        study = self._global(1.0 - local_frac)
+        if self.spec.strategy.local == "slsqp" and not self._out_of_budget(1.0):
+            with contextlib.suppress(BudgetExhausted):
+                self._local()
+        assert self.best is not None
+        return SearchResult(self.best, self.history, _importances(study), self._stats(study))
+
+    def _stats(self, study: optuna.Study) -> dict[str, Any]:
+        return {
+            "simulations": self.obj.simulations,
+            "rollouts": self.obj.rollouts,
+            "gradient_evaluations": self.obj.gradients,
+            "rejected_by_certificate": self.obj.rejected,
+            "trials": len(study.trials),
+            "wall_s": round(self.obj.elapsed_s, 3),
+        }
+
+    def _warm_starts(self) -> list[dict[str, float]]:
+        starts = [dict(PAPER_EXPERIMENT_GAINS)] if self.obj.controller == "absmc" else []
+        if self.obj.controller != "absmc":
+            from tuner.gains import DEFAULT_GAINS
+
+            starts.append(dict(DEFAULT_GAINS[self.obj.controller]))
+        return starts + [dict(w) for w in self.spec.warm_start]
+
+    def _global(self, fraction: float) -> optuna.Study:
+        dists = self.space.distributions()
+        warm = [p for p in (self.space.encode(w) for w in self._warm_starts()) if p is not None]
+        study = optuna.create_study(
+            study_name=self.study_name, storage=self.storage, direction="minimize",
+            sampler=_sampler(self.spec), load_if_exists=True,
+        )
+        done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+        if done:  # a resumed job: account for the work already done, re-score the best
+            self.obj.simulations += sum(int(t.user_attrs.get("cost", 0)) for t in done)
+            best_t = min(done, key=lambda t: t.value if t.value is not None else math.inf)
+            self._consider(self.obj.evaluate([self.space.decode(best_t.params)]))
+        else:
+            for p in warm:
+                study.enqueue_trial(p, skip_if_exists=True)
+        tpe = self.spec.strategy.global_ == "tpe"
+        n_sc = len(self.obj.scenarios)
+        while not self._out_of_budget(fraction):
+            left = int(self.spec.budget.max_simulations * fraction) - self.obj.simulations
+            size = max(1, min(self.spec.strategy.batch_size, math.ceil(left / n_sc)))
+            trials = [study.ask(dists) for _ in range(size)]
+            before = self.obj.simulations
+            evals = self.obj.evaluate([self.space.decode(t.params) for t in trials])
+            per_cost = [n_sc if e.admissible else 0 for e in evals]
+            assert sum(per_cost) == self.obj.simulations - before
+            for t, e, cost in zip(trials, evals, per_cost, strict=True):
+                t.set_user_attr("cost", cost)
+                t.set_user_attr("feasible", e.feasible)
+                t.set_user_attr("constraints", [0.0 if e.feasible else max(e.violation, 1e-9)])
+                value = (e.objective if e.objective is not None else 100.0) if tpe and e.admissible else e.penalised
+                study.tell(t, value)
+            self._consider(evals)
+        return study
+
+    def _local(self) -> None:
+        """SLSQP over log-gains of the best point, exact gradients, same hard constraints."""
+        self.phase = "local"
+        assert self.best is not None
+        start = self.best.gains
+        names = [n for n, b in self.space.bounds.items() if start.get(n, 0.0) > 0]
+        if not names:
+            return
+        lo = np.log([self.space.bounds[n].low for n in names])
+        hi = np.log([self.space.bounds[n].high for n in names])
+        x0 = np.clip(np.log([start[n] for n in names]), lo, hi)
+        all_names = self.obj.law.all_gains
+        idx = [all_names.index(n) for n in names]
+        scs = self.obj.scenarios
+        margin = self.spec.constraints.angle_margin_deg
+        cache: dict[bytes, list[tuple[np.ndarray, np.ndarray]]] = {}
+        worst = self.spec.aggregation.kind != "mean"
+
+        def gains_of(x: np.ndarray) -> dict[str, float]:
+            g = dict(start)
+            g.update({n: float(v) for n, v in zip(names, np.exp(x), strict=True)})
+            return g
+
+        def jac_at(x: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+            key = x.tobytes()
+            if key not in cache:
+                if self._out_of_budget(1.0):
+                    raise BudgetExhausted()
+                cache[key] = self.obj.jacobians(gains_of(x))
+                self._report()
+            return cache[key]
+
+        def rmse_and_grad(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            res = jac_at(x)
+            g = np.exp(x)
+            vals = np.array([s[0] for s, _ in res])
+            grads = np.array([J[0, idx] * g for _, J in res])  # d/dlog g
+            return vals, grads
+
+        # variables: x (log gains) [+ t, the epigraph of the worst rmse]
+        n = len(names)
+
+        def f(z: np.ndarray) -> float:
+            if worst:
+                return float(z[n])
+            return float(rmse_and_grad(z[:n])[0].mean())
+
+        def df(z: np.ndarray) -> np.ndarray:
+            if worst:
+                return np.r_[np.zeros(n), 1.0]
+            return np.r_[rmse_and_grad(z[:n])[1].mean(axis=0), np.zeros(int(worst))]
+
+        def cons(z: np.ndarray) -> np.ndarray:
+            res = jac_at(z[:n])
+            c = []
+            for sc, (s, _) in zip(scs, res, strict=True):
+                lim = sc.limits
+                c += [lim.max_angle_deg - margin - s[1], s[2] - lim.in_place_low_deg, lim.in_place_high_deg - s[2]]
+                if worst:
+                    c.append(z[n] - s[0])
+            return np.array(c)
+
+        def dcons(z: np.ndarray) -> np.ndarray:
+            res = jac_at(z[:n])
+            g = np.exp(z[:n])
+            rows = []
+            for _, J in res:
+                dmax, dfin, drmse = J[1, idx] * g, J[2, idx] * g, J[0, idx] * g
+                rows += [np.r_[-dmax, [0.0] * worst], np.r_[dfin, [0.0] * worst], np.r_[-dfin, [0.0] * worst]]
+                if worst:
+                    rows.append(np.r_[-drmse, 1.0])
+            return np.array(rows)
+
+        def q_cons(z: np.ndarray) -> np.ndarray:
+            if self.obj.controller != "absmc":
+                return np.array([1.0])
+            g = gains_of(z[:n])
+            return np.array([m / abs(s) for m, s in zip(q_minors(g["k1"], g["k2"], g["k3"], g["c1"], g["c2"], self.obj.th1[0]),
+                                                         q_minors(start["k1"], start["k2"], start["k3"], start["c1"], start["c2"], self.obj.th1[0]), strict=True)])
+
+        z0 = x0 if not worst else np.r_[x0, rmse_and_grad(x0)[0].max()]
+        bnds = list(zip(lo, hi, strict=True)) + ([(0.0, None)] if worst else [])
+        try:
+            res = minimize(
+                f, z0, jac=df, method="SLSQP", bounds=bnds,
+                constraints=[{"type": "ineq", "fun": cons, "jac": dcons}, {"type": "ineq", "fun": q_cons}],
+                options={"maxiter": 200, "ftol": 1e-12},
+            )
+            z_end = res.x
+        except BudgetExhausted:
+            z_end = None
+        # Re-check every point SLSQP visited with the full evaluator (all constraints, incl. u_tv).
+        tried = [np.frombuffer(k) for k in cache]
+        if z_end is not None:
+            tried.append(z_end[:n])
+        candidates = [gains_of(x[:n]) for x in tried[-8:]]
+        if candidates and not self._out_of_budget(1.0 + 0.05):
+            self._consider(self.obj.evaluate(candidates))
+
+
+def _importances(study: optuna.Study) -> dict[str, float]:
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and t.user_attrs.get("feasible")]
+    if len(done) < 8:
+        return {}
+    try:
+        ev = optuna.importance.PedAnovaImportanceEvaluator()
+        imp = optuna.importance.get_param_importances(study, evaluator=ev)
+    except Exception as exc:  # importances are a report, never a reason to fail the job
+        log.info("importances unavailable: %s", exc)
+        return {}
+    return {k: round(float(v), 4) for k, v in imp.items()}

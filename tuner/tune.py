@@ -1,0 +1,98 @@
+"""One tuning job end to end: resolve scenarios, search, validate, write the gain set."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+from models.scenario import Scenario
+from tuner.gainset import build_gainset, scenario_hash, unique_names
+from tuner.jobspec import JobSpec, resolve_scenario
+from tuner.objective import Objective, scenario_violations
+from tuner.search import ProgressFn, Search, StopFn
+from tuner.variations import draw_scenarios
+
+
+def tuning_scenarios(spec: JobSpec) -> list[Scenario]:
+    out = [resolve_scenario(s, f"scenarios.{i}") for i, s in enumerate(spec.scenarios)]
+    if spec.variations is not None:
+        out += draw_scenarios(spec.variations, "variation")
+    return out
+
+
+def validation_scenarios(spec: JobSpec) -> list[Scenario]:
+    v = spec.validation
+    out = [resolve_scenario(s, f"validation.scenarios.{i}") for i, s in enumerate(v.scenarios)]
+    if v.monte_carlo is not None:
+        out += draw_scenarios(v.monte_carlo, "mc")
+    return out
+
+
+def run_tuning(
+    spec: JobSpec,
+    *,
+    storage: str | None = None,
+    study_name: str | None = None,
+    progress: ProgressFn | None = None,
+    should_stop: StopFn | None = None,
+    on_phase: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Tune, validate on the validation scenarios (never tuned on), return the gain-set document."""
+    t0 = time.monotonic()
+    tuning = tuning_scenarios(spec)
+    objective = Objective(spec.controller, tuning, spec.aggregation, spec.constraints, spec.substeps)
+    search = Search(spec, objective, storage=storage, study_name=study_name, progress=progress, should_stop=should_stop)
+    result = search.run()
+    best = result.best
+    if on_phase:
+        on_phase("validation")
+    validation = validation_scenarios(spec)
+    val_doc: dict[str, Any] = {}
+    if validation:
+        vobj = Objective(spec.controller, validation, spec.aggregation, spec.constraints, spec.substeps)
+        (vev,) = vobj.evaluate([best.gains])
+        names = unique_names(validation)
+        ok = []
+        per = {}
+        for n, sc, m in zip(names, validation, vev.metrics or [None] * len(validation), strict=True):
+            if m is None:
+                per[n] = None
+                ok.append(False)
+                continue
+            viol = scenario_violations(sc, m, type(spec.constraints)())  # hard constraints only
+            hard_ok = all(v <= 0 for v in viol.values())
+            ok.append(hard_ok)
+            per[n] = m | {"hard_constraints_met": hard_ok}
+        rmse = [m["rmse_deg"] for m in per.values() if m and m["rmse_deg"] is not None]
+        val_doc = {
+            "n": len(validation),
+            "hard_constraints_met_fraction": sum(ok) / len(ok),
+            "rmse_deg_mean": sum(rmse) / len(rmse) if rmse else None,
+            "rmse_deg_worst": max(rmse) if rmse else None,
+            "scenarios": per,
+            "scenario_sha256": [scenario_hash(sc) for sc in validation],
+        }
+    extra = {
+        "objective": {
+            "aggregation": spec.aggregation.model_dump(),
+            "value_rmse_deg": best.objective,
+            "feasible": best.feasible,
+            "violations": best.violations,
+            "constraints": spec.constraints.model_dump(),
+        },
+        "validation": val_doc or None,
+        "history": [{"simulations": s, "best_objective": v} for s, v in result.history],
+        "importances": result.importances,
+        "search": result.stats | {"strategy": spec.strategy.model_dump(by_alias=True)},
+    }
+    provenance = {
+        "spec": spec.model_dump(mode="json", by_alias=True),
+        "seed": spec.seed,
+        "budget": spec.budget.model_dump(),
+        "wall_s": round(time.monotonic() - t0, 3),
+    }
+    return build_gainset(
+        controller=spec.controller, gains=best.gains, tuning=tuning, tuning_metrics=best.metrics or [{}] * len(tuning),
+        extra=extra, provenance=provenance,
+    )
