@@ -183,11 +183,15 @@ class Search:
             sampler=_sampler(self.spec), load_if_exists=True,
         )
         done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+        resumed = None
         if done:  # a resumed job: account for the work already done, re-score the best
             self.obj.simulations += sum(int(t.user_attrs.get("cost", 0)) for t in done)
-            best_t = min(done, key=lambda t: t.value if t.value is not None else math.inf)
-            self._consider(self.obj.evaluate([self.space.decode(best_t.params)]))
-        else:
+            resumed = min(done, key=lambda t: t.value if t.value is not None else math.inf).params
+            self._consider(self.obj.evaluate([self.space.decode(resumed)]))
+        if self.spec.strategy.global_ == "cmaes":
+            self._cma(study, fraction, warm if resumed is None else [], resumed)
+            return study
+        if not done:
             for p in warm:
                 study.enqueue_trial(p, skip_if_exists=True)
         tpe = self.spec.strategy.global_ == "tpe"
@@ -208,6 +212,71 @@ class Search:
                 study.tell(t, value)
             self._consider(evals)
         return study
+
+    def _record(self, study: optuna.Study, params: list[dict[str, float]], evals: list[Evaluation]) -> None:
+        """Store evaluated candidates as Optuna trials (dashboard, importances, resumption)."""
+        dists = self.space.distributions()
+        n_sc = len(self.obj.scenarios)
+        trials = [
+            optuna.trial.create_trial(
+                params=p, distributions=dists, value=e.penalised,
+                user_attrs={"cost": n_sc if e.admissible else 0, "feasible": e.feasible},
+            )
+            for p, e in zip(params, evals, strict=True)
+        ]
+        study.add_trials(trials)
+
+    def _cma(
+        self, study: optuna.Study, fraction: float, warm: list[dict[str, float]], resumed: dict[str, float] | None
+    ) -> None:
+        """CMA-ES (the `cmaes` package, ask/tell in process) in log-gain coordinates on the
+        feasibility-penalised objective, with IPOP restarts (population doubled from a random
+        start) when a run converges. Every candidate is recorded in the Optuna study."""
+        import cmaes
+
+        dists = self.space.distributions()
+        names = list(dists)
+        logs = [d.log for d in dists.values()]
+        to_z = lambda p: np.array([math.log(p[n]) if lg else p[n] for n, lg in zip(names, logs, strict=True)])  # noqa: E731
+        lo = np.array([math.log(d.low) if d.log else d.low for d in dists.values()])
+        hi = np.array([math.log(d.high) if d.log else d.high for d in dists.values()])
+        rng = np.random.default_rng(self.spec.seed)
+
+        def params_of(z: np.ndarray) -> dict[str, float]:
+            zc = np.clip(z, lo, hi)
+            out = {}
+            for n, lg, v, d in zip(names, logs, zc, dists.values(), strict=True):
+                out[n] = float(min(max(math.exp(v) if lg else v, d.low), d.high))
+            return out
+
+        def run_batch(params: list[dict[str, float]]) -> list[Evaluation]:
+            evals = self.obj.evaluate([self.space.decode(p) for p in params])
+            self._record(study, params, evals)
+            self._consider(evals)
+            return evals
+
+        # CMA works on the unit box u = (z - lo) / (hi - lo): every gain gets a step in proportion
+        # to its (log) range.
+        width = hi - lo
+        unit = lambda z: (z - lo) / width  # noqa: E731
+        if warm:
+            run_batch(warm)  # the paper's gains and the user's starts: evaluated, not followed
+        mean, sigma = np.full(len(names), 0.5), 0.2
+        if resumed is not None:
+            mean, sigma = unit(to_z(resumed)), 0.1
+        popsize = max(self.spec.strategy.batch_size, 8)
+        seed = self.spec.seed
+        box = np.c_[np.zeros(len(names)), np.ones(len(names))]
+        while not self._out_of_budget(fraction):
+            es = cmaes.CMA(mean=np.clip(mean, 0, 1), sigma=sigma, bounds=box, seed=seed, population_size=popsize)
+            while not self._out_of_budget(fraction) and not es.should_stop():
+                us = [es.ask() for _ in range(es.population_size)]
+                evals = run_batch([params_of(lo + u * width) for u in us])
+                es.tell([(u, e.penalised) for u, e in zip(us, evals, strict=True)])
+            # IPOP restart: doubled population from a random start
+            popsize *= 2
+            seed += 1
+            mean, sigma = rng.uniform(0.2, 0.8, len(names)), 0.2
 
     def _local(self) -> None:
         """SLSQP over log-gains of the best point, exact gradients, same hard constraints."""
