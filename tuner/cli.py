@@ -108,7 +108,7 @@ def _registrars() -> list[Registrar]:
     """The other layers' subcommands (tuning, worker, service)."""
     out: list[Registrar] = []
     try:
-        from tuner import tune_cli  # type: ignore[attr-defined,unused-ignore]
+        from tuner import tune_cli
 
         out.append(tune_cli.register)
     except ImportError:

@@ -22,7 +22,7 @@ from scipy.optimize import minimize
 
 from models.certificate import q_minors
 from tuner.jobspec import Bound, JobSpec
-from tuner.objective import Evaluation, Objective
+from tuner.objective import GRADIENT_COST, Evaluation, Objective
 from tuner.gains import PAPER_EXPERIMENT_GAINS
 
 log = logging.getLogger(__name__)
@@ -301,10 +301,14 @@ class Search:
             g.update({n: float(v) for n, v in zip(names, np.exp(x), strict=True)})
             return g
 
+        n_sc = len(scs)
+        recheck = 2  # candidates re-simulated at the end: SLSQP's last point and its best visited
+
         def jac_at(x: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
             key = x.tobytes()
             if key not in cache:
-                if self._out_of_budget(1.0):
+                left = self.spec.budget.max_simulations - self.obj.simulations
+                if left < (GRADIENT_COST + recheck) * n_sc or self._out_of_budget(1.0):
                     raise BudgetExhausted()
                 cache[key] = self.obj.jacobians(gains_of(x))
                 self._report()
@@ -369,12 +373,19 @@ class Search:
             z_end = res.x
         except BudgetExhausted:
             z_end = None
-        # Re-check every point SLSQP visited with the full evaluator (all constraints, incl. u_tv).
-        tried = [np.frombuffer(k) for k in cache]
+        # Re-check with the full evaluator (all constraints, incl. u_tv): SLSQP's end point and the
+        # visited point with the best objective among those meeting the gradient-side constraints.
+        def merit(item: tuple[bytes, list[tuple[np.ndarray, np.ndarray]]]) -> float:
+            z = np.r_[np.frombuffer(item[0]), [0.0] * worst]
+            ok = bool(np.all(cons(z)[: 3 * n_sc if not worst else None] >= -1e-9)) if not worst else True
+            return float(np.mean([s[0] for s, _ in item[1]])) if ok else math.inf
+
+        visited = sorted(cache.items(), key=merit)[:1]
+        tried = [np.frombuffer(k) for k, _ in visited]
         if z_end is not None:
             tried.append(z_end[:n])
-        candidates = [gains_of(x[:n]) for x in tried[-8:]]
-        if candidates and not self._out_of_budget(1.0 + 0.05):
+        candidates = [gains_of(x) for x in tried][:recheck]
+        if candidates:
             self._consider(self.obj.evaluate(candidates))
 
 

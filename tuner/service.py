@@ -32,9 +32,26 @@ class JobContext(Protocol):
 
 def validate_job(spec: dict[str, Any]) -> dict[str, Any]:
     """Validate a tuning job spec; return it normalised (defaults filled in)."""
-    raise NotImplementedError("filled in by the tuner (issue 3)")
+    from tuner.jobspec import parse_job
+
+    return parse_job(spec).model_dump(mode="json", by_alias=True)
 
 
 def run_job(spec: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
-    """Run one tuning job; return its gain-set document."""
-    raise NotImplementedError("filled in by the tuner (issue 3)")
+    """Run one tuning job; return its gain-set document. Progress goes to `ctx.progress`."""
+    from tuner.jobspec import parse_job
+    from tuner.search import Stopped
+    from tuner.tune import run_tuning
+
+    job = parse_job(spec)
+    budget = job.budget.max_simulations
+
+    def progress(simulations: int, best: float | None, **extra: Any) -> None:
+        ctx.progress(simulations, best, budget_simulations=budget, **extra)
+
+    try:
+        return run_tuning(
+            job, storage=ctx.optuna_storage, study_name=ctx.study_name, progress=progress, should_stop=ctx.should_stop
+        )
+    except Stopped:
+        raise JobStopped("stopped before the end of the search") from None

@@ -2,6 +2,11 @@
 function built once: measure -> control law -> valve command -> RK4 over one sample.
 
     step(X[nx], col[ncol], g[ng], p[np]) -> (X_next[nx], y[ny])
+    fast(X[nx], col[ncol], d[nd]) -> (X_next[nx], y[ny]),   d = pre(g, p)
+
+`fast` is `step` with every subexpression that depends on the gains and parameters alone hoisted
+into `pre` (evaluated once per rollout, not once per sample), and every division by such a value
+turned into a multiplication by its precomputed reciprocal (the same values up to rounding).
 
 `X = (xp, vp, PL, xv, controller state..., x1m_prev, v_prev)`; `col` holds the per-sample inputs
 (`t, x1d` and its derivatives 1-3, pressure noise, then the time-only load at the 2*substeps+1
@@ -12,8 +17,10 @@ parameters (plant, sensors, design model, loads).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
+import numpy as np
 
 from models.controllers import CONTROLLERS, ControllerLaw, Measurement, Reference, Theta
 from models.plant import PLANT_FIELDS, PlantStructure, initial_state, load_at, rk4_interval, unpack
@@ -62,8 +69,18 @@ def _split(key: ModelKey, p: ca.SX) -> tuple[list[ca.SX], tuple[ca.SX, ca.SX], T
     return plant_p, sens, th
 
 
-def build_step(key: ModelKey) -> tuple[ca.Function, ca.Function]:
-    """(step, init): the sample step above and `init(g, p, noise0) -> X0`."""
+@dataclass(frozen=True)
+class Step:
+    """The sample step (`step`, in g and p), its hoisted form (`fast`, `pre`) and `init`."""
+
+    step: ca.Function
+    fast: ca.Function
+    pre: ca.Function
+    init: ca.Function
+
+
+def build_step(key: ModelKey) -> Step:
+    """The sample step above, its hoisted form and `init(g, p, noise0) -> X0`."""
     law = key.law
     ng, nc = len(law.all_gains), len(law.state_names)
     nx = 4 + nc + 2
@@ -97,7 +114,70 @@ def build_step(key: ModelKey) -> tuple[ca.Function, ca.Function]:
     c0 = law.init(gains, th, Measurement(x1m0, 0, x3m0))
     X0 = ca.vertcat(*x0, *c0, x1m0, 0)
     init = ca.Function("init", [g_vec, p, noise0], [X0], ["g", "p", "noise0"], ["X0"])
-    return step, init
+    fast, pre = hoist_parameters(step, n_varying=2)
+    return Step(step, fast, pre, init)
+
+
+_UNARY = {ca.OP_NEG, ca.OP_EXP, ca.OP_SQRT, ca.OP_TWICE, ca.OP_COS, ca.OP_SIN, ca.OP_FLOOR, ca.OP_FABS, ca.OP_SIGN}
+
+
+def hoist_parameters(f: ca.Function, n_varying: int) -> tuple[ca.Function, ca.Function]:
+    """Split an SX function whose first `n_varying` inputs vary per call and whose other inputs
+    (`data`) are fixed over a loop into `fast(varying..., d) -> outputs` and `pre(data...) -> d`.
+
+    `d` holds every subexpression of the data alone that a varying expression uses, and the
+    reciprocal of every data-only divisor (`x / y` becomes `x * (1/y)`: one rounding apart).
+    The expression graph is rebuilt instruction by instruction, so the math is unchanged otherwise.
+    """
+    ins = f.sx_in()
+    value: dict[int, Any] = {}  # work slot -> its SX expression
+    is_data: dict[int, bool] = {}  # work slot -> depends on data inputs / constants only
+    hoisted: dict[tuple[str, int], int] = {}  # (kind, element hash) of a data expression -> index in d
+    d_exprs: list[Any] = []
+    d_syms: list[Any] = []
+
+    def symbol(expr: Any, reciprocal: bool = False) -> Any:
+        """The d entry for a data-only expression or its reciprocal (constants stay inline)."""
+        if expr.is_constant():
+            return ca.SX(1.0 / float(expr)) if reciprocal else expr
+        key = ("1/" if reciprocal else "", expr.element_hash())
+        if key not in hoisted:
+            hoisted[key] = len(d_exprs)
+            d_exprs.append(1 / expr if reciprocal else expr)
+            d_syms.append(ca.SX.sym(f"d{len(d_syms)}"))
+        return d_syms[hoisted[key]]
+
+    outs: list[list[Any]] = [[ca.SX(0)] * f.nnz_out(j) for j in range(f.n_out())]
+    for k in range(f.n_instructions()):
+        op, i, o = f.instruction_id(k), f.instruction_input(k), f.instruction_output(k)
+        if op == ca.OP_INPUT:
+            value[o[0]], is_data[o[0]] = ins[i[0]].nz[i[1]], i[0] >= n_varying
+        elif op == ca.OP_CONST:
+            value[o[0]], is_data[o[0]] = ca.SX(f.instruction_constant(k)), True
+        elif op == ca.OP_OUTPUT:
+            outs[o[0]][o[1]] = symbol(value[i[0]]) if is_data[i[0]] else value[i[0]]
+        elif all(is_data[j] for j in i):  # data-only: build as is, hoisted where first used
+            args = [value[j] for j in i]
+            value[o[0]] = ca.SX.unary(op, args[0]) if op in _UNARY else ca.SX.binary(op, *args)
+            is_data[o[0]] = True
+        else:
+            args = [symbol(value[j]) if is_data[j] else value[j] for j in i]
+            if op == ca.OP_DIV and is_data[i[1]]:
+                value[o[0]] = args[0] * symbol(value[i[1]], reciprocal=True)
+            elif op in _UNARY:
+                value[o[0]] = ca.SX.unary(op, args[0])
+            else:
+                value[o[0]] = ca.SX.binary(op, *args)
+            is_data[o[0]] = False
+    d = ca.vertcat(*d_syms)
+    out_exprs = [ca.reshape(ca.vertcat(*nz), f.size_out(j)) for j, nz in enumerate(outs)]
+    out_exprs = ca.vertsplit(ca.cse(ca.vertcat(*out_exprs)), [0, *np.cumsum([f.nnz_out(j) for j in range(f.n_out())])])
+    varying = [ins[j] for j in range(n_varying)]
+    fast = ca.Function(
+        f"{f.name()}_fast", [*varying, d], out_exprs, [*f.name_in()[:n_varying], "d"], f.name_out()
+    )
+    pre = ca.Function(f"{f.name()}_pre", ins[n_varying:], [ca.vertcat(*d_exprs)], f.name_in()[n_varying:], ["d"])
+    return fast, pre
 
 
 def build_time_load(key: ModelKey) -> ca.Function:

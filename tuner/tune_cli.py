@@ -1,0 +1,287 @@
+"""`tuner tune`, `tuner batch` and `tuner compare`: batch tuning from the command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from multiprocessing import Manager
+from pathlib import Path
+from typing import Any
+
+from models.errors import InvalidInput
+from models.scenario import read_document
+
+
+def load_spec_file(path: str | Path) -> Any:
+    from tuner.jobspec import parse_job
+
+    p = Path(path)
+    if not p.exists():
+        raise InvalidInput(str(p), "spec file not found")
+    return parse_job(read_document(p))
+
+
+def write_json_atomic(path: Path, doc: Any) -> None:
+    """Write then rename: an interrupted run never leaves a half-written result behind."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(doc, indent=2))
+    os.replace(tmp, path)
+
+
+class Reporter:
+    """Progress on the terminal: a rich progress bar on a TTY, plain lines otherwise."""
+
+    def __init__(self, label: str, total: int, stream: Any = None) -> None:
+        self.stream = stream or sys.stderr
+        self.label, self.total = label, total
+        self.tty = self.stream.isatty()
+        self.last = 0.0
+        self._progress: Any = None
+        if self.tty:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._progress = Progress(
+                TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} sims"),
+                TextColumn("{task.fields[best]}"), TimeElapsedColumn(), transient=False,
+            )
+            self._progress.start()
+            self._task = self._progress.add_task(label, total=total, best="")
+
+    def __call__(self, simulations: int, best: float | None, **extra: Any) -> None:
+        text = "best rmse " + (f"{best:.5g} deg" if best is not None else "(none feasible yet)")
+        phase = extra.get("phase", "")
+        if self._progress is not None:
+            self._progress.update(self._task, completed=min(simulations, self.total), best=f"{phase} {text}")
+        elif time.monotonic() - self.last >= 5:
+            self.last = time.monotonic()
+            print(f"{self.label}: {simulations}/{self.total} simulations, {phase}, {text}", file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+
+def summary_lines(doc: dict[str, Any]) -> list[str]:
+    obj = doc["objective"]
+    lines = [
+        f"controller {doc['controller']}   objective ({obj['aggregation']['kind']} rmse) "
+        f"{obj['value_rmse_deg']:.5g} deg   feasible {str(obj['feasible']).lower()}",
+        "gains      " + " ".join(f"{k}={v:.6g}" for k, v in doc["gains"].items()),
+        f"certificate {'admissible' if doc['certificate']['admissible'] else 'NOT admissible'}"
+        f" (q_min_eig {doc['certificate']['q_min_eig']})",
+    ]
+    for name, m in doc["metrics"].items():
+        if m.get("diverged"):
+            lines.append(f"  {name:<14} diverged")
+            continue
+        lines.append(
+            f"  {name:<14} rmse {m['rmse_deg']:.5g} deg  max {m['max_deg']:.4f} deg  final err {m['final_err_deg']:+.4f}"
+            f"  u_tv {m['u_tv']:.4g}  sat {m['sat_frac']:.3f}"
+        )
+    if doc.get("validation"):
+        v = doc["validation"]
+        lines.append(
+            f"validation: {v['n']} scenarios, hard constraints met on {100 * v['hard_constraints_met_fraction']:.1f} %,"
+            f" rmse mean {v['rmse_deg_mean']:.5g} worst {v['rmse_deg_worst']:.5g} deg"
+        )
+    s = doc["search"]
+    lines.append(f"search: {s['simulations']} simulations ({s['rejected_by_certificate']} candidates rejected by the certificate), {s['wall_s']:.1f} s")
+    return lines
+
+
+def plot_gainset(doc: dict[str, Any], path: str | Path) -> None:
+    from tuner.plots import plot_runs
+    from tuner.simulate import simulate
+
+    runs = []
+    for sc in doc["provenance"]["scenarios"][:4]:
+        runs.append((sc["name"], simulate(sc["document"], doc["gains"], doc["controller"])))
+    Path(path).write_bytes(plot_runs(runs, f"{doc['controller']} tuned gains"))
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from tuner.tune import run_tuning
+
+    spec = load_spec_file(args.spec)
+    rep = Reporter(Path(args.spec).stem, spec.budget.max_simulations)
+    try:
+        doc = run_tuning(spec, progress=rep)
+    finally:
+        rep.close()
+    write_json_atomic(Path(args.output), doc)
+    if args.plot:
+        plot_gainset(doc, args.plot)
+    print("\n".join(summary_lines(doc)))
+    print(f"gain set written to {args.output}")
+    return 0 if doc["objective"]["feasible"] else 1
+
+
+# -- batch ----------------------------------------------------------------------------------
+
+def _batch_one(spec_path: str, out_path: str, queue: Any) -> dict[str, Any]:
+    from tuner.tune import run_tuning
+
+    name = Path(spec_path).stem
+    spec = load_spec_file(spec_path)
+
+    def progress(s: int, best: float | None, **extra: Any) -> None:
+        queue.put((name, s, spec.budget.max_simulations, best))
+
+    doc = run_tuning(spec, progress=progress)
+    write_json_atomic(Path(out_path), doc)
+    return {"objective": doc["objective"]["value_rmse_deg"], "feasible": doc["objective"]["feasible"],
+            "simulations": doc["search"]["simulations"], "wall_s": doc["provenance"]["wall_s"]}
+
+
+def collect_specs(inputs: list[str]) -> list[Path]:
+    out: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            out += sorted(q for q in p.iterdir() if q.suffix.lower() in (".yaml", ".yml", ".json"))
+        elif p.exists():
+            out.append(p)
+        else:
+            raise InvalidInput(item, "no such spec file or directory")
+    if not out:
+        raise InvalidInput("SPEC", "no spec files found")
+    return out
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    specs = collect_specs(args.specs)
+    outdir = Path(args.output)
+    outdir.mkdir(parents=True, exist_ok=True)
+    rows: list[tuple[str, str, str]] = []
+    todo = []
+    for p in specs:
+        out = outdir / f"{p.stem}.json"
+        if out.exists():
+            rows.append((p.stem, "skipped", "output exists"))
+        else:
+            todo.append((p, out))
+    tty = sys.stderr.isatty()
+    failures = 0
+    with Manager() as manager, ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        queue = manager.Queue()
+        futures: dict[Future[dict[str, Any]], str] = {pool.submit(_batch_one, str(p), str(o), queue): p.stem for p, o in todo}
+        last: dict[str, float] = {}
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            while not queue.empty():
+                name, s, total, best = queue.get()
+                now = time.monotonic()
+                if tty or now - last.get(name, 0) >= 5:
+                    last[name] = now
+                    b = f"{best:.5g}" if best is not None else "-"
+                    end = "\r" if tty else "\n"
+                    print(f"{name}: {s}/{total} simulations, best rmse {b} deg" + " " * 8, end=end, file=sys.stderr, flush=True)
+            for f in done:
+                name = futures[f]
+                try:
+                    r = f.result()
+                    status = "ok" if r["feasible"] else "infeasible"
+                    rows.append((name, status, f"rmse {r['objective']:.5g} deg, {r['simulations']} sims, {r['wall_s']:.1f} s"))
+                    failures += not r["feasible"]
+                except Exception as exc:  # one bad spec must not stop the others
+                    failures += 1
+                    msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                    rows.append((name, "failed", msg))
+                    if os.environ.get("TUNER_DEBUG"):
+                        traceback.print_exception(exc)
+    if tty:
+        print(file=sys.stderr)
+    width = max(len(r[0]) for r in rows)
+    print(f"{'spec':<{width}}  {'status':<10}  detail")
+    for name, status, detail in sorted(rows):
+        print(f"{name:<{width}}  {status:<10}  {detail}")
+    return 1 if failures else 0
+
+
+# -- compare --------------------------------------------------------------------------------
+
+CONTROLLERS = ("absmc", "smc_dob", "smc", "pi")
+
+
+def compare_table(docs: dict[str, dict[str, Any]], scenario: str) -> list[dict[str, Any]]:
+    rows = []
+    for c, doc in docs.items():
+        m = doc["metrics"][scenario]
+        rows.append({
+            "controller": c,
+            "rmse_pct": m["rmse_pct"],
+            "in_place_angle_err_pct": None if m["final_err_deg"] is None else 100 * abs(m["final_err_deg"]) / 95,
+            "time_err_pct": m["time_err_pct"],
+            "max_deg": m["max_deg"],
+            "u_tv": m["u_tv"],
+            "rmse_deg": m["rmse_deg"],
+        })
+    return rows
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from tuner.jobspec import JobSpec
+    from tuner.plots import plot_runs
+    from tuner.simulate import simulate
+    from tuner.tune import run_tuning
+
+    base = load_spec_file(args.spec)
+    outdir = Path(args.output)
+    outdir.mkdir(parents=True, exist_ok=True)
+    docs: dict[str, dict[str, Any]] = {}
+    for c in CONTROLLERS:
+        doc_in = base.model_dump(mode="json", by_alias=True) | {"controller": c, "name": f"{base.name}-{c}"}
+        if c != base.controller:  # bounds, fixed gains and warm starts name the spec's own controller's gains
+            doc_in |= {"bounds": {}, "fixed": {}, "warm_start": []}
+        spec = JobSpec.model_validate(doc_in)
+        rep = Reporter(c, spec.budget.max_simulations)
+        try:
+            docs[c] = run_tuning(spec, progress=rep)
+        finally:
+            rep.close()
+        write_json_atomic(outdir / f"{c}.json", docs[c])
+    scenario = next(iter(docs["absmc"]["metrics"]))
+    rows = compare_table(docs, scenario)
+    write_json_atomic(outdir / "compare.json", {"scenario": scenario, "rows": rows})
+    lines = [f"# Controllers tuned on {scenario} (same scenarios, same budget)", "",
+             "| controller | RMSE % | in-place angle error % | time error % | max angle deg | u_tv m^3/s |",
+             "|---|---|---|---|---|---|"]
+    fmt = lambda v, f: "n/a" if v is None else format(v, f)  # noqa: E731
+    for r in rows:
+        lines.append(f"| {r['controller']} | {fmt(r['rmse_pct'], '.4f')} | {fmt(r['in_place_angle_err_pct'], '.4f')} | "
+                     f"{fmt(r['time_err_pct'], '.3f')} | {fmt(r['max_deg'], '.4f')} | {fmt(r['u_tv'], '.4g')} |")
+    ranking = sorted(rows, key=lambda r: r["rmse_pct"] if r["rmse_pct"] is not None else float("inf"))
+    lines += ["", "Ranking by RMSE: " + " < ".join(r["controller"] for r in ranking)]
+    (outdir / "compare.md").write_text("\n".join(lines) + "\n")
+    sc_doc = docs["absmc"]["provenance"]["scenarios"][0]["document"]
+    runs = [(c, simulate(sc_doc, d["gains"], c)) for c, d in docs.items()]
+    (outdir / "compare.png").write_bytes(plot_runs(runs, f"tuned controllers on {scenario}"))
+    print("\n".join(lines))
+    print(f"written: {outdir}/compare.md, compare.json, compare.png and one gain set per controller")
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("tune", help="tune one job spec (JSON/YAML) and write the gain set")
+    p.add_argument("spec")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.json")
+    p.add_argument("--plot", metavar="OUT.png")
+    p.set_defaults(func=cmd_tune)
+
+    p = sub.add_parser("batch", help="tune many specs; resumable (existing outputs are skipped)")
+    p.add_argument("specs", nargs="+", metavar="SPEC|DIR")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR")
+    p.add_argument("--jobs", type=int, default=1, help="specs tuned in parallel (each uses 2 threads)")
+    p.set_defaults(func=cmd_batch)
+
+    p = sub.add_parser("compare", help="tune all four controllers on the spec's scenarios; table + overlay plot")
+    p.add_argument("spec")
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.set_defaults(func=cmd_compare)
