@@ -1,0 +1,89 @@
+"""The tuner's contract: certificate gate, budgets, determinism, bad specs."""
+
+import json
+
+import pytest
+
+from models.errors import InvalidInput
+from tuner.jobspec import parse_job
+from tuner.objective import Objective
+from tuner.tune import run_tuning, tuning_scenarios
+
+
+def small_job(**kw):
+    doc = {"name": "t", "scenarios": ["paper-ideal"], "budget": {"max_simulations": 200, "max_wall_s": 600}}
+    doc.update(kw)
+    return parse_job(doc)
+
+
+def test_non_positive_definite_q_is_never_simulated():
+    spec = small_job()
+    obj = Objective("absmc", tuning_scenarios(spec))
+    bad_q = {"k1": 1e-3, "k2": 1e-3, "k3": 1e-3, "c1": 1e-3, "c2": 1e-3, "tau2": 0, "tau3": 0, "tau4": 0, "b": 500}
+    bad_gain = {"k1": 240, "k2": -150, "k3": 60, "c1": 40, "c2": 80, "tau2": 0, "tau3": 0, "tau4": 0, "b": 500}
+    good = {"k1": 240, "k2": 150, "k3": 60, "c1": 40, "c2": 80, "tau2": 0, "tau3": 0, "tau4": 0, "b": 500}
+    evals = obj.evaluate([bad_q, bad_gain, good])
+    assert obj.rollouts == 1 and obj.simulations == 1 and obj.rejected == 2
+    assert [e.admissible for e in evals] == [False, False, True]
+    assert evals[0].metrics == [] and not evals[0].feasible and evals[2].feasible
+
+
+def test_search_counts_rejections_and_stays_in_budget():
+    spec = small_job()
+    doc = run_tuning(spec)
+    s = doc["search"]
+    assert s["simulations"] <= 200
+    # every trial that was simulated cost one rollout per scenario; rejected ones cost nothing
+    assert s["rollouts"] + s["rejected_by_certificate"] >= s["trials"] - 1
+    assert doc["objective"]["feasible"] and doc["certificate"]["admissible"]
+
+
+def test_same_spec_and_seed_give_the_same_gains():
+    a = run_tuning(small_job(seed=3))
+    b = run_tuning(small_job(seed=3))
+    c = run_tuning(small_job(seed=4))
+    assert a["gains"] == b["gains"]
+    assert a["history"] == b["history"]
+    assert c["gains"] != a["gains"]
+
+
+def test_wall_budget_is_enforced():
+    spec = small_job(budget={"max_simulations": 10_000_000, "max_wall_s": 3})
+    doc = run_tuning(spec)
+    assert doc["search"]["wall_s"] < 3 + 2.0  # at most one batch past the limit
+
+
+@pytest.mark.parametrize(
+    ("doc", "field"),
+    [
+        ({"controller": "lqr"}, "controller"),
+        ({"scenarios": ["paper-99m"]}, "scenarios.0"),
+        ({"scenarios": [{"nominal": {"mass_kg": -1}}]}, "scenarios.0.nominal.mass_kg"),
+        ({"bounds": {"k9": {"low": 1, "high": 2}}}, "bounds.k9"),
+        ({"bounds": {"k1": {"low": 5, "high": 2}}}, "bounds.k1.low"),
+        ({"budget": {"max_simulations": 0}}, "budget.max_simulations"),
+        ({"aggregation": {"kind": "cvar", "alpha": 2}}, "aggregation.alpha"),
+        ({"warm_start": [{"k1": float("nan")}]}, "warm_start.0.k1"),
+        ({"strategy": {"global": "grid"}}, "strategy.global"),
+        ({"bogus": 1}, "bogus"),
+    ],
+)
+def test_bad_spec_names_the_field(doc, field):
+    with pytest.raises(InvalidInput) as exc:
+        parse_job(doc)
+    assert exc.value.field == field, str(exc.value)
+
+
+def test_gainset_document_contract():
+    doc = run_tuning(small_job(validation={"scenarios": ["paper-30m"]}))
+    assert doc["schema"] == "gainset/v1" and doc["controller"] == "absmc"
+    assert set(doc["gains"]) >= {"k1", "k2", "k3", "c1", "c2", "tau2", "tau3", "tau4", "b"}
+    assert doc["units"]["pressure"] == "MPa" and doc["units"]["flow"] == "m^3/s"
+    assert set(doc["certificate"]) >= {"q_minors", "q_min_eig", "admissible"}
+    assert "paper-ideal" in doc["metrics"] and "rmse_deg" in doc["metrics"]["paper-ideal"]
+    assert doc["validation"]["n"] == 1 and 0 <= doc["validation"]["hard_constraints_met_fraction"] <= 1
+    prov = doc["provenance"]
+    assert prov["seed"] == 0 and prov["budget"]["max_simulations"] == 200
+    assert len(prov["scenarios"][0]["sha256"]) == 64 and "casadi" in prov["software"]
+    assert doc["history"] and doc["history"][-1]["best_objective"] == doc["objective"]["value_rmse_deg"]
+    json.dumps(doc)  # serialisable
