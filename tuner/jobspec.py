@@ -131,10 +131,14 @@ class Constraints(Strict):
     angle_margin_deg: Annotated[float, Field(ge=0, le=5)] = 0.0
 
 
+def _default_scenarios() -> list[str | dict[str, Any]]:
+    return ["paper-30m"]
+
+
 class JobSpec(Strict):
     name: str = "tuning-job"
     controller: Literal["absmc", "smc_dob", "smc", "pi"] = "absmc"
-    scenarios: list[str | dict[str, Any]] = Field(default_factory=lambda: ["paper-30m"], min_length=1)
+    scenarios: list[str | dict[str, Any]] = Field(default_factory=_default_scenarios, min_length=1)
     variations: MonteCarlo | None = None
     aggregation: Aggregation = Aggregation()
     validation: Validation = Validation()
@@ -142,7 +146,7 @@ class JobSpec(Strict):
     fixed: dict[str, float] = Field(default_factory=dict)
     budget: Budget = Budget()
     seed: Annotated[int, Field(ge=0)] = 0
-    strategy: Strategy = Strategy()
+    strategy: Strategy = Strategy.model_validate({})
     warm_start: list[dict[str, float]] = Field(default_factory=list)
     constraints: Constraints = Constraints()
     substeps: Annotated[int, Field(ge=1, le=16)] | None = None

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import optuna
-from optuna.distributions import FloatDistribution
+from optuna.distributions import BaseDistribution, FloatDistribution
 from scipy.optimize import minimize
 
 from models.certificate import q_minors
@@ -55,7 +55,7 @@ class Space:
     bounds: dict[str, Bound]
     fixed: dict[str, float]
 
-    def distributions(self) -> dict[str, FloatDistribution]:
+    def distributions(self) -> dict[str, BaseDistribution]:
         return {
             n: FloatDistribution(b.low / 10 if b.allow_zero else b.low, b.high, log=b.log) for n, b in self.bounds.items()
         }
@@ -236,16 +236,17 @@ class Search:
 
         dists = self.space.distributions()
         names = list(dists)
-        logs = [d.log for d in dists.values()]
+        fdists = [d for d in dists.values() if isinstance(d, FloatDistribution)]
+        logs = [d.log for d in fdists]
         to_z = lambda p: np.array([math.log(p[n]) if lg else p[n] for n, lg in zip(names, logs, strict=True)])  # noqa: E731
-        lo = np.array([math.log(d.low) if d.log else d.low for d in dists.values()])
-        hi = np.array([math.log(d.high) if d.log else d.high for d in dists.values()])
+        lo = np.array([math.log(d.low) if d.log else d.low for d in fdists])
+        hi = np.array([math.log(d.high) if d.log else d.high for d in fdists])
         rng = np.random.default_rng(self.spec.seed)
 
         def params_of(z: np.ndarray) -> dict[str, float]:
             zc = np.clip(z, lo, hi)
             out = {}
-            for n, lg, v, d in zip(names, logs, zc, dists.values(), strict=True):
+            for n, lg, v, d in zip(names, logs, zc, fdists, strict=True):
                 out[n] = float(min(max(math.exp(v) if lg else v, d.low), d.high))
             return out
 

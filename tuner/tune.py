@@ -54,8 +54,9 @@ def run_tuning(
         (vev,) = vobj.evaluate([best.gains])
         names = unique_names(validation)
         ok = []
-        per = {}
-        for n, sc, m in zip(names, validation, vev.metrics or [None] * len(validation), strict=True):
+        per: dict[str, dict[str, Any] | None] = {}
+        metrics: list[dict[str, Any] | None] = list(vev.metrics) or [None] * len(validation)
+        for n, sc, m in zip(names, validation, metrics, strict=True):
             if m is None:
                 per[n] = None
                 ok.append(False)

@@ -1,0 +1,199 @@
+"""The job store: the durable queue of tuning jobs that the API submits to and workers lease from.
+
+Life of a job::
+
+    queued --claim--> running --complete--> succeeded
+      ^  |               |  |---fail------> failed
+      |  |               |  |---mark_cancelled / cancel while running --> cancelled
+      |  +--cancel-------|--+---------------------------------------------> cancelled
+      +--requeue / lease expired (attempts < max_attempts)
+                         +--lease expired (attempts == max_attempts) -----> failed
+
+Every write by a worker is fenced by the ``lease_token`` handed out by `claim`: once a lease has
+expired and was rescued, the old holder's `heartbeat`/`complete`/`fail`/... return False and write
+nothing. `attempts` counts claims (a `requeue` gives its attempt back). `version` grows by one on
+every change of the row (use it for ETags).
+
+`open_store(url)` is the one constructor; it runs the Alembic migrations to head.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from datetime import datetime
+from enum import StrEnum
+from typing import Any, Protocol, runtime_checkable
+
+
+class JobState(StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+    @property
+    def finished(self) -> bool:
+        """True for the terminal states (succeeded, failed, cancelled)."""
+        return self in TERMINAL_STATES
+
+
+TERMINAL_STATES = frozenset({JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED})
+
+
+@dataclass(frozen=True)
+class Job:
+    """A snapshot of one job row. Datetimes are timezone-aware UTC.
+
+    `lease_*` are set only while running. `started_at` is the start of the current (or last)
+    attempt. `progress` is the latest one reported, kept across attempts until the next attempt
+    reports. A job that finishes before its worker sees a cancel request ends succeeded (with
+    `cancel_requested` true).
+    """
+
+    id: str
+    state: JobState
+    spec: dict[str, Any]
+    idempotency_key: str | None
+    attempts: int
+    max_attempts: int
+    lease_owner: str | None
+    lease_token: str | None
+    lease_expires_at: datetime | None
+    heartbeat_at: datetime | None
+    progress: dict[str, Any]
+    result: dict[str, Any] | None
+    error: str | None
+    cancel_requested: bool
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    updated_at: datetime
+    version: int
+
+    @property
+    def finished(self) -> bool:
+        return self.state.finished
+
+    def to_dict(self, *, include_lease_token: bool = False) -> dict[str, Any]:
+        """JSON-ready dict (ISO-8601 datetimes); the lease token is left out unless asked for."""
+        d = asdict(self)
+        d["state"] = self.state.value
+        for k, v in d.items():
+            if isinstance(v, datetime):
+                d[k] = v.isoformat()
+        if not include_lease_token:
+            del d["lease_token"]
+        return d
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """Answer to a heartbeat: whether the caller still holds the lease, and whether to cancel."""
+
+    lease_ok: bool
+    cancel_requested: bool
+
+
+JobPage = tuple[list[Job], str | None]
+"""A page of `JobStore.list`: the jobs (newest first) and the cursor of the next page, or None."""
+
+
+@runtime_checkable
+class JobStore(Protocol):
+    """What the API and the workers need from the queue. All methods are thread-safe."""
+
+    def submit(
+        self, spec: dict[str, Any], *, idempotency_key: str | None = None, max_attempts: int = 3
+    ) -> tuple[Job, bool]:
+        """Enqueue a job; returns (job, created). A known idempotency key returns the existing
+        job with created=False (`IdempotencyConflict` if the spec differs)."""
+        ...
+
+    def get(self, job_id: str) -> Job:
+        """The job; raises `JobNotFound`."""
+        ...
+
+    def list(
+        self, *, state: JobState | None = None, limit: int = 50, cursor: str | None = None
+    ) -> JobPage:
+        """Jobs newest first, `limit` (1..1000) at a time; pass the returned cursor for the next
+        page. A bad cursor raises `InvalidCursor` (an `InvalidInput` on field ``cursor``)."""
+        ...
+
+    def claim(self, worker_id: str, lease_s: float) -> Job | None:
+        """Atomically lease the oldest queued job (after rescuing expired leases), or None."""
+        ...
+
+    def heartbeat(
+        self, job_id: str, lease_token: str, lease_s: float, progress: dict[str, Any] | None = None
+    ) -> Heartbeat:
+        """Renew the lease for `lease_s` from now and store `progress` (if given)."""
+        ...
+
+    def complete(self, job_id: str, lease_token: str, result: dict[str, Any]) -> bool:
+        """running -> succeeded with `result`; False (no write) if the lease was lost."""
+        ...
+
+    def fail(self, job_id: str, lease_token: str, error: str) -> bool:
+        """running -> failed with `error` (terminal, not retried); False if the lease was lost."""
+        ...
+
+    def requeue(self, job_id: str, lease_token: str) -> bool:
+        """Give the job back (running -> queued) without using up an attempt; a job whose cancel
+        was requested goes to cancelled instead. False if the lease was lost."""
+        ...
+
+    def mark_cancelled(self, job_id: str, lease_token: str) -> bool:
+        """running -> cancelled; False if the lease was lost."""
+        ...
+
+    def request_cancel(self, job_id: str) -> Job:
+        """queued -> cancelled at once; running -> cancel_requested=True (the worker stops it);
+        finished -> `JobConflict`. Unknown id -> `JobNotFound`."""
+        ...
+
+    def rescue_expired(self) -> int:
+        """Expired running leases -> queued (attempts < max_attempts), else failed
+        ("lease expired N times"), or cancelled if a cancel was requested. Returns how many."""
+        ...
+
+    def counts(self) -> dict[str, int]:
+        """Number of jobs per state, every state present."""
+        ...
+
+    def ping(self) -> None:
+        """Raise `StoreUnavailable` if the database cannot be reached."""
+        ...
+
+    def close(self) -> None:
+        """Release the connections."""
+        ...
+
+
+Clock = Callable[[], datetime]
+
+
+def open_store(
+    url: str | None = None, *, migrate: bool = True, clock: Clock | None = None
+) -> JobStore:
+    """Open the job store at `url` (a SQLAlchemy URL; None -> `TUNER_DATABASE_URL`, else the
+    default SQLite file, see `jobs.settings`) and bring its schema to head.
+
+    Supported: ``sqlite:///path`` (WAL, busy timeout), ``sqlite://`` (in-memory, one process; for
+    tests) and ``postgresql://`` / ``postgresql+psycopg://``. `clock` (tz-aware UTC) is for tests.
+    Raises `StoreUnavailable` if the database cannot be reached.
+    """
+    from jobs.settings import load_settings, normalize_url
+    from jobs.sqlstore import SqlJobStore
+
+    resolved = normalize_url(url) if url is not None else load_settings().resolved_database_url()
+    store = SqlJobStore(resolved, clock=clock)
+    if migrate:
+        try:
+            store.migrate()
+        except BaseException:
+            store.close()
+            raise
+    return store
