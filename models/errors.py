@@ -16,13 +16,20 @@ class InvalidInput(TunerError):
         self.message = message
         super().__init__(f"{field}: {message}" if field else message)
 
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:  # picklable across processes
+        return (type(self), (self.field, self.message))
+
 
 class NotFound(TunerError):
     """A named thing (scenario preset, job, file) does not exist."""
 
     def __init__(self, what: str, message: str | None = None) -> None:
         self.what = what
-        super().__init__(message or f"{what} not found")
+        self.message = message or f"{what} not found"
+        super().__init__(self.message)
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:  # picklable across processes
+        return (type(self), (self.what, self.message))
 
 
 class Conflict(TunerError):

@@ -9,7 +9,7 @@ import sys
 import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from multiprocessing import Manager
+import multiprocessing
 from pathlib import Path
 from typing import Any
 
@@ -168,7 +168,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
             todo.append((p, out))
     tty = sys.stderr.isatty()
     failures = 0
-    with Manager() as manager, ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process holding threads / loaded libraries
+    with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=ctx) as pool:
         queue = manager.Queue()
         futures: dict[Future[dict[str, Any]], str] = {pool.submit(_batch_one, str(p), str(o), queue): p.stem for p, o in todo}
         last: dict[str, float] = {}
