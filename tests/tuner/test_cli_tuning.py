@@ -54,6 +54,7 @@ def test_batch_resumes_and_reports_failures(tmp_path):
     stamp = (out / "job0.json").stat().st_mtime_ns
     (out / "job1.json").unlink()  # as if the run had been interrupted before job1 finished
     second = tuner("batch", str(specs), "-o", str(out))
-    assert "job0  skipped" in second.stdout.replace("  ", "  ")
+    status = {line.split()[0]: line.split()[1] for line in second.stdout.splitlines()[1:]}
+    assert status["job0"] == "skipped" and status["job1"] == "ok" and status["broken"] == "failed"
     assert (out / "job0.json").stat().st_mtime_ns == stamp  # not redone
     assert (out / "job1.json").exists()
