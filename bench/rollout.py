@@ -1,7 +1,8 @@
 """Benchmark of the physics core on paper-30m with the paper's experimental gains.
 
 Times, in one run on this machine: one compiled rollout (with and without trajectories), one
-exact Jacobian of (rmse, max angle, final angle) w.r.t. all gains, batch throughput on 1 and 2
+exact gradient of rmse_deg (the optimiser's objective) and one exact Jacobian of (rmse, max
+angle, final angle) w.r.t. all gains, batch throughput on 1 and 2
 threads, and the same model as the independent per-sample NumPy loop (tests/reference_model.py,
 RK4 with the same substep count) and as scipy `solve_ivp` with the controller held per sample.
 Prints the ratios. Run: `.venv/bin/python -m bench.rollout [--repeat N]`.
@@ -49,6 +50,7 @@ def main() -> None:
 
     t_roll = best_of(lambda: m.rollout(g, i.p, i.cols, i.lim), args.repeat)
     t_sum = best_of(lambda: m.summary(g, i.p, i.cols, i.lim), args.repeat)
+    t_grad = best_of(lambda: m.gradient(g, i.p, i.cols, i.lim), max(3, args.repeat // 4))
     t_jac = best_of(lambda: m.jacobian(g, i.p, i.cols, i.lim), max(3, args.repeat // 4))
     t_b1 = best_of(lambda: m.summaries(G, i.p, i.cols, i.lim, threads=1), 3) / args.batch
     t_b2 = best_of(lambda: m.summaries(G, i.p, i.cols, i.lim, threads=2), 3) / args.batch
@@ -61,7 +63,8 @@ def main() -> None:
     rows = [
         ("compiled rollout (summary only)", t_sum, ""),
         ("compiled rollout (+ trajectories)", t_roll, ""),
-        ("exact Jacobian, 3 signals x 11 gains", t_jac, f"{t_jac / t_roll:.2f}x one rollout (target <= 4)"),
+        ("exact gradient, d rmse / d 11 gains", t_grad, f"{t_grad / t_roll:.2f}x one rollout (target <= 4)"),
+        ("exact Jacobian, 3 signals x 11 gains", t_jac, f"{t_jac / t_roll:.2f}x one rollout"),
         ("batch, 1 thread, per rollout", t_b1, ""),
         ("batch, 2 threads, per rollout", t_b2, f"throughput {t_b1 / t_b2:.2f}x single-core (target >= 1.6)"),
         ("NumPy per-sample loop (reference)", t_np, f"{t_np / t_roll:.0f}x slower than compiled (target >= 300)"),

@@ -12,6 +12,7 @@ Run: `.venv/bin/python -m bench.tuning [--budget 2000] [--seeds 5]`.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import statistics
 import time
@@ -71,11 +72,9 @@ def run_de(budget: int, seed: int) -> Curve:
         vals = np.array([e.penalised for e in evals])
         return np.pad(vals, (0, zs.shape[1] - vals.size if zs.shape[1] > vals.size else 0), constant_values=1e6)
 
-    try:
+    with contextlib.suppress(Done):
         differential_evolution(f, bounds, seed=seed, vectorized=True, updating="deferred", maxiter=10**6,
                                popsize=15, tol=0, polish=False)
-    except Done:
-        pass
     return curve
 
 

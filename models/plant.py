@@ -70,13 +70,19 @@ def initial_state(st: PlantStructure, p: Sequence[Any]) -> list[Any]:
     return [0, 0, load_at(st, p, 0, 0, 0) / P["Ap"], 0]
 
 
+def positive_part(x: Any) -> Any:
+    """`max(x, 0)`, also 0 for NaN (as C's `fmax`), written as a select so that compiled code
+    needs no call to `fmax`."""
+    return ca.if_else(x > 0, x, 0)
+
+
 def derivative(st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, f_time: Any) -> list[Any]:
     """`x'` for valve command `i` in [-1, 1]; `f_time` [N] is the time-only part of `F_L` now."""
     P, _ = unpack(p)
     xp, vp, PL, xv = x
     spool = xv if st.valve_dynamic else i
     if st.pressure_flow_nonlinearity:
-        drop = ca.fmax(P["Ps"] - ca.sign(spool) * PL, 0) / P["Ps"]
+        drop = positive_part(P["Ps"] - ca.sign(spool) * PL) / P["Ps"]
         QL = P["Qr"] * spool * ca.sqrt(drop + SQRT_FLOOR)
     else:
         QL = P["Qr"] * spool

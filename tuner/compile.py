@@ -17,7 +17,10 @@ from pathlib import Path
 import casadi as ca
 
 log = logging.getLogger(__name__)
-CFLAGS = ("-O2", "-fPIC", "-shared")
+# -fno-semantic-interposition lets gcc inline the CasADi helpers (casadi_sign, casadi_fabs...) of a
+# shared library instead of calling them through the PLT; -fno-math-errno lets sqrt compile to one
+# instruction. Neither changes a result (no -ffast-math: NaN and signed-zero semantics are kept).
+CFLAGS = ("-O2", "-fno-math-errno", "-fno-semantic-interposition", "-fPIC", "-shared")
 
 
 def cache_dir() -> Path:
@@ -33,8 +36,9 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
-def compile_functions(name: str, functions: list[ca.Function]) -> list[ca.Function]:
+def compile_functions(name: str, functions: list[ca.Function], opt: str = "-O2") -> list[ca.Function]:
     """The same functions, loaded from a cached shared library (or returned as they are)."""
+    flags = (opt, *CFLAGS[1:])
     cc = compiler()
     if cc is None:
         return functions
@@ -44,7 +48,7 @@ def compile_functions(name: str, functions: list[ca.Function]) -> list[ca.Functi
             cg.add(f)
         cg.generate(tmp + os.sep)
         source = Path(tmp, f"{name}.c").read_bytes()
-    digest = hashlib.sha256(source + " ".join(CFLAGS).encode() + str(ca.CasadiMeta.version()).encode()).hexdigest()[:20]
+    digest = hashlib.sha256(source + " ".join(flags).encode() + str(ca.CasadiMeta.version()).encode()).hexdigest()[:20]
     directory = cache_dir()
     lib = directory / f"{name}-{digest}.so"
     if not lib.exists():
@@ -53,7 +57,7 @@ def compile_functions(name: str, functions: list[ca.Function]) -> list[ca.Functi
         src.write_bytes(source)
         tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
         try:
-            subprocess.run([cc, *CFLAGS, str(src), "-o", str(tmp_lib), "-lm"], check=True, capture_output=True)
+            subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"], check=True, capture_output=True)
         except (OSError, subprocess.CalledProcessError) as exc:
             log.warning("C compilation failed (%s); using the CasADi virtual machine", exc)
             return functions

@@ -93,15 +93,15 @@ class Objective:
         self,
         controller: str,
         scenarios: Sequence[Scenario],
-        aggregation: Aggregation = Aggregation(),
-        constraints: Constraints = Constraints(),
+        aggregation: Aggregation | None = None,
+        constraints: Constraints | None = None,
         substeps: int | None = None,
     ) -> None:
         self.controller = controller
         self.law = law(controller)
         self.scenarios = list(scenarios)
-        self.aggregation = aggregation
-        self.constraints = constraints
+        self.aggregation = aggregation or Aggregation()
+        self.constraints = constraints or Constraints()
         self.preps: list[Prepared] = [prepare(sc, controller, substeps or DEFAULT_SUBSTEPS) for sc in scenarios]
         self.th1 = [DesignModel.from_nominal(sc.nominal).th1 for sc in scenarios]
         self.simulations = 0  # rollouts + GRADIENT_COST x gradient evaluations

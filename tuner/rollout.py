@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import functools
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import casadi as ca
@@ -32,6 +32,8 @@ from tuner.steps import ModelKey, build_step, build_time_load
 SIGNALS = ("rmse_deg", "max_deg", "final_deg")
 DEFAULT_SUBSTEPS = 2
 BATCH_THREADS = 2
+BLOCK = 8  # samples unrolled into one compiled SX block
+MAPACCUM_BASE = 25  # nesting base of the chains of blocks (fewer levels: fewer copies)
 
 
 def model_key(sc: Scenario, controller: str, substeps: int = DEFAULT_SUBSTEPS) -> ModelKey:
@@ -81,30 +83,41 @@ class CompiledModel:
     """The rollout, its exact gradients and batch evaluation for one `ModelKey`.
 
     Compiled functions (inputs `g[ng], p[np], cols[6 x (N+1)], lim[2] = (in-place low, high)`):
-    `rollout -> (summary, Y)`, `summary -> summary` (no trajectories: for batches) and
-    `jacobian -> (signals, J[3 x ng])`, `summary` as `models.metrics.SUMMARY`.
+    `rollout -> (summary, Y)`, `summary -> summary` (no trajectories: for batches),
+    `jacobian -> (signals, J[3 x ng])` and `gradient -> (rmse_deg, d rmse_deg / d g [ng])`
+    (the optimiser's objective, one adjoint seed), `summary` as `models.metrics.SUMMARY`.
 
-    Gradients use a hand-rolled discrete adjoint: the forward loop keeps the state at every
-    sample, then `step`'s vector-Jacobian product (SX, 3 seeds at once) runs backwards in time in
-    a second `mapaccum`. That is exact (the same arithmetic as CasADi's reverse mode) and costs a
-    small multiple of one rollout, where differentiating through `mapaccum` directly costs ~10x.
+    The loop runs `fast` (the sample step with its gain/parameter-only part `d = pre(g, p)`
+    computed once, see `tuner.steps`) over blocks of `BLOCK` samples unrolled into one SX
+    function, chained by `mapaccum` over the blocks: no per-sample copies of g, p or of the
+    state, and no per-sample call.
+
+    Gradients use a hand-rolled discrete adjoint: the forward loop keeps the state at every block
+    boundary; then each block's vector-Jacobian product (SX reverse mode of the unrolled block:
+    its forward intermediates are computed once and reused by the backward sweep) runs backwards
+    in time in a second `mapaccum`. That is exact (the same arithmetic as CasADi's reverse mode)
+    and costs a small multiple of one rollout, where differentiating through `mapaccum` directly
+    costs ~10x. The gain derivative is accumulated on `d` and mapped to `g` once at the end.
     """
 
     def __init__(self, key: ModelKey) -> None:
         self.key = key
-        step, init = build_step(key)
+        st = build_step(key)
         n = key.n_samples + 1
-        nx, ng, np_ = step.size1_in(0), step.size1_in(2), step.size1_in(3)
+        ncol, ng, np_ = st.step.size1_in(1), st.step.size1_in(2), st.step.size1_in(3)
         g = ca.MX.sym("g", ng)
         p = ca.MX.sym("p", np_)
-        cols = ca.MX.sym("cols", step.size1_in(1), n)
+        cols = ca.MX.sym("cols", ncol, n)
         lim = ca.MX.sym("lim", 2)
-        X0 = init(g, p, cols[5, 0])
-        Xs, Y = step.mapaccum("loop", n)(X0, cols, g, p)
+        X0 = st.init(g, p, cols[5, 0])
+        d = st.pre(g, p)
+        plan = _BlockPlan(st.fast, n)
+        X_starts, Y = plan.forward(X0, cols, d)
         phi_d = cols[1, :] / p[PLANT_FIELDS.index("r")] * (180 / np.pi)
         rows = key.outputs
+        phi = Y[rows.index("phi_deg"), :]
         summary = summary_expr(
-            Y[rows.index("phi_deg"), :], phi_d, Y[rows.index("u"), :], Y[rows.index("xp"), :],
+            phi, phi_d, Y[rows.index("u"), :], Y[rows.index("xp"), :],
             p[PLANT_FIELDS.index("Qr")], lim[0], lim[1],
         )
         args, names = [g, p, cols, lim], ["g", "p", "cols", "lim"]
@@ -115,36 +128,47 @@ class CompiledModel:
         phi_s, phi_d_s = ca.MX.sym("phi", 1, n), ca.MX.sym("phi_d", 1, n)
         sig = ca.vertcat(ca.sqrt(ca.sumsqr(phi_s - phi_d_s) / n), ca.mmax(phi_s), phi_s[n - 1])
         sig_fn = ca.Function("sig", [phi_s, phi_d_s], [sig, ca.jacobian(sig, phi_s).T])
-        signals, phi_bar = sig_fn(Y[rows.index("phi_deg"), :], phi_d)
+        signals, phi_bar = sig_fn(phi, phi_d)
+        dX0_dg, dd_dg = ca.jacobian(X0, g), ca.jacobian(d, g)  # X0 and d carry the gains
 
-        # Adjoint: lam_k = dX_{k+1}/dX_k^T lam_{k+1} + dy_k/dX_k^T ybar_k, gbar += the same in g.
-        nsig = len(SIGNALS)
-        Xk, ck, gk, pk = step.sx_in()
-        Xn, yk = step(Xk, ck, gk, pk)
-        lam = ca.SX.sym("lam", nx, nsig)
-        seed_phi = ca.SX.sym("seed_phi", 1, nsig)  # seeds on the angle row of y
-        ybar = ca.vertcat(seed_phi, ca.SX.zeros(yk.numel() - 1, nsig))
-        out = ca.vertcat(Xn, yk)
-        seed = ca.vertcat(lam, ybar)
-        lam_prev = ca.horzcat(*[ca.jtimes(out, Xk, seed[:, j], True) for j in range(nsig)])
-        g_bar = ca.horzcat(*[ca.jtimes(out, gk, seed[:, j], True) for j in range(nsig)])
-        adj = ca.Function(
-            "adj", [lam, ca.vertcat(Xk, ck), seed_phi, gk, pk], [ca.cse(lam_prev), ca.cse(ca.vec(g_bar))]
-        )
-        back = list(range(n - 1, -1, -1))
-        X_start = ca.horzcat(X0, Xs[:, : n - 1])
-        xc = ca.vertcat(X_start, cols)[:, back]
-        seeds = ca.reshape(phi_bar[back, :].T, 1, nsig * n)
-        lams, gbars = adj.mapaccum("adjoint", n)(ca.MX.zeros(nx, nsig), xc, seeds, g, p)
-        lam0 = lams[:, (n - 1) * nsig :]
-        # X0 depends on g through the controller's initial state.
-        J = ca.reshape(ca.sum2(gbars), ng, nsig).T + lam0.T @ ca.jacobian(X0, g)
-        jacobian = ca.Function("jacobian", args, [signals, J], names, ["signals", "J"])
+        def gain_derivative(seeds: ca.MX) -> ca.MX:
+            """`seeds` (n x k) on the angle samples -> the gain derivative (k x ng)."""
+            lam0, d_bar = plan.adjoint(X_starts, cols, seeds, d, rows.index("phi_deg"))
+            return d_bar.T @ dd_dg + lam0.T @ dX0_dg
+
+        jacobian = ca.Function("jacobian", args, [signals, gain_derivative(phi_bar)], names, ["signals", "J"])
+        grad = gain_derivative(phi_bar[:, 0]).T
+        gradient = ca.Function("gradient", args, [signals[0], grad], names, ["rmse_deg", "grad"])
         name = f"loop_{key.controller}"
-        self.rollout, self.summary, self.jacobian = compile_functions(name, [rollout, summary_fn, jacobian])
+        # Simulation first (seconds to compile); the derivatives, whose code is several times
+        # larger, in a second library compiled on first use or in the background (`prefetch`).
+        self.rollout, self.summary = compile_functions(f"{name}_sim", [rollout, summary_fn])
+        self._deriv_functions = (f"{name}_grad", [jacobian, gradient])
+        self._derivs: Future[list[ca.Function]] | None = None
         self._maps: dict[int, ca.Function] = {}
         self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(BATCH_THREADS, thread_name_prefix="rollout")
+
+    def prefetch_derivatives(self) -> None:
+        """Start compiling the gradient functions in the background (returns at once)."""
+        with self._lock:
+            if self._derivs is None:
+                # -O1: as fast as -O2 on this code (measured), half the compile time
+                self._derivs = ThreadPoolExecutor(1, thread_name_prefix="compile").submit(
+                    compile_functions, *self._deriv_functions, "-O1"
+                )
+
+    @property
+    def jacobian(self) -> ca.Function:
+        self.prefetch_derivatives()
+        assert self._derivs is not None
+        return self._derivs.result()[0]
+
+    @property
+    def gradient(self) -> ca.Function:
+        self.prefetch_derivatives()
+        assert self._derivs is not None
+        return self._derivs.result()[1]
 
     def _serial_map(self, size: int) -> ca.Function:
         with self._lock:
@@ -161,6 +185,83 @@ class CompiledModel:
         parts = [c for c in np.array_split(np.arange(B), max(1, min(threads, BATCH_THREADS))) if c.size]
         jobs = [self._pool.submit(self._serial_map(c.size), ca.DM(G[:, c]), p, cols, lim) for c in parts]
         return np.hstack([np.array(j.result()) for j in jobs])
+
+
+class _BlockPlan:
+    """The N samples as `m` blocks of `BLOCK` unrolled steps followed by one block of the rest."""
+
+    def __init__(self, fast: ca.Function, n: int) -> None:
+        self.fast, self.n = fast, n
+        self.m, self.rest = divmod(n, BLOCK)
+        self.split = self.m * BLOCK  # samples [0, split) in full blocks, [split, n) in the rest
+        self._full = _unrolled(fast, BLOCK) if self.m else None
+        self._last = _unrolled(fast, self.rest) if self.rest else None
+
+    def forward(self, X0: ca.MX, cols: ca.MX, d: ca.MX) -> tuple[ca.MX, ca.MX]:
+        """(state at the start of every block [nx x blocks], outputs Y [ny x n])."""
+        starts, parts, x = [X0], [], X0
+        if self._full is not None:
+            loop = self._full.mapaccum("loop", self.m, {"base": MAPACCUM_BASE})
+            ends, Yf = loop(X0, cols[:, : self.split], d)
+            parts.append(Yf)
+            starts.append(ends)
+            x = ends[:, self.m - 1]
+        if self._last is not None:
+            _, Yr = self._last(x, cols[:, self.split :], d)
+            parts.append(Yr)
+        return ca.horzcat(*starts)[:, : self.m + (self.rest > 0)], ca.horzcat(*parts)
+
+    def adjoint(self, starts: ca.MX, cols: ca.MX, seeds: ca.MX, d: ca.MX, row: int) -> tuple[ca.MX, ca.MX]:
+        """Adjoint of the loop for `seeds` (n x k) on output row `row`: (dL/dX0 [nx x k], dL/dd [nd x k])."""
+        k = seeds.size2()
+        nx = self.fast.size1_in(0)
+        lam = ca.MX.zeros(nx, k)
+        d_bar = ca.MX.zeros(self.fast.size1_in(2), k)
+        sc = ca.vertcat(cols, seeds.T)  # (ncol + k) x n
+        if self._last is not None:
+            adj = _block_adjoint(self.fast, self.rest, k, row)
+            lam, db = adj(lam, starts[:, self.m], sc[:, self.split :], d)
+            d_bar = d_bar + db
+        if self._full is not None:
+            adj = _block_adjoint(self.fast, BLOCK, k, row)
+            back = list(range(self.m - 1, -1, -1))
+            sc_blocks = ca.reshape(sc[:, : self.split], sc.size1() * BLOCK, self.m)[:, back]
+            sc_back = ca.reshape(sc_blocks, sc.size1(), self.split)
+            lams, dbs = adj.mapaccum("adjoint", self.m, {"base": MAPACCUM_BASE})(lam, starts[:, back], sc_back, d)
+            lam = lams[:, (self.m - 1) * k :]
+            nd = d_bar.size1()
+            d_bar = d_bar + ca.reshape(ca.sum2(ca.reshape(dbs, nd * k, self.m)), nd, k)
+        return lam, d_bar
+
+
+def _unrolled(fast: ca.Function, k: int) -> ca.Function:
+    """`k` samples of `fast` as one SX function: (X, cols[ncol x k], d) -> (X_k, Y[ny x k])."""
+    X, cols, d = ca.SX.sym("X", fast.size1_in(0)), ca.SX.sym("cols", fast.size1_in(1), k), ca.SX.sym("d", fast.size1_in(2))
+    x, ys = X, []
+    for j in range(k):
+        x, y = fast(x, cols[:, j], d)
+        ys.append(y)
+    return ca.Function(f"block{k}", [X, cols, d], [x, ca.horzcat(*ys)], ["X", "cols", "d"], ["X_end", "Y"])
+
+
+def _block_adjoint(fast: ca.Function, k: int, nsig: int, row: int) -> ca.Function:
+    """Reverse mode of `k` unrolled samples for `nsig` seeds on output row `row`:
+    `(lam[nx x nsig], X, [cols; seeds][(ncol + nsig) x k], d) -> (lam_start, d_bar[nd x nsig])`,
+    `lam` the adjoint of the block's final state, `seeds` those of its `k` output samples."""
+    block = _unrolled(fast, k)
+    X, cols, d = block.sx_in()
+    X_end, Y = block(X, cols, d)
+    lam = ca.SX.sym("lam", X.numel(), nsig)
+    seeds = ca.SX.sym("seeds", nsig, k)
+    out = ca.vertcat(X_end, ca.vec(Y[row, :]))
+    wrt = ca.vertcat(X, d)
+    bars = [ca.jtimes(out, wrt, ca.vertcat(lam[:, j], seeds[j, :].T), True) for j in range(nsig)]
+    bar = ca.cse(ca.horzcat(*bars))
+    nx = X.numel()
+    return ca.Function(
+        f"adjoint{k}x{nsig}", [lam, X, ca.vertcat(cols, seeds), d], [bar[:nx, :], bar[nx:, :]],
+        ["lam", "X", "cols_seeds", "d"], ["lam_start", "d_bar"],
+    )
 
 
 @functools.lru_cache(maxsize=32)

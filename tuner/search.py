@@ -21,9 +21,9 @@ from optuna.distributions import BaseDistribution, FloatDistribution
 from scipy.optimize import minimize
 
 from models.certificate import q_minors
+from tuner.gains import PAPER_EXPERIMENT_GAINS
 from tuner.jobspec import Bound, JobSpec
 from tuner.objective import GRADIENT_COST, Evaluation, Objective
-from tuner.gains import PAPER_EXPERIMENT_GAINS
 
 log = logging.getLogger(__name__)
 optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -150,6 +150,9 @@ class Search:
     # -- phases ------------------------------------------------------------------------------
     def run(self) -> SearchResult:
         local_frac = self.spec.strategy.local_fraction if self.spec.strategy.local != "none" else 0.0
+        if local_frac > 0:  # compile the gradient code while the global phase runs
+            for prep in self.obj.preps:
+                prep.model.prefetch_derivatives()
         study = self._global(1.0 - local_frac)
         if self.spec.strategy.local == "slsqp" and not self._out_of_budget(1.0):
             with contextlib.suppress(BudgetExhausted):
