@@ -68,11 +68,11 @@ def main() -> None:
     G = np.column_stack([g * (1 + 0.01 * k) for k in range(args.batch)])
 
     t_roll, (summary, _) = best_of_with_result(lambda: m.rollout(g, i.p, i.cols, i.lim), args.repeat)
-    t_sum = best_of(lambda: m.summary(g, i.p, i.cols, i.lim), args.repeat)
-    t_grad = best_of(lambda: m.gradient(g, i.p, i.cols, i.lim), max(3, args.repeat // 4))
-    t_jac = best_of(lambda: m.jacobian(g, i.p, i.cols, i.lim), max(3, args.repeat // 4))
-    t_b1 = best_of(lambda: m.summaries(G, i.p, i.cols, i.lim, threads=1), 3) / args.batch
-    t_b2 = best_of(lambda: m.summaries(G, i.p, i.cols, i.lim, threads=2), 3) / args.batch
+    t_sum = best_of(lambda: m.summary_of(g, i), args.repeat)  # direct native call: the tuner's path
+    t_grad = best_of(lambda: m.gradient_of(g, i), max(3, args.repeat // 4))
+    t_jac = best_of(lambda: m.jacobian_of(g, i), max(3, args.repeat // 4))
+    t_b1 = best_of(lambda: m.summaries(G, i, threads=1), 3) / args.batch
+    t_b2 = best_of(lambda: m.summaries(G, i, threads=2), 3) / args.batch
     doc = sc.document()
     t_arr, r_arr = median_of_3(lambda: simulate_numpy(doc, gains, substeps=DEFAULT_SUBSTEPS))
     t_arr_ivp, r_arr_ivp = best_of_with_result(lambda: simulate_numpy(doc, gains, integrator="solve_ivp"), 1)
@@ -81,13 +81,13 @@ def main() -> None:
     rmse_c = float(summary[SUMMARY.index("rmse_deg")])
 
     def slower(t: float, target: int) -> str:
-        return f"{t / t_roll:.0f}x slower than compiled (target >= {target})"
+        return f"{t / t_sum:.0f}x slower than one compiled rollout (target >= {target})"
 
     rows: list[tuple[str, float, str, float | None]] = [
-        ("compiled rollout (summary only)", t_sum, "", None),
-        ("compiled rollout (+ trajectories)", t_roll, "", rmse_c),
-        ("exact gradient, d rmse / d 11 gains", t_grad, f"{t_grad / t_roll:.2f}x one rollout (target <= 4)", None),
-        ("exact Jacobian, 3 signals x 11 gains", t_jac, f"{t_jac / t_roll:.2f}x one rollout", None),
+        ("compiled rollout -> metrics (native call)", t_sum, "the base of the ratios", rmse_c),
+        ("compiled rollout + trajectories (CasADi call)", t_roll, "", rmse_c),
+        ("exact gradient, d rmse / d 11 gains", t_grad, f"{t_grad / t_sum:.2f}x one rollout (target <= 4)", None),
+        ("exact Jacobian, 3 signals x 11 gains", t_jac, f"{t_jac / t_sum:.2f}x one rollout", None),
         ("batch, 1 thread, per rollout", t_b1, "", None),
         ("batch, 2 threads, per rollout", t_b2, f"throughput {t_b1 / t_b2:.2f}x single-core (target >= 1.6)", None),
         ("NumPy-array per-sample loop (bench/numpy_loop.py)", t_arr, slower(t_arr, 300), r_arr["metrics"]["rmse_deg"]),

@@ -6,15 +6,19 @@ Cache directory: `$TUNER_CACHE_DIR`, else `$XDG_CACHE_HOME/barrel-tuner`, else `
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import logging
 import os
 import shutil
 import subprocess
 import tempfile
+import threading
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
+import numpy as np
 
 log = logging.getLogger(__name__)
 # -fno-semantic-interposition lets gcc inline the CasADi helpers (casadi_sign, casadi_fabs...) of a
@@ -36,12 +40,13 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
-def compile_functions(name: str, functions: list[ca.Function], opt: str = "-O2") -> list[ca.Function]:
-    """The same functions, loaded from a cached shared library (or returned as they are)."""
-    flags = (opt, *CFLAGS[1:])
+def compile_library(name: str, functions: list[ca.Function], opt: str = "-O2") -> Path | None:
+    """Generate C for `functions`, compile it once per machine (cached by a hash of the source
+    and flags) and return the shared library's path; None when no compiler is available."""
     cc = compiler()
     if cc is None:
-        return functions
+        return None
+    flags = (opt, *CFLAGS[1:])
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for f in functions:
@@ -53,14 +58,76 @@ def compile_functions(name: str, functions: list[ca.Function], opt: str = "-O2")
     lib = directory / f"{name}-{digest}.so"
     if not lib.exists():
         directory.mkdir(parents=True, exist_ok=True)
-        src = directory / f"{name}-{digest}.c"
+        src = directory / f"{name}-{digest}.{os.getpid()}.c"
         src.write_bytes(source)
         tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
         try:
             subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"], check=True, capture_output=True)
         except (OSError, subprocess.CalledProcessError) as exc:
             log.warning("C compilation failed (%s); using the CasADi virtual machine", exc)
-            return functions
+            return None
+        finally:
+            src.unlink(missing_ok=True)
         os.replace(tmp_lib, lib)  # atomic: concurrent processes never load a half-written file
-        src.unlink(missing_ok=True)
+    return lib
+
+
+def compile_functions(name: str, functions: list[ca.Function], opt: str = "-O2") -> list[ca.Function]:
+    """The same functions, loaded from a cached shared library (or returned as they are)."""
+    lib = compile_library(name, functions, opt)
+    if lib is None:
+        return functions
     return [ca.external(f.name(), str(lib)) for f in functions]
+
+
+_INT = ctypes.c_longlong  # casadi_int
+_REAL_P = ctypes.POINTER(ctypes.c_double)
+
+
+class NativeFunction:
+    """Direct call of one compiled, dense CasADi function through ctypes: no per-call work
+    allocation, and the GIL is released while it runs (so threads run in parallel).
+
+    Call with float64 arrays shaped as the function's inputs; returns fresh output arrays.
+    Work memory is kept per thread."""
+
+    def __init__(self, lib: Path, fn: ca.Function) -> None:
+        self._dll = ctypes.CDLL(str(lib))
+        name = fn.name()
+        self._f = getattr(self._dll, name)
+        self._f.restype = ctypes.c_int
+        sizes = [_INT() for _ in range(4)]
+        getattr(self._dll, f"{name}_work")(*[ctypes.byref(s) for s in sizes])
+        self._sz = [int(s.value) for s in sizes]
+        self.in_shapes = [(fn.size1_in(i), fn.size2_in(i)) for i in range(fn.n_in())]
+        self.out_shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
+        for i in range(fn.n_in()):
+            if fn.nnz_in(i) != fn.numel_in(i):
+                raise ValueError(f"{name}: input {i} is sparse")
+        for i in range(fn.n_out()):
+            if fn.nnz_out(i) != fn.numel_out(i):
+                raise ValueError(f"{name}: output {i} is sparse")
+        self._local = threading.local()
+
+    def _work(self) -> tuple[Any, Any, Any, Any]:
+        w = getattr(self._local, "work", None)
+        if w is None:
+            sz_arg, sz_res, sz_iw, sz_w = self._sz
+            w = ((_REAL_P * max(sz_arg, 1))(), (_REAL_P * max(sz_res, 1))(), (_INT * max(sz_iw, 1))(),
+                 (ctypes.c_double * max(sz_w, 1))())
+            self._local.work = w
+        return w
+
+    def __call__(self, *args: Any) -> list[np.ndarray]:
+        arg, res, iw, w = self._work()
+        keep = []
+        for i, (a, shape) in enumerate(zip(args, self.in_shapes, strict=True)):
+            x = np.asfortranarray(np.asarray(a, dtype=np.float64).reshape(shape, order="F"))
+            keep.append(x)
+            arg[i] = x.ctypes.data_as(_REAL_P)
+        outs = [np.empty(shape, order="F") for shape in self.out_shapes]
+        for i, o in enumerate(outs):
+            res[i] = o.ctypes.data_as(_REAL_P)
+        if self._f(arg, res, iw, w, 0) != 0:
+            raise RuntimeError(f"native call {self._f.__name__} failed")
+        return outs

@@ -121,7 +121,7 @@ class Objective:
         if ok:
             G = np.column_stack([gain_vector(self.controller, parsed[i]) for i in ok])
             for prep in self.preps:
-                S = prep.model.summaries(G, prep.inputs.p, prep.inputs.cols, prep.inputs.lim)
+                S = prep.model.summaries(G, prep.inputs)
                 for j, i in enumerate(ok):
                     per[i].append(prep.metrics(S[:, j]))
             self.rollouts += len(ok) * len(self.preps)
@@ -151,8 +151,7 @@ class Objective:
         g = gain_vector(self.controller, parse_gains(self.controller, gains))
         out = []
         for prep in self.preps:
-            s, J = prep.model.jacobian(g, prep.inputs.p, prep.inputs.cols, prep.inputs.lim)
-            out.append((np.array(s).ravel(), np.array(J)))
+            out.append(prep.model.jacobian_of(g, prep.inputs))
         self.gradients += len(self.preps)
         self.simulations += GRADIENT_COST * len(self.preps)
         return out

@@ -26,7 +26,7 @@ from models.plant import PLANT_FIELDS, PlantStructure, plant_parameters, stage_t
 from models.reference import quintic_deg
 from models.scenario import Scenario
 from models.sensors import SensorStructure, pressure_noise_mpa, sensor_parameters
-from tuner.compile import compile_functions
+from tuner.compile import NativeFunction, compile_library
 from tuner.steps import ModelKey, build_step, build_time_load
 
 SIGNALS = ("rmse_deg", "max_deg", "final_deg")
@@ -68,6 +68,7 @@ class Inputs:
     t_s: NDArray[np.float64]
     phi_d_deg: NDArray[np.float64]
     t_ref_s: float | None
+    arrays: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]  # p, cols, lim (column-major)
 
     @classmethod
     def of(cls, sc: Scenario, key: ModelKey) -> Inputs:
@@ -76,7 +77,16 @@ class Inputs:
         phi_d = cols[1] / sc.kinematics.lever_arm_m * (180 / np.pi)
         lim = ca.DM([sc.limits.in_place_low_deg, sc.limits.in_place_high_deg])
         t_ref = reference_entry_s(sc, cols[0], phi_d)
-        return cls(ca.DM(p), ca.DM(cols), lim, cols[0], phi_d, t_ref)
+        arrays = (p, np.asfortranarray(cols), np.array([sc.limits.in_place_low_deg, sc.limits.in_place_high_deg]))
+        return cls(ca.DM(p), ca.DM(cols), lim, cols[0], phi_d, t_ref, arrays)
+
+
+@dataclass(frozen=True)
+class _Derivatives:
+    jacobian: ca.Function
+    gradient: ca.Function
+    native_jacobian: NativeFunction | None
+    native_gradient: NativeFunction | None
 
 
 class CompiledModel:
@@ -142,9 +152,15 @@ class CompiledModel:
         name = f"loop_{key.controller}"
         # Simulation first (seconds to compile); the derivatives, whose code is several times
         # larger, in a second library compiled on first use or in the background (`prefetch`).
-        self.rollout, self.summary = compile_functions(f"{name}_sim", [rollout, summary_fn])
+        lib = compile_library(f"{name}_sim", [rollout, summary_fn])
+        if lib is None:  # no compiler: the CasADi virtual machine
+            self.rollout, self.summary = rollout, summary_fn
+            self._native: NativeFunction | None = None
+        else:
+            self.rollout, self.summary = ca.external("rollout", str(lib)), ca.external("summary", str(lib))
+            self._native = NativeFunction(lib, summary_fn)
         self._deriv_functions = (f"{name}_grad", [jacobian, gradient])
-        self._derivs: Future[list[ca.Function]] | None = None
+        self._derivs: Future[_Derivatives] | None = None
         self._maps: dict[int, ca.Function] = {}
         self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(BATCH_THREADS, thread_name_prefix="rollout")
@@ -153,22 +169,46 @@ class CompiledModel:
         """Start compiling the gradient functions in the background (returns at once)."""
         with self._lock:
             if self._derivs is None:
-                # -O1: as fast as -O2 on this code (measured), half the compile time
-                self._derivs = ThreadPoolExecutor(1, thread_name_prefix="compile").submit(
-                    compile_functions, *self._deriv_functions, "-O1"
-                )
+                self._derivs = ThreadPoolExecutor(1, thread_name_prefix="compile").submit(self._build_derivatives)
+
+    def _build_derivatives(self) -> _Derivatives:
+        name, fns = self._deriv_functions
+        lib = compile_library(name, fns, "-O1")  # -O1: as fast as -O2 here (measured), half the compile time
+        if lib is None:
+            return _Derivatives(fns[0], fns[1], None, None)
+        jac, grad = (ca.external(f.name(), str(lib)) for f in fns)
+        return _Derivatives(jac, grad, NativeFunction(lib, fns[0]), NativeFunction(lib, fns[1]))
+
+    def _d(self) -> _Derivatives:
+        self.prefetch_derivatives()
+        assert self._derivs is not None
+        return self._derivs.result()
 
     @property
     def jacobian(self) -> ca.Function:
-        self.prefetch_derivatives()
-        assert self._derivs is not None
-        return self._derivs.result()[0]
+        return self._d().jacobian
 
     @property
     def gradient(self) -> ca.Function:
-        self.prefetch_derivatives()
-        assert self._derivs is not None
-        return self._derivs.result()[1]
+        return self._d().gradient
+
+    def jacobian_of(self, g: NDArray[np.float64], inputs: Inputs) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(signals [3], J [3 x ng]) of one gain vector."""
+        d = self._d()
+        if d.native_jacobian is None:
+            sd, Jd = d.jacobian(g, inputs.p, inputs.cols, inputs.lim)
+            return np.array(sd).ravel(), np.array(Jd)
+        s, J = d.native_jacobian(g, *inputs.arrays)
+        return s.ravel(), J
+
+    def gradient_of(self, g: NDArray[np.float64], inputs: Inputs) -> tuple[float, NDArray[np.float64]]:
+        """(rmse_deg, d rmse_deg / d g [ng]) of one gain vector."""
+        d = self._d()
+        if d.native_gradient is None:
+            fd, dfd = d.gradient(g, inputs.p, inputs.cols, inputs.lim)
+            return float(fd), np.array(dfd).ravel()
+        f, df = d.native_gradient(g, *inputs.arrays)
+        return float(f.ravel()[0]), df.ravel()
 
     def _serial_map(self, size: int) -> ca.Function:
         with self._lock:
@@ -176,15 +216,26 @@ class CompiledModel:
                 self._maps[size] = self.summary.map("summaries", "serial", size, [1, 2, 3], [])
             return self._maps[size]
 
-    def summaries(
-        self, G: NDArray[np.float64], p: ca.DM, cols: ca.DM, lim: ca.DM, threads: int = BATCH_THREADS
-    ) -> NDArray[np.float64]:
+    def summary_of(self, g: NDArray[np.float64], inputs: Inputs) -> NDArray[np.float64]:
+        """`summary` of one gain vector (the direct native call when compiled)."""
+        if self._native is None:
+            return np.array(self.summary(g, inputs.p, inputs.cols, inputs.lim)).ravel()
+        return self._native(g, *inputs.arrays)[0].ravel()
+
+    def summaries(self, G: NDArray[np.float64], inputs: Inputs, threads: int = BATCH_THREADS) -> NDArray[np.float64]:
         """`summary` of every gain column of `G` (ng x B) -> (len(SUMMARY), B), split over
-        `threads` (at most 2) threads; CasADi releases the GIL inside compiled code."""
+        `threads` (at most 2) threads; the compiled code runs without the GIL."""
         B = G.shape[1]
         parts = [c for c in np.array_split(np.arange(B), max(1, min(threads, BATCH_THREADS))) if c.size]
-        jobs = [self._pool.submit(self._serial_map(c.size), ca.DM(G[:, c]), p, cols, lim) for c in parts]
-        return np.hstack([np.array(j.result()) for j in jobs])
+        if self._native is None:
+            i = inputs
+            jobs = [self._pool.submit(self._serial_map(c.size), ca.DM(G[:, c]), i.p, i.cols, i.lim) for c in parts]
+            return np.hstack([np.array(j.result()) for j in jobs])
+
+        def run(cols: NDArray[np.int64]) -> NDArray[np.float64]:
+            return np.column_stack([self.summary_of(G[:, k], inputs) for k in cols])
+
+        return np.hstack([j.result() for j in [self._pool.submit(run, c) for c in parts]])
 
 
 class _BlockPlan:

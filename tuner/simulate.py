@@ -134,7 +134,7 @@ def simulate_many(
     if not parsed:
         return []
     G = np.column_stack([gain_vector(controller, g) for g in parsed])
-    S = prep.model.summaries(G, prep.inputs.p, prep.inputs.cols, prep.inputs.lim)
+    S = prep.model.summaries(G, prep.inputs)
     return [prep.metrics(S[:, i]) for i in range(len(parsed))]
 
 

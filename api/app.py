@@ -1,0 +1,119 @@
+"""The app factory."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from importlib import metadata
+from typing import Any
+
+import anyio
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from api.metrics import Metrics
+from api.middleware import (
+    AUTH_EXEMPT_PATHS,
+    ApiKeyMiddleware,
+    BodySizeLimitMiddleware,
+    MetricsMiddleware,
+)
+from api.problems import PROBLEM_MEDIA_TYPE, install_handlers
+from api.routes import jobs, ops, sim
+from api.services import PlotCache
+from api.settings import Settings
+from jobs.store import JobState, JobStore, open_store
+
+DESCRIPTION = """\
+Tunes the gains of the adaptive backstepping sliding-mode controller (and its baselines) of an
+underwater missile's barrel-cover hydraulic servo. Submit a tuning job, follow it (status,
+ETag polling or Server-Sent Events), fetch its gain set. Every error is
+`application/problem+json` (RFC 9457) with an `errors` list naming the offending fields.
+"""
+
+
+def _version() -> str:
+    try:
+        return metadata.version("barrel-tuner")
+    except metadata.PackageNotFoundError:  # pragma: no cover - not installed
+        return "0.0.0"
+
+
+def create_app(settings: Settings | None = None, store: JobStore | None = None) -> FastAPI:
+    """The HTTP API on `store` (opened from `settings.database_url` when not given; then the
+    app closes it on shutdown)."""
+    settings = settings or Settings()
+    owns_store = store is None
+    job_store: JobStore = open_store(settings.database_url) if store is None else store
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        try:
+            yield
+        finally:
+            if owns_store:
+                job_store.close()
+
+    app = FastAPI(
+        title="barrel-tuner",
+        version=_version(),
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.store = job_store
+    app.state.metrics = Metrics(job_store.counts, tuple(s.value for s in JobState))
+    app.state.plots = PlotCache()
+    app.state.sim_limiter = anyio.CapacityLimiter(settings.max_concurrent_simulations)
+
+    install_handlers(app)
+    app.include_router(jobs)
+    app.include_router(sim)
+    app.include_router(ops)
+
+    # added innermost first: metrics -> auth -> size limit -> app
+    app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_request_bytes)
+    app.add_middleware(ApiKeyMiddleware, keys=settings.api_keys)
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            app.openapi_schema = _openapi(app, settings)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app
+
+
+def _openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
+    doc = get_openapi(
+        title=app.title, version=app.version, description=app.description, routes=app.routes
+    )
+    problem_ref = {"$ref": "#/components/schemas/Problem"}
+    for path, item in doc.get("paths", {}).items():
+        for operation in item.values():
+            responses = operation.setdefault("responses", {})
+            for code, response in responses.items():
+                if code.isdigit() and int(code) >= 400:
+                    response["content"] = {PROBLEM_MEDIA_TYPE: {"schema": problem_ref}}
+            if settings.auth_enabled:
+                if path in AUTH_EXEMPT_PATHS:
+                    operation["security"] = []
+                else:
+                    responses.setdefault(
+                        "401",
+                        {
+                            "description": "Unauthorized",
+                            "content": {PROBLEM_MEDIA_TYPE: {"schema": problem_ref}},
+                        },
+                    )
+    if settings.auth_enabled:
+        components = doc.setdefault("components", {})
+        components.setdefault("securitySchemes", {}).update(
+            {
+                "ApiKeyAuth": {"type": "apiKey", "in": "header", "name": "X-API-Key"},
+                "BearerAuth": {"type": "http", "scheme": "bearer"},
+            }
+        )
+        doc["security"] = [{"ApiKeyAuth": []}, {"BearerAuth": []}]
+    return doc

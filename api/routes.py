@@ -1,0 +1,329 @@
+"""Route handlers: thin. Parsing and documentation here; the work in `api.services`, the error
+mapping in `api.problems`."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+from urllib.parse import urlencode
+
+from anyio import to_thread
+from fastapi import APIRouter, Body, Depends, Header, Path, Query, Request, Response
+from fastapi.responses import JSONResponse, StreamingResponse
+
+from api import services, sse
+from api.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
+from api.metrics import Metrics
+from api.problems import ApiProblem, located, problem_responses
+from api.schemas import (
+    GainSet,
+    Health,
+    JobPage,
+    JobPageLinks,
+    JobStatus,
+    Readiness,
+    ScenarioLink,
+    ScenarioList,
+    SimulateRequest,
+    SimulateResponse,
+)
+from api.settings import Settings
+from jobs.store import TERMINAL_STATES, Job, JobState, JobStore
+from models.errors import InvalidInput
+from models.scenario import PRESET_NAMES, Scenario, preset
+
+# ---------------------------------------------------------------- dependencies
+
+
+def get_store(request: Request) -> JobStore:
+    store: JobStore = request.app.state.store
+    return store
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_metrics(request: Request) -> Metrics:
+    metrics: Metrics = request.app.state.metrics
+    return metrics
+
+
+StoreDep = Annotated[JobStore, Depends(get_store)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+JobId = Annotated[str, Path(min_length=1, max_length=200, description="job id")]
+
+JOB_EXAMPLE: dict[str, Any] = {
+    "scenarios": ["paper-30m"],
+    "controller": "absmc",
+    "budget": {"max_simulations": 200},
+}
+
+# ---------------------------------------------------------------- jobs
+
+jobs = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+
+def _status_response(job: Job, status_code: int, headers: dict[str, str] | None = None) -> Any:
+    body = services.job_status(job).model_dump(mode="json")
+    hdrs = {"ETag": services.etag(job), **(headers or {})}
+    return JSONResponse(body, status_code=status_code, headers=hdrs)
+
+
+@jobs.post(
+    "",
+    status_code=202,
+    response_model=JobStatus,
+    summary="Submit a tuning job",
+    responses={
+        200: {"model": JobStatus, "description": "Replay: the job this Idempotency-Key made"},
+        **problem_responses(400, 401, 409, 413, 422, 500, 503),
+    },
+)
+def submit_job(
+    store: StoreDep,
+    settings: SettingsDep,
+    spec: Annotated[
+        dict[str, Any],
+        Body(
+            description="the tuning job spec (see tuner.service.validate_job)",
+            examples=[JOB_EXAMPLE],
+        ),
+    ],
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            alias="Idempotency-Key",
+            min_length=1,
+            max_length=200,
+            description="repeat a submission safely: the same key returns the same job (200)",
+        ),
+    ] = None,
+) -> Any:
+    job, created = services.submit_job(store, settings, spec, idempotency_key)
+    location = f"/v1/jobs/{job.id}"
+    return _status_response(job, 202 if created else 200, {"Location": location})
+
+
+@jobs.get(
+    "",
+    response_model=JobPage,
+    summary="List jobs, newest first",
+    responses=problem_responses(401, 422, 500, 503),
+)
+def list_jobs(
+    store: StoreDep,
+    state: Annotated[JobState | None, Query(description="only jobs in this state")] = None,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    cursor: Annotated[
+        str | None, Query(max_length=500, description="next_cursor of the previous page")
+    ] = None,
+) -> JobPage:
+    with located("query"):
+        items, next_cursor = store.list(state=state, limit=limit, cursor=cursor)
+    next_link = None
+    if next_cursor is not None:
+        params = {"state": state.value} if state is not None else {}
+        next_link = "/v1/jobs?" + urlencode({**params, "limit": limit, "cursor": next_cursor})
+    return JobPage(
+        items=[services.job_status(j) for j in items],
+        next_cursor=next_cursor,
+        links=JobPageLinks(next=next_link),
+    )
+
+
+@jobs.get(
+    "/{job_id}",
+    response_model=JobStatus,
+    summary="Job status (ETag / If-None-Match)",
+    responses={
+        304: {"description": "Not modified (the ETag matches)"},
+        **problem_responses(401, 404, 422, 500, 503),
+    },
+)
+def get_job(
+    store: StoreDep,
+    job_id: JobId,
+    if_none_match: Annotated[str | None, Header(alias="If-None-Match")] = None,
+) -> Any:
+    job = store.get(job_id)
+    tag = services.etag(job)
+    if services.etag_matches(if_none_match, tag):
+        return Response(status_code=304, headers={"ETag": tag})
+    return _status_response(job, 200)
+
+
+@jobs.get(
+    "/{job_id}/result",
+    response_model=GainSet,
+    summary="The job's gain set (409 until the job succeeded)",
+    responses=problem_responses(401, 404, 409, 422, 500, 503),
+)
+def get_result(store: StoreDep, job_id: JobId) -> Any:
+    job = store.get(job_id)
+    return JSONResponse(services.gainset_document(job), headers={"ETag": services.etag(job)})
+
+
+@jobs.post(
+    "/{job_id}/cancel",
+    status_code=202,
+    response_model=JobStatus,
+    summary="Request cancellation (202; 200 when the job is already cancelled)",
+    responses={
+        200: {"model": JobStatus, "description": "The job is cancelled"},
+        **problem_responses(401, 404, 409, 422, 500, 503),
+    },
+)
+def cancel_job(store: StoreDep, job_id: JobId) -> Any:
+    job = store.request_cancel(job_id)
+    done = JobState(job.state) in TERMINAL_STATES
+    return _status_response(job, 200 if done else 202)
+
+
+def existing_job(store: StoreDep, job_id: JobId) -> Job:
+    """Dependency: resolves before a stream starts, so an unknown id is a plain 404."""
+    return store.get(job_id)
+
+
+@jobs.get(
+    "/{job_id}/events",
+    response_class=StreamingResponse,
+    summary="Server-Sent Events: `progress` on every change, then one `done`",
+    description="Each event's data is the job's status document (JobStatus), its id the job's "
+    "version. The stream ends after the `done` event (the job finished), or after "
+    "TUNER_SSE_MAX_S; reconnect with `Last-Event-ID` to continue without repeats.",
+    responses={
+        200: {
+            "content": {"text/event-stream": {"schema": sse.EVENT_SCHEMA}},
+            "description": "text/event-stream of `progress` and `done` events",
+        },
+        **problem_responses(401, 404, 422, 500, 503),
+    },
+)
+def job_events(
+    request: Request,
+    job: Annotated[Job, Depends(existing_job)],
+    store: StoreDep,
+    settings: SettingsDep,
+    last_event_id: Annotated[str | None, Header(alias="Last-Event-ID", max_length=50)] = None,
+) -> StreamingResponse:
+    stream = sse.job_events(
+        request,
+        job,
+        store.get,
+        poll_s=settings.sse_poll_s,
+        max_s=settings.sse_max_s,
+        last_version=sse.parse_last_event_id(last_event_id),
+    )
+    return StreamingResponse(
+        stream,
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
+
+
+@jobs.get(
+    "/{job_id}/plot.png",
+    response_class=Response,
+    summary="PNG of angle, error and control of the gain set on its first scenario",
+    responses={
+        200: {
+            "content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
+            "description": "PNG image",
+        },
+        **problem_responses(401, 404, 409, 422, 500, 503),
+    },
+)
+def get_plot(request: Request, store: StoreDep, job_id: JobId) -> Response:
+    job = store.get(job_id)
+    png = request.app.state.plots.get(job)
+    return Response(png, media_type="image/png", headers={"ETag": services.etag(job)})
+
+
+# ---------------------------------------------------------------- simulation and scenarios
+
+sim = APIRouter(prefix="/v1", tags=["simulation"])
+
+
+@sim.post(
+    "/simulate",
+    response_model=SimulateResponse,
+    summary="Simulate one gain set on one scenario (synchronous)",
+    responses=problem_responses(400, 401, 413, 422, 500),
+)
+async def simulate(request: Request, body: SimulateRequest) -> SimulateResponse:
+    metrics = get_metrics(request)
+    try:
+        result = await to_thread.run_sync(
+            services.simulate, body, limiter=request.app.state.sim_limiter
+        )
+    except Exception as exc:
+        metrics.simulations.labels("invalid" if isinstance(exc, InvalidInput) else "error").inc()
+        raise
+    metrics.simulations.labels("ok").inc()
+    return result
+
+
+@sim.get(
+    "/scenarios",
+    response_model=ScenarioList,
+    summary="Preset scenario names",
+    responses=problem_responses(401, 500),
+)
+def list_scenarios() -> ScenarioList:
+    return ScenarioList(
+        names=list(PRESET_NAMES),
+        items=[ScenarioLink(name=n, href=f"/v1/scenarios/{n}") for n in PRESET_NAMES],
+    )
+
+
+@sim.get(
+    "/scenarios/{name}",
+    response_model=Scenario,
+    summary="A preset scenario document",
+    responses=problem_responses(401, 404, 422, 500),
+)
+def get_scenario(name: Annotated[str, Path(max_length=200)]) -> Any:
+    return JSONResponse(preset(name).model_dump(mode="json"))
+
+
+# ---------------------------------------------------------------- operations
+
+ops = APIRouter(tags=["operations"])
+
+
+@ops.get("/healthz", response_model=Health, summary="Liveness")
+def healthz() -> Health:
+    return Health()
+
+
+@ops.get(
+    "/readyz",
+    response_model=Readiness,
+    summary="Readiness (the job store answers)",
+    responses=problem_responses(500, 503),
+)
+def readyz(store: StoreDep) -> Readiness:
+    try:
+        store.ping()
+    except Exception as exc:
+        raise ApiProblem(
+            503, f"job store not ready: {exc}", slug="unavailable", headers={"Retry-After": "5"}
+        ) from exc
+    return Readiness()
+
+
+@ops.get(
+    "/metrics",
+    response_class=Response,
+    summary="Prometheus metrics",
+    responses={
+        200: {
+            "content": {METRICS_CONTENT_TYPE.split(";")[0]: {"schema": {"type": "string"}}},
+            "description": "Prometheus text exposition",
+        },
+        **problem_responses(401, 500),
+    },
+)
+def metrics(request: Request) -> Response:
+    return Response(get_metrics(request).render(), media_type=METRICS_CONTENT_TYPE)

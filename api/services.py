@@ -1,0 +1,298 @@
+"""What the route handlers call: job submission with caps, status documents, ETags, the
+synchronous simulation. Kept apart from the routes so they stay thin."""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from collections import OrderedDict
+from datetime import UTC, datetime
+from typing import Any
+
+from api.budget import BUDGET_KEY, apply_caps
+from api.problems import located
+from api.schemas import (
+    GainSet,
+    JobLinks,
+    JobProgress,
+    JobStatus,
+    Metrics,
+    SimulateRequest,
+    SimulateResponse,
+    Trajectories,
+)
+from api.settings import Settings
+from jobs.store import Job, JobState, JobStore
+from models.errors import Conflict, InvalidInput
+from models.scenario import PRESET_NAMES, scenario_from_document
+
+GAINSET_SCHEMA = "gainset/v1"
+
+
+# ---------------------------------------------------------------- JSON hygiene
+
+
+def json_safe(value: Any) -> Any:
+    """Plain JSON types; non-finite floats become null (JSON has no NaN/inf)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy scalars and arrays
+        return json_safe(value.tolist())
+    return value
+
+
+def _ts(value: Any) -> datetime | None:
+    if value is None:
+        return None
+    if isinstance(value, datetime):
+        return value if value.tzinfo else value.replace(tzinfo=UTC)
+    if isinstance(value, int | float):
+        return datetime.fromtimestamp(float(value), tz=UTC)
+    if isinstance(value, str):
+        parsed = datetime.fromisoformat(value)
+        return parsed if parsed.tzinfo else parsed.replace(tzinfo=UTC)
+    raise TypeError(f"not a timestamp: {value!r}")
+
+
+def _error_text(error: Any) -> str | None:
+    if error is None or isinstance(error, str):
+        return error
+    if isinstance(error, dict):
+        msg = error.get("message") or error.get("detail")
+        kind = error.get("type")
+        if msg:
+            return f"{kind}: {msg}" if kind else str(msg)
+        return json.dumps(json_safe(error), sort_keys=True)
+    return str(error)
+
+
+# ---------------------------------------------------------------- job documents
+
+
+def job_links(job_id: str) -> JobLinks:
+    base = f"/v1/jobs/{job_id}"
+    return JobLinks(
+        self=base,
+        result=f"{base}/result",
+        events=f"{base}/events",
+        plot=f"{base}/plot.png",
+        cancel=f"{base}/cancel",
+    )
+
+
+def job_status(job: Job) -> JobStatus:
+    progress = json_safe(dict(job.progress or {}))
+    spec = job.spec if isinstance(job.spec, dict) else {}
+    budget = spec.get(BUDGET_KEY)
+    name = spec.get("name")
+    return JobStatus(
+        id=str(job.id),
+        name=name if isinstance(name, str) else None,
+        state=JobState(job.state),
+        attempts=int(job.attempts),
+        max_attempts=int(job.max_attempts),
+        cancel_requested=bool(job.cancel_requested),
+        progress=JobProgress.model_validate(progress),
+        error=_error_text(job.error),
+        budget=json_safe(budget) if isinstance(budget, dict) else None,
+        created_at=_ts(job.created_at) or datetime.now(UTC),
+        started_at=_ts(job.started_at),
+        finished_at=_ts(job.finished_at),
+        updated_at=_ts(job.updated_at),
+        version=int(job.version),
+        links=job_links(str(job.id)),
+    )
+
+
+def etag(job: Job) -> str:
+    return f'"{job.id}.{job.version}"'
+
+
+def etag_matches(if_none_match: str | None, tag: str) -> bool:
+    """RFC 9110 weak comparison of `If-None-Match` against our (strong) tag."""
+    if not if_none_match:
+        return False
+    for candidate in if_none_match.split(","):
+        c = candidate.strip()
+        if c == "*":
+            return True
+        if c.startswith("W/"):
+            c = c[2:]
+        if c == tag:
+            return True
+    return False
+
+
+# ---------------------------------------------------------------- submission
+
+
+def _scenario_refs(raw: dict[str, Any]) -> list[tuple[str, Any]]:
+    """(field, value) of every place a job spec may name a scenario."""
+    refs: list[tuple[str, Any]] = []
+    scenarios = raw.get("scenarios")
+    if isinstance(scenarios, list):
+        refs += [(f"scenarios.{i}", s) for i, s in enumerate(scenarios)]
+    validation = raw.get("validation")
+    if isinstance(validation, dict):
+        vs = validation.get("scenarios")
+        if isinstance(vs, list):
+            refs += [(f"validation.scenarios.{i}", s) for i, s in enumerate(vs)]
+        mc = validation.get("monte_carlo")
+        if isinstance(mc, dict) and "base" in mc:
+            refs.append(("validation.monte_carlo.base", mc["base"]))
+    variations = raw.get("variations")
+    if isinstance(variations, dict) and "base" in variations:
+        refs.append(("variations.base", variations["base"]))
+    return refs
+
+
+def reject_file_references(raw: dict[str, Any]) -> None:
+    """Over HTTP a scenario is a preset name or an inline document, never a path: the tuner's
+    loaders also accept file names, and the server must not read files a client names."""
+    for field, value in _scenario_refs(raw):
+        if isinstance(value, str) and value not in PRESET_NAMES:
+            raise InvalidInput(
+                field,
+                f"unknown preset {value!r}: name a preset ({', '.join(PRESET_NAMES)}) or give "
+                "the scenario document inline (the API does not read files)",
+            )
+
+
+def submit_job(
+    store: JobStore,
+    settings: Settings,
+    raw_spec: dict[str, Any],
+    idempotency_key: str | None,
+) -> tuple[Job, bool]:
+    """Validate (tuner), apply the server's caps, enqueue. Field errors are named `body.*`."""
+    from tuner.service import validate_job
+
+    with located("body"):
+        reject_file_references(raw_spec)
+        spec = validate_job(raw_spec)
+        spec = apply_caps(raw_spec, spec, settings)
+    spec = json_safe(spec)
+    return store.submit(spec, idempotency_key=idempotency_key)
+
+
+def require_result(job: Job) -> dict[str, Any]:
+    """The job's gain set, or Conflict explaining why there is none (yet)."""
+    state = JobState(job.state)
+    if state is JobState.SUCCEEDED and job.result is not None:
+        return dict(job.result)
+    if state is JobState.FAILED:
+        raise Conflict(f"job {job.id} failed, it has no result: {_error_text(job.error)}")
+    if state is JobState.CANCELLED:
+        raise Conflict(f"job {job.id} was cancelled, it has no result")
+    raise Conflict(f"job {job.id} is {state.value}; its result is not ready yet")
+
+
+def gainset_document(job: Job) -> dict[str, Any]:
+    doc = json_safe(require_result(job))
+    return GainSet.model_validate(doc).model_dump(mode="json", by_alias=True)
+
+
+class PlotCache:
+    """Rendered plots by job id (results never change once a job succeeded); rendering is
+    serialised because matplotlib's state is not thread-safe."""
+
+    def __init__(self, size: int = 32) -> None:
+        self._size = size
+        self._items: OrderedDict[str, bytes] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, job: Job) -> bytes:
+        key = f"{job.id}.{job.version}"
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+            from tuner.plots import gainset_png
+
+            png = gainset_png(require_result(job))
+            self._items[key] = png
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+            return png
+
+
+# ---------------------------------------------------------------- simulation
+
+
+def _number(value: Any, field: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InvalidInput(field, "must be a number")
+    out = float(value)
+    if not math.isfinite(out):
+        raise InvalidInput(field, "must be finite")
+    return out
+
+
+def resolve_gains(gains: dict[str, Any], controller: str | None) -> tuple[str, dict[str, float]]:
+    """(controller, {name: value}) from bare gains or a whole gain-set document."""
+    prefix = "body.gains"
+    if "schema" in gains or isinstance(gains.get("gains"), dict):
+        schema = gains.get("schema")
+        if schema is not None and schema != GAINSET_SCHEMA:
+            raise InvalidInput(f"{prefix}.schema", f"unsupported gain-set schema {schema!r}")
+        inner = gains.get("gains")
+        if not isinstance(inner, dict):
+            raise InvalidInput(f"{prefix}.gains", "a gain-set document needs a gains object")
+        doc_controller = gains.get("controller")
+        if controller is None and doc_controller is not None:
+            if doc_controller not in ("absmc", "smc_dob", "smc", "pi"):
+                raise InvalidInput(f"{prefix}.controller", f"unknown controller {doc_controller!r}")
+            controller = str(doc_controller)
+        values = {str(k): _number(v, f"{prefix}.gains.{k}") for k, v in inner.items()}
+    else:
+        values = {str(k): _number(v, f"{prefix}.{k}") for k, v in gains.items()}
+    return controller or "absmc", values
+
+
+def resolve_scenario(scenario: str | dict[str, Any]) -> tuple[str, str | dict[str, Any]]:
+    """(name, preset name or validated document). Strings must be preset names: the API never
+    reads files named by a client."""
+    if isinstance(scenario, str):
+        if scenario not in PRESET_NAMES:
+            raise InvalidInput(
+                "body.scenario",
+                f"unknown preset {scenario!r} (presets: {', '.join(PRESET_NAMES)})",
+            )
+        return scenario, scenario
+    doc = scenario_from_document(scenario, prefix="body.scenario")
+    return doc.name, doc.document()
+
+
+def _decimate(values: Any, step: int) -> list[Any]:
+    return list(json_safe(list(values[::step])))
+
+
+def simulate(req: SimulateRequest) -> SimulateResponse:
+    from tuner import simulate as run_simulation
+
+    name, scenario = resolve_scenario(req.scenario)
+    controller, gains = resolve_gains(req.gains, req.controller)
+    with located("body"):
+        result = run_simulation(scenario, gains, controller)
+    trajectories = None
+    if req.trajectories:
+        n = len(result.t)
+        step = max(1, math.ceil(n / req.max_points))
+        trajectories = Trajectories(
+            t=_decimate(result.t, step),
+            phi_deg=_decimate(result.phi_deg, step),
+            phi_d_deg=_decimate(result.phi_d_deg, step),
+            u=_decimate(result.u, step),
+        )
+    return SimulateResponse(
+        scenario=name,
+        controller=controller,  # type: ignore[arg-type]
+        gains=gains,
+        metrics=Metrics.model_validate(json_safe(dict(result.metrics))),
+        trajectories=trajectories,
+    )

@@ -1,0 +1,56 @@
+"""Service configuration: environment variables with the ``TUNER_`` prefix.
+
+| variable | default | meaning |
+|---|---|---|
+| `TUNER_DATABASE_URL` | unset (the job store's SQLite default) | SQLAlchemy URL of the job store |
+| `TUNER_API_KEYS` | empty (auth off) | comma-separated accepted keys (`X-API-Key` or `Authorization: Bearer`) |
+| `TUNER_MAX_REQUEST_BYTES` | 1048576 | larger request bodies get 413 |
+| `TUNER_MAX_SIMULATIONS` | 20000 | per-job cap on `budget.max_simulations` |
+| `TUNER_MAX_WALL_S` | 3600 | per-job cap on `budget.max_wall_s` [s] |
+| `TUNER_BUDGET_POLICY` | `reject` | `reject`: an explicit budget above a cap is a 422 naming the field; `clamp`: lowered to the cap |
+| `TUNER_WORKERS` | 1 | job worker processes `tuner serve` embeds (0: API only) |
+| `TUNER_SSE_POLL_S` | 0.5 | how often `/v1/jobs/{id}/events` polls the store |
+| `TUNER_SSE_MAX_S` | 600 | an event stream closes after this long (clients reconnect with `Last-Event-ID`) |
+| `TUNER_MAX_CONCURRENT_SIMULATIONS` | 2 | `/v1/simulate` requests simulating at once (others wait) |
+| `TUNER_DRAIN_TIMEOUT_S` | 60 | how long `serve` waits for workers to drain on shutdown |
+
+Budget caps, whatever the policy: a budget the client did not set explicitly (a default filled in
+by `tuner.service.validate_job`) is always lowered to the cap silently; the job's status shows the
+effective spec's budget.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="TUNER_", extra="ignore")
+
+    database_url: str | None = None
+    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    max_request_bytes: Annotated[int, Field(ge=1024)] = 1_048_576
+    max_simulations: Annotated[int, Field(ge=1)] = 20_000
+    max_wall_s: Annotated[float, Field(gt=0)] = 3600.0
+    budget_policy: Literal["reject", "clamp"] = "reject"
+    workers: Annotated[int, Field(ge=0)] = 1
+    sse_poll_s: Annotated[float, Field(gt=0)] = 0.5
+    sse_max_s: Annotated[float, Field(gt=0)] = 600.0
+    max_concurrent_simulations: Annotated[int, Field(ge=1)] = 2
+    drain_timeout_s: Annotated[float, Field(ge=0)] = 60.0
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: Any) -> Any:
+        if value is None:
+            return []
+        if isinstance(value, str):
+            return [k.strip() for k in value.split(",") if k.strip()]
+        return value
+
+    @property
+    def auth_enabled(self) -> bool:
+        return bool(self.api_keys)
