@@ -107,7 +107,7 @@ def served(tmp_path: Path) -> Iterator[Served]:
         s.close()
 
 
-def test_serve_submit_follow_result(served: Served):
+def test_serve_submit_follow_result(served: Served, tmp_path: Path):
     r = served.http.post("/v1/jobs", json=SMALL_JOB, headers={"Idempotency-Key": "e2e-1"})
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
@@ -138,6 +138,16 @@ def test_serve_submit_follow_result(served: Served):
 
     png = served.http.get(f"/v1/jobs/{job_id}/plot.png")
     assert png.status_code == 200 and png.content.startswith(b"\x89PNG")
+
+    # `tuner simulate` on the fetched gain set reproduces its metrics
+    path = tmp_path / "gainset.json"
+    path.write_text(json.dumps(gainset))
+    check = subprocess.run(
+        tuner_command() + ["simulate", "--scenario", "paper-ideal", "--gains", str(path), "--json"],
+        env=clean_env(tmp_path), capture_output=True, text=True, timeout=600,
+    )
+    assert check.returncode == 0, check.stderr
+    assert json.loads(check.stdout)["metrics"] == pytest.approx(gainset["metrics"]["paper-ideal"], rel=1e-12)
     # replaying the submission returns the same job
     replay = served.http.post("/v1/jobs", json=SMALL_JOB, headers={"Idempotency-Key": "e2e-1"})
     assert replay.status_code == 200 and replay.json()["id"] == job_id

@@ -1,0 +1,184 @@
+"""Benchmark of the job service, one run, bounded in count and time, loopback only.
+
+1. Job claim throughput (claim + complete, the queue's own work) on SQLite and PostgreSQL, with
+   1 and 4 claiming processes.
+2. Status-poll latency: `tuner serve` on a free loopback port (SQLite, no workers), 100
+   concurrent clients polling `GET /v1/jobs/{id}`, 20 requests each; p50 / p99.
+3. Queue overhead: the default tuning job (`{}`) run directly, and the same job through the
+   service (submit over HTTP, a worker, Optuna trials in the RDB storage, result fetched):
+   (service wall - direct wall) / direct wall.
+
+Run: `.venv/bin/python -m bench.service [--jobs 400]` (PostgreSQL at 127.0.0.1:5432, trust auth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import multiprocessing
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+
+PG_ADMIN = os.environ.get("TUNER_TEST_PG_DSN", "host=127.0.0.1 port=5432 user=postgres dbname=test")
+
+
+@contextmanager
+def pg_database() -> Iterator[str]:
+    import psycopg
+
+    admin = psycopg.connect(PG_ADMIN, autocommit=True, connect_timeout=5)
+    name = f"bench_{uuid.uuid4().hex[:10]}"
+    admin.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+    finally:
+        admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        admin.close()
+
+
+def _claimer(url: str, out: multiprocessing.Queue) -> None:  # type: ignore[type-arg]
+    from jobs.store import open_store
+
+    store = open_store(url, migrate=False)
+    n = 0
+    worker = f"bench-{os.getpid()}"
+    while (job := store.claim(worker, lease_s=30)) is not None:
+        assert job.lease_token is not None
+        store.complete(job.id, job.lease_token, {"ok": True})
+        n += 1
+    store.close()
+    out.put(n)
+
+
+def claim_throughput(url: str, jobs: int, procs: int) -> float:
+    from jobs.store import open_store
+
+    store = open_store(url)
+    for i in range(jobs):
+        store.submit({"bench": i})
+    store.close()
+    ctx = multiprocessing.get_context("spawn")
+    q = ctx.Queue()
+    ps = [ctx.Process(target=_claimer, args=(url, q)) for _ in range(procs)]
+    t0 = time.perf_counter()
+    for p in ps:
+        p.start()
+    done = sum(q.get(timeout=300) for _ in ps)
+    dt = time.perf_counter() - t0
+    for p in ps:
+        p.join(timeout=30)
+    assert done == jobs, (done, jobs)
+    return jobs / dt
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def server(db: Path, workers: int) -> Iterator[str]:
+    port = free_port()
+    env = os.environ | {"TUNER_DATABASE_URL": f"sqlite:///{db}"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tuner.cli", "serve", "--port", str(port), "--workers", str(workers)],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        else:
+            raise RuntimeError("server did not become ready")
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
+
+
+async def poll_latency(url: str, job_id: str, clients: int, per_client: int) -> list[float]:
+    lat: list[float] = []
+
+    async def client(c: httpx.AsyncClient) -> None:
+        for _ in range(per_client):
+            t0 = time.perf_counter()
+            r = await c.get(f"{url}/v1/jobs/{job_id}")
+            lat.append(time.perf_counter() - t0)
+            assert r.status_code == 200
+
+    limits = httpx.Limits(max_connections=clients)
+    async with httpx.AsyncClient(limits=limits, timeout=30) as c:
+        await asyncio.wait_for(asyncio.gather(*[client(c) for _ in range(clients)]), timeout=120)
+    return lat
+
+
+def pct(xs: list[float], q: float) -> float:
+    return sorted(xs)[min(len(xs) - 1, int(q * len(xs)))]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--jobs", type=int, default=400)
+    ap.add_argument("--clients", type=int, default=100)
+    ap.add_argument("--per-client", type=int, default=20)
+    args = ap.parse_args()
+
+    print("1. job claim throughput (claim + complete), jobs/s")
+    with tempfile.TemporaryDirectory() as tmp:
+        for procs in (1, 4):
+            url = f"sqlite:///{tmp}/claims{procs}.db"
+            print(f"   SQLite     {procs} process(es): {claim_throughput(url, args.jobs, procs):8.0f}")
+    for procs in (1, 4):
+        with pg_database() as url:
+            print(f"   PostgreSQL {procs} process(es): {claim_throughput(url, args.jobs, procs):8.0f}")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        with server(Path(tmp) / "poll.db", workers=0) as url:
+            job = httpx.post(f"{url}/v1/jobs", json={"budget": {"max_simulations": 10}}, timeout=30).json()
+            lat = asyncio.run(poll_latency(url, job["id"], args.clients, args.per_client))
+        print(f"2. status poll, {args.clients} concurrent clients x {args.per_client}: "
+              f"p50 {pct(lat, 0.5) * 1e3:.1f} ms, p99 {pct(lat, 0.99) * 1e3:.1f} ms, "
+              f"{len(lat) / sum(lat) * args.clients:.0f} req/s")
+
+        from tuner.jobspec import parse_job
+        from tuner.tune import run_tuning
+
+        t0 = time.perf_counter()
+        direct = run_tuning(parse_job({}))
+        t_direct = time.perf_counter() - t0
+        with server(Path(tmp) / "jobs.db", workers=1) as url:
+            t0 = time.perf_counter()
+            job = httpx.post(f"{url}/v1/jobs", json={}, timeout=30).json()
+            deadline = time.monotonic() + 600
+            while time.monotonic() < deadline:
+                st = httpx.get(f"{url}/v1/jobs/{job['id']}", timeout=30).json()
+                if st["state"] in ("succeeded", "failed", "cancelled"):
+                    break
+                time.sleep(0.2)
+            result = httpx.get(f"{url}/v1/jobs/{job['id']}/result", timeout=30).json()
+            t_service = time.perf_counter() - t0
+        assert st["state"] == "succeeded", st
+        same = result["gains"] == direct["gains"]
+        print(f"3. default tuning job: direct {t_direct:.1f} s, through the service {t_service:.1f} s "
+              f"-> queue overhead {(t_service - t_direct) / t_direct * 100:.1f} % of the job's compute "
+              f"(same gains: {same})")
+
+
+if __name__ == "__main__":
+    main()
