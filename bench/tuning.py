@@ -62,7 +62,8 @@ def run_de(budget: int, seed: int) -> Curve:
         nonlocal best
         if obj.simulations >= budget:
             raise Done
-        zs = zs[:, : max(1, budget - obj.simulations)]
+        size = zs.shape[1]
+        zs = zs[:, : max(1, budget - obj.simulations)]  # never past the budget
         cands = [space.decode({n: math.exp(v) for n, v in zip(names, z, strict=True)}) for z in zs.T]
         evals = obj.evaluate(cands)
         for e in evals:
@@ -70,7 +71,7 @@ def run_de(budget: int, seed: int) -> Curve:
                 best = e.objective
                 curve.append((obj.simulations, best))
         vals = np.array([e.penalised for e in evals])
-        return np.pad(vals, (0, zs.shape[1] - vals.size if zs.shape[1] > vals.size else 0), constant_values=1e6)
+        return np.pad(vals, (0, size - vals.size), constant_values=1e6)
 
     with contextlib.suppress(Done):
         differential_evolution(f, bounds, seed=seed, vectorized=True, updating="deferred", maxiter=10**6,

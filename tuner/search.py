@@ -84,9 +84,9 @@ def _sampler(spec: JobSpec) -> optuna.samplers.BaseSampler:
     seed = spec.seed
     kind = spec.strategy.global_
     if kind == "tpe":
+        # constrained TPE: each trial carries `set_constraint("violation", v)` (<= 0 feasible)
         return optuna.samplers.TPESampler(
             seed=seed, n_startup_trials=min(40, max(10, spec.budget.max_simulations // 50)), multivariate=True,
-            constraints_func=lambda t: t.user_attrs.get("constraints", [1.0]),
         )
     if kind == "random":
         return optuna.samplers.RandomSampler(seed=seed)
@@ -210,7 +210,7 @@ class Search:
             for t, e, cost in zip(trials, evals, per_cost, strict=True):
                 t.set_user_attr("cost", cost)
                 t.set_user_attr("feasible", e.feasible)
-                t.set_user_attr("constraints", [0.0 if e.feasible else max(e.violation, 1e-9)])
+                t.set_constraint("violation", 0.0 if e.feasible else max(e.violation, 1e-9))
                 value = (e.objective if e.objective is not None else 100.0) if tpe and e.admissible else e.penalised
                 study.tell(t, value)
             self._consider(evals)
