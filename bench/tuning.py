@@ -6,7 +6,8 @@ scipy differential_evolution (on the same feasibility-penalised objective, log g
 Reports, per method, the median over seeds of the final best value and of the simulations
 needed to come within 2 % of the best value any method found.
 
-Run: `.venv/bin/python -m bench.tuning [--budget 2000] [--seeds 5]`.
+Ours runs with `--budget` simulations, the others with 3x that (so "needs 3x as many" is
+observable). Run: `.venv/bin/python -m bench.tuning [--budget 2000] [--seeds 5]`.
 """
 
 from __future__ import annotations
@@ -90,14 +91,19 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--budget", type=int, default=2000)
     ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--others-budget", type=int, default=None,
+                    help="budget of the other methods (default 3x --budget: enough to see whether "
+                         "they need 3x our simulations)")
     args = ap.parse_args()
+    others = args.others_budget or 3 * args.budget
     methods = ["ours", "tpe", "random", "de"]
     curves: dict[str, list[Curve]] = {m: [] for m in methods}
     walls: dict[str, list[float]] = {m: [] for m in methods}
     for seed in range(args.seeds):
         for m in methods:
             t0 = time.perf_counter()
-            c = run_de(args.budget, seed) if m == "de" else run_optuna(m, args.budget, seed)
+            budget = args.budget if m == "ours" else others
+            c = run_de(budget, seed) if m == "de" else run_optuna(m, budget, seed)
             walls[m].append(time.perf_counter() - t0)
             curves[m].append(c)
             print(f"seed {seed} {m:<7} best {c[-1][1] if c else math.nan:.6g} deg after {c[-1][0] if c else 0} sims"
@@ -118,8 +124,8 @@ def main() -> None:
     if math.isinf(med_sims["ours"]):
         print("\nours did not reach the target within the budget (median)")
     elif math.isinf(nxt_v):
-        print(f"\nours: {med_sims['ours']:.0f} sims; no other method reached the target within {args.budget} "
-              f"simulations (ratio > {args.budget / med_sims['ours']:.1f}x; target >= 3x)")
+        print(f"\nours: {med_sims['ours']:.0f} sims; no other method reached the target within {others} "
+              f"simulations (ratio > {others / med_sims['ours']:.1f}x; target >= 3x)")
     else:
         print(f"\nours: {med_sims['ours']:.0f} sims vs next best ({nxt}) {nxt_v:.0f}: "
               f"{nxt_v / med_sims['ours']:.1f}x fewer (target >= 3x)")
