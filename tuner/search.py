@@ -153,10 +153,14 @@ class Search:
         if local_frac > 0:  # compile the gradient code while the global phase runs
             for prep in self.obj.preps:
                 prep.model.prefetch_derivatives()
-        study = self._global(1.0 - local_frac)
-        if self.spec.strategy.local == "slsqp" and not self._out_of_budget(1.0):
-            with contextlib.suppress(BudgetExhausted):
-                self._local()
+        self._open_record()
+        try:
+            study = self._global(1.0 - local_frac)
+            if self.spec.strategy.local == "slsqp" and not self._out_of_budget(1.0):
+                with contextlib.suppress(BudgetExhausted):
+                    self._local()
+        finally:  # also when stopped (cancel, drain): the checkpoint lets a retry continue
+            self._mirror([], [], final=True)
         assert self.best is not None
         return SearchResult(self.best, self.history, _importances(study), self._stats(study))
 
@@ -179,22 +183,28 @@ class Search:
         return starts + [dict(w) for w in self.spec.warm_start]
 
     def _global(self, fraction: float) -> optuna.Study:
+        """The sampler works on an in-memory study (every candidate, for the sampler and the
+        importances); the study of record in `storage` (if any) gets the improvements and a
+        checkpoint of the simulation count, so a restarted job continues where it stopped.
+        (Optuna's RDB storage costs ~25 ms per trial: recording every candidate there would
+        make the queue several times slower than the search itself.)"""
         dists = self.space.distributions()
         warm = [p for p in (self.space.encode(w) for w in self._warm_starts()) if p is not None]
-        study = optuna.create_study(
-            study_name=self.study_name, storage=self.storage, direction="minimize",
-            sampler=_sampler(self.spec), load_if_exists=True,
-        )
-        done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+        study = optuna.create_study(direction="minimize", sampler=_sampler(self.spec))
         resumed = None
-        if done:  # a resumed job: account for the work already done, re-score the best
-            self.obj.simulations += sum(int(t.user_attrs.get("cost", 0)) for t in done)
-            resumed = min(done, key=lambda t: t.value if t.value is not None else math.inf).params
-            self._consider(self.obj.evaluate([self.space.decode(resumed)]))
+        if self.record is not None:
+            done = [t for t in self.record.trials if t.state == optuna.trial.TrialState.COMPLETE]
+            if done:  # a resumed job: account for the work already done, restart from its best
+                self.obj.simulations += int(self.record.user_attrs.get("simulations", 0))
+                study.add_trials(done)
+                best_t = min(done, key=lambda t: t.value if t.value is not None else math.inf)
+                self._recorded_best = best_t.value if best_t.value is not None else math.inf
+                resumed = best_t.params
+                self._consider(self.obj.evaluate([self.space.decode(resumed)]))
         if self.spec.strategy.global_ == "cmaes":
             self._cma(study, fraction, warm if resumed is None else [], resumed)
             return study
-        if not done:
+        if resumed is None:
             for p in warm:
                 study.enqueue_trial(p, skip_if_exists=True)
         tpe = self.spec.strategy.global_ == "tpe"
@@ -203,31 +213,51 @@ class Search:
             left = int(self.spec.budget.max_simulations * fraction) - self.obj.simulations
             size = max(1, min(self.spec.strategy.batch_size, math.ceil(left / n_sc)))
             trials = [study.ask(dists) for _ in range(size)]
-            before = self.obj.simulations
             evals = self.obj.evaluate([self.space.decode(t.params) for t in trials])
-            per_cost = [n_sc if e.admissible else 0 for e in evals]
-            assert sum(per_cost) == self.obj.simulations - before
-            for t, e, cost in zip(trials, evals, per_cost, strict=True):
-                t.set_user_attr("cost", cost)
+            for t, e in zip(trials, evals, strict=True):
                 t.set_user_attr("feasible", e.feasible)
                 t.set_constraint("violation", 0.0 if e.feasible else max(e.violation, 1e-9))
                 value = (e.objective if e.objective is not None else 100.0) if tpe and e.admissible else e.penalised
                 study.tell(t, value)
+            self._mirror([t.params for t in trials], evals)
             self._consider(evals)
         return study
 
-    def _record(self, study: optuna.Study, params: list[dict[str, float]], evals: list[Evaluation]) -> None:
-        """Store evaluated candidates as Optuna trials (dashboard, importances, resumption)."""
-        dists = self.space.distributions()
-        n_sc = len(self.obj.scenarios)
-        trials = [
-            optuna.trial.create_trial(
-                params=p, distributions=dists, value=e.penalised,
-                user_attrs={"cost": n_sc if e.admissible else 0, "feasible": e.feasible},
+    def _open_record(self) -> None:
+        self.record: optuna.Study | None = None
+        self._recorded_best = math.inf
+        self._checkpoint_at = 0.0
+        if self.storage is not None:
+            self.record = optuna.create_study(
+                study_name=self.study_name, storage=self.storage, direction="minimize", load_if_exists=True
             )
+
+    def _mirror(self, params: list[dict[str, float]], evals: list[Evaluation], final: bool = False) -> None:
+        """Write a batch's best candidate to the study of record if it improves on what is
+        recorded, and checkpoint the simulation count (at most every 2 s, and at the end)."""
+        if self.record is None:
+            return
+        if evals:
+            i = int(np.argmin([e.penalised for e in evals]))
+            if evals[i].penalised < self._recorded_best:
+                self._recorded_best = evals[i].penalised
+                self.record.add_trial(optuna.trial.create_trial(
+                    params=params[i], distributions=self.space.distributions(), value=evals[i].penalised,
+                    user_attrs={"feasible": evals[i].feasible, "simulations": self.obj.simulations},
+                ))
+        now = self.obj.elapsed_s
+        if final or now - self._checkpoint_at >= 2.0:
+            self._checkpoint_at = now
+            self.record.set_user_attr("simulations", self.obj.simulations)
+
+    def _record(self, study: optuna.Study, params: list[dict[str, float]], evals: list[Evaluation]) -> None:
+        """Keep every evaluated candidate in the in-memory study; mirror the best."""
+        dists = self.space.distributions()
+        study.add_trials([
+            optuna.trial.create_trial(params=p, distributions=dists, value=e.penalised, user_attrs={"feasible": e.feasible})
             for p, e in zip(params, evals, strict=True)
-        ]
-        study.add_trials(trials)
+        ])
+        self._mirror(params, evals)
 
     def _cma(
         self, study: optuna.Study, fraction: float, warm: list[dict[str, float]], resumed: dict[str, float] | None

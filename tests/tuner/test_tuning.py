@@ -87,3 +87,30 @@ def test_gainset_document_contract():
     assert len(prov["scenarios"][0]["sha256"]) == 64 and "casadi" in prov["software"]
     assert doc["history"] and doc["history"][-1]["best_objective"] == doc["objective"]["value_rmse_deg"]
     json.dumps(doc)  # serialisable
+
+
+def test_stopped_job_resumes_from_its_optuna_study(tmp_path):
+    from tuner.search import Stopped
+
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    spec = small_job(budget={"max_simulations": 600, "max_wall_s": 600})
+    seen = []
+
+    def progress(sims, best, **_):
+        seen.append(sims)
+
+    with pytest.raises(Stopped):
+        run_tuning(spec, storage=storage, study_name="job-1", progress=progress, should_stop=lambda: seen[-1] >= 300)
+    first = seen[-1]
+    doc = run_tuning(spec, storage=storage, study_name="job-1")
+    s = doc["search"]
+    # the second attempt counted the first one's simulations and did only the rest
+    assert s["simulations"] <= 600
+    assert s["rollouts"] <= 600 - first + 1 + 16  # + the re-scored best, + at most one batch
+    assert doc["objective"]["feasible"]
+
+    import optuna
+
+    record = optuna.load_study(study_name="job-1", storage=storage)
+    assert record.user_attrs["simulations"] == s["simulations"]
+    assert len(record.trials) >= 1
