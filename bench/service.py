@@ -163,21 +163,24 @@ def main() -> None:
         direct = run_tuning(parse_job({}))
         t_direct = time.perf_counter() - t0
         with server(Path(tmp) / "jobs.db", workers=1) as url:
-            t0 = time.perf_counter()
-            job = httpx.post(f"{url}/v1/jobs", json={}, timeout=30).json()
-            deadline = time.monotonic() + 600
-            while time.monotonic() < deadline:
-                st = httpx.get(f"{url}/v1/jobs/{job['id']}", timeout=30).json()
-                if st["state"] in ("succeeded", "failed", "cancelled"):
-                    break
-                time.sleep(0.2)
-            result = httpx.get(f"{url}/v1/jobs/{job['id']}/result", timeout=30).json()
-            t_service = time.perf_counter() - t0
-        assert st["state"] == "succeeded", st
+            walls = []
+            for _ in range(2):  # the first job also pays the worker's start (imports, model build)
+                t0 = time.perf_counter()
+                job = httpx.post(f"{url}/v1/jobs", json={}, timeout=30).json()
+                deadline = time.monotonic() + 600
+                while time.monotonic() < deadline:
+                    st = httpx.get(f"{url}/v1/jobs/{job['id']}", timeout=30).json()
+                    if st["state"] in ("succeeded", "failed", "cancelled"):
+                        break
+                    time.sleep(0.2)
+                assert st["state"] == "succeeded", st
+                result = httpx.get(f"{url}/v1/jobs/{job['id']}/result", timeout=30).json()
+                walls.append(time.perf_counter() - t0)
         same = result["gains"] == direct["gains"]
-        print(f"3. default tuning job: direct {t_direct:.1f} s, through the service {t_service:.1f} s "
-              f"-> queue overhead {(t_service - t_direct) / t_direct * 100:.1f} % of the job's compute "
-              f"(same gains: {same})")
+        for label, t in zip(("first job (cold worker)", "second job (warm worker)"), walls, strict=True):
+            print(f"3. default tuning job, {label}: direct {t_direct:.1f} s, through the service {t:.1f} s "
+                  f"-> queue overhead {(t - t_direct) / t_direct * 100:.1f} % of the job's compute")
+        print(f"   same gains as the direct run: {same}")
 
 
 if __name__ == "__main__":
