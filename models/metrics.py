@@ -83,17 +83,3 @@ def metrics_from_summary(sc: Scenario, summary: NDArray[np.float64], t_ref_s: fl
 def reference_entry_s(sc: Scenario, t_s: NDArray[np.float64], phi_d_deg: NDArray[np.float64]) -> float | None:
     """`t_ref`: the reference's own entry time into the in-place window."""
     return entry_time_s(t_s, phi_d_deg, sc.limits.in_place_low_deg, sc.limits.in_place_high_deg)
-
-
-def constraint_violations(sc: Scenario, metrics: dict[str, Any]) -> list[str]:
-    """Hard constraints of spec section 10 that a run violates (empty: all met)."""
-    if metrics.get("diverged"):
-        return ["diverged"]
-    out = []
-    lim = sc.limits
-    if metrics["max_deg"] > lim.max_angle_deg:
-        out.append(f"max_deg {metrics['max_deg']:.4f} > {lim.max_angle_deg}")
-    final = metrics["final_err_deg"] + sc.reference.target_deg
-    if not lim.in_place_low_deg <= final <= lim.in_place_high_deg:
-        out.append(f"final angle {final:.4f} outside [{lim.in_place_low_deg}, {lim.in_place_high_deg}]")
-    return out

@@ -72,14 +72,6 @@ def compile_library(name: str, functions: list[ca.Function], opt: str = "-O2") -
     return lib
 
 
-def compile_functions(name: str, functions: list[ca.Function], opt: str = "-O2") -> list[ca.Function]:
-    """The same functions, loaded from a cached shared library (or returned as they are)."""
-    lib = compile_library(name, functions, opt)
-    if lib is None:
-        return functions
-    return [ca.external(f.name(), str(lib)) for f in functions]
-
-
 _INT = ctypes.c_longlong  # casadi_int
 _REAL_P = ctypes.POINTER(ctypes.c_double)
 
