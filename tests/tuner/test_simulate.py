@@ -47,3 +47,18 @@ def test_bad_gains_name_the_field():
 def test_gain_set_document_is_accepted():
     doc = {"schema": "gainset/v1", "controller": "absmc", "gains": tuner.PAPER_EXPERIMENT_GAINS}
     assert np.isclose(tuner.simulate("paper-30m", doc).metrics["rmse_deg"], 0.02477, rtol=1e-3)
+
+
+def test_virtual_machine_fallback_without_a_compiler():
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = os.environ | {"TUNER_NO_COMPILE": "1"}
+    r = subprocess.run([sys.executable, "-m", "tuner.cli", "simulate", "--scenario", "paper-ideal", "--json"],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr
+    vm = json.loads(r.stdout)["metrics"]
+    native = tuner.simulate("paper-ideal", tuner.PAPER_EXPERIMENT_GAINS).metrics
+    assert vm == pytest.approx(native, rel=1e-9)
