@@ -95,14 +95,14 @@ def main() -> None:
                     help="budget of the other methods (default 3x --budget: enough to see whether "
                          "they need 3x our simulations)")
     args = ap.parse_args()
-    others = args.others_budget or 3 * args.budget
+    others_budget = args.others_budget or 3 * args.budget
     methods = ["ours", "tpe", "random", "de"]
     curves: dict[str, list[Curve]] = {m: [] for m in methods}
     walls: dict[str, list[float]] = {m: [] for m in methods}
     for seed in range(args.seeds):
         for m in methods:
             t0 = time.perf_counter()
-            budget = args.budget if m == "ours" else others
+            budget = args.budget if m == "ours" else others_budget
             c = run_de(budget, seed) if m == "de" else run_optuna(m, budget, seed)
             walls[m].append(time.perf_counter() - t0)
             curves[m].append(c)
@@ -124,8 +124,8 @@ def main() -> None:
     if math.isinf(med_sims["ours"]):
         print("\nours did not reach the target within the budget (median)")
     elif math.isinf(nxt_v):
-        print(f"\nours: {med_sims['ours']:.0f} sims; no other method reached the target within {others} "
-              f"simulations (ratio > {others / med_sims['ours']:.1f}x; target >= 3x)")
+        print(f"\nours: {med_sims['ours']:.0f} sims; no other method reached the target within {others_budget} "
+              f"simulations (ratio > {others_budget / med_sims['ours']:.1f}x; target >= 3x)")
     else:
         print(f"\nours: {med_sims['ours']:.0f} sims vs next best ({nxt}) {nxt_v:.0f}: "
               f"{nxt_v / med_sims['ours']:.1f}x fewer (target >= 3x)")
