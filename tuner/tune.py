@@ -29,6 +29,28 @@ def validation_scenarios(spec: JobSpec) -> list[Scenario]:
     return out
 
 
+def integration_check(
+    spec: JobSpec, tuning: list[Scenario], gains: dict[str, float], metrics: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """Re-simulate the result at 4x the RK4 substeps: at tuned optima (rmse below the encoder
+    step) the quantiser can amplify integration differences, so the gain set says how far its
+    rmse moves (spec section 6: reported metrics must agree within 0.5 %)."""
+    from tuner.rollout import DEFAULT_SUBSTEPS
+    from tuner.simulate import simulate_many
+
+    base = spec.substeps or DEFAULT_SUBSTEPS
+    per: dict[str, Any] = {}
+    worst = 0.0
+    for name, sc, m in zip(unique_names(tuning), tuning, metrics, strict=True):
+        fine = simulate_many(sc, [gains], spec.controller, substeps=4 * base)[0]["rmse_deg"]
+        ref = m.get("rmse_deg") if m else None
+        rel = None if ref is None or fine is None or fine == 0 else abs(ref / fine - 1)
+        worst = max(worst, rel or 0.0)
+        per[name] = {"rmse_deg_fine": fine, "relative_difference": rel}
+    return {"substeps": base, "fine_substeps": 4 * base, "worst_relative_difference": worst,
+            "within_0_5_pct": worst <= 5e-3, "scenarios": per}
+
+
 def run_tuning(
     spec: JobSpec,
     *,
@@ -74,7 +96,9 @@ def run_tuning(
             "scenarios": per,
             "scenario_sha256": [scenario_hash(sc) for sc in validation],
         }
+    integration = integration_check(spec, tuning, best.gains, best.metrics)
     extra = {
+        "integration": integration,
         "objective": {
             "aggregation": spec.aggregation.model_dump(),
             "value_rmse_deg": best.objective,

@@ -90,6 +90,11 @@ def summary_lines(doc: dict[str, Any]) -> list[str]:
             f"validation: {v['n']} scenarios, hard constraints met on {100 * v['hard_constraints_met_fraction']:.1f} %,"
             f" rmse mean {v['rmse_deg_mean']:.5g} worst {v['rmse_deg_worst']:.5g} deg"
         )
+    integ = doc.get("integration")
+    if integ:
+        flag = "" if integ["within_0_5_pct"] else "  (WARNING: above 0.5 %: consider `substeps`)"
+        lines.append(f"integration: rmse moves by {100 * integ['worst_relative_difference']:.2f} % at "
+                     f"{integ['fine_substeps']} RK4 substeps{flag}")
     s = doc["search"]
     lines.append(f"search: {s['simulations']} simulations ({s['rejected_by_certificate']} candidates rejected by the certificate), {s['wall_s']:.1f} s")
     return lines

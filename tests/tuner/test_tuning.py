@@ -86,6 +86,8 @@ def test_gainset_document_contract():
     assert prov["seed"] == 0 and prov["budget"]["max_simulations"] == 200
     assert len(prov["scenarios"][0]["sha256"]) == 64 and "casadi" in prov["software"]
     assert doc["history"] and doc["history"][-1]["best_objective"] == doc["objective"]["value_rmse_deg"]
+    integ = doc["integration"]
+    assert integ["fine_substeps"] == 4 * integ["substeps"] and "paper-ideal" in integ["scenarios"]
     json.dumps(doc)  # serialisable
 
 
