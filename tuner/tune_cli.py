@@ -35,32 +35,37 @@ def write_json_atomic(path: Path, doc: Any) -> None:
 
 
 class Reporter:
-    """Progress on the terminal: a rich progress bar on a TTY, plain lines otherwise."""
+    """Progress of one or more tuning jobs on stderr: rich progress bars on a terminal, plain
+    lines (each job at most every 5 s) otherwise. `reporter.for_job(name)` is a progress callback."""
 
-    def __init__(self, label: str, total: int, stream: Any = None) -> None:
+    def __init__(self, totals: dict[str, int], stream: Any = None) -> None:
         self.stream = stream or sys.stderr
-        self.label, self.total = label, total
+        self.totals = totals
         self.tty = self.stream.isatty()
-        self.last = 0.0
+        self.last: dict[str, float] = {}
         self._progress: Any = None
+        self._tasks: dict[str, Any] = {}
         if self.tty:
+            from rich.console import Console
             from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
             self._progress = Progress(
                 TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} sims"),
-                TextColumn("{task.fields[best]}"), TimeElapsedColumn(), transient=False,
+                TextColumn("{task.fields[best]}"), TimeElapsedColumn(), console=Console(file=self.stream),
             )
             self._progress.start()
-            self._task = self._progress.add_task(label, total=total, best="")
+            self._tasks = {n: self._progress.add_task(n, total=t, best="") for n, t in totals.items()}
 
-    def __call__(self, simulations: int, best: float | None, **extra: Any) -> None:
+    def update(self, name: str, simulations: int, best: float | None, phase: str = "") -> None:
         text = "best rmse " + (f"{best:.5g} deg" if best is not None else "(none feasible yet)")
-        phase = extra.get("phase", "")
         if self._progress is not None:
-            self._progress.update(self._task, completed=min(simulations, self.total), best=f"{phase} {text}")
-        elif time.monotonic() - self.last >= 5:
-            self.last = time.monotonic()
-            print(f"{self.label}: {simulations}/{self.total} simulations, {phase}, {text}", file=self.stream, flush=True)
+            self._progress.update(self._tasks[name], completed=min(simulations, self.totals[name]), best=f"{phase} {text}")
+        elif time.monotonic() - self.last.get(name, 0.0) >= 5:
+            self.last[name] = time.monotonic()
+            print(f"{name}: {simulations}/{self.totals[name]} simulations, {phase}, {text}", file=self.stream, flush=True)
+
+    def for_job(self, name: str) -> Any:
+        return lambda simulations, best, **extra: self.update(name, simulations, best, extra.get("phase", ""))
 
     def close(self) -> None:
         if self._progress is not None:
@@ -114,9 +119,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from tuner.tune import run_tuning
 
     spec = load_spec_file(args.spec)
-    rep = Reporter(Path(args.spec).stem, spec.budget.max_simulations)
+    name = Path(args.spec).stem
+    rep = Reporter({name: spec.budget.max_simulations})
     try:
-        doc = run_tuning(spec, progress=rep)
+        doc = run_tuning(spec, progress=rep.for_job(name))
     finally:
         rep.close()
     write_json_atomic(Path(args.output), doc)
@@ -135,8 +141,12 @@ def _batch_one(spec_path: str, out_path: str, queue: Any) -> dict[str, Any]:
     name = Path(spec_path).stem
     spec = load_spec_file(spec_path)
 
+    last = [0.0]
+
     def progress(s: int, best: float | None, **extra: Any) -> None:
-        queue.put((name, s, spec.budget.max_simulations, best))
+        if time.monotonic() - last[0] >= 0.5:  # the parent redraws; no need to flood the pipe
+            last[0] = time.monotonic()
+            queue.put((name, s, best, extra.get("phase", "")))
 
     doc = run_tuning(spec, progress=progress)
     write_json_atomic(Path(out_path), doc)
@@ -171,24 +181,23 @@ def cmd_batch(args: argparse.Namespace) -> int:
             rows.append((p.stem, "skipped", "output exists"))
         else:
             todo.append((p, out))
-    tty = sys.stderr.isatty()
     failures = 0
+    totals = {}
+    for p, _ in todo:
+        try:
+            totals[p.stem] = load_spec_file(p).budget.max_simulations
+        except InvalidInput:
+            totals[p.stem] = 1  # reported as failed by its worker
+    rep = Reporter(totals)
     ctx = multiprocessing.get_context("spawn")  # no fork of a process holding threads / loaded libraries
     with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=ctx) as pool:
         queue = manager.Queue()
         futures: dict[Future[dict[str, Any]], str] = {pool.submit(_batch_one, str(p), str(o), queue): p.stem for p, o in todo}
-        last: dict[str, float] = {}
         pending = set(futures)
         while pending:
             done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
             while not queue.empty():
-                name, s, total, best = queue.get()
-                now = time.monotonic()
-                if tty or now - last.get(name, 0) >= 5:
-                    last[name] = now
-                    b = f"{best:.5g}" if best is not None else "-"
-                    end = "\r" if tty else "\n"
-                    print(f"{name}: {s}/{total} simulations, best rmse {b} deg" + " " * 8, end=end, file=sys.stderr, flush=True)
+                rep.update(*queue.get())
             for f in done:
                 name = futures[f]
                 try:
@@ -202,8 +211,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
                     rows.append((name, "failed", msg))
                     if os.environ.get("TUNER_DEBUG"):
                         traceback.print_exception(exc)
-    if tty:
-        print(file=sys.stderr)
+    rep.close()
     width = max(len(r[0]) for r in rows)
     print(f"{'spec':<{width}}  {'status':<10}  detail")
     for name, status, detail in sorted(rows):
@@ -247,9 +255,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
         if c != base.controller:  # bounds, fixed gains and warm starts name the spec's own controller's gains
             doc_in |= {"bounds": {}, "fixed": {}, "warm_start": []}
         spec = JobSpec.model_validate(doc_in)
-        rep = Reporter(c, spec.budget.max_simulations)
+        rep = Reporter({c: spec.budget.max_simulations})
         try:
-            docs[c] = run_tuning(spec, progress=rep)
+            docs[c] = run_tuning(spec, progress=rep.for_job(c))
         finally:
             rep.close()
         write_json_atomic(outdir / f"{c}.json", docs[c])
