@@ -156,8 +156,7 @@ def gradient(
     """Exact derivatives of rmse_deg, max_deg and final angle [deg] with respect to every gain."""
     prep = prepare(scenario, controller, substeps)
     g = parse_gains(controller, gains)
-    sig, J = prep.model.jacobian(*prep.args(gain_vector(controller, g)))
-    sig_a, J_a = np.array(sig).ravel(), np.array(J)
+    sig_a, J_a = prep.model.jacobian_of(gain_vector(controller, g), prep.inputs)
     names = law(controller).all_gains
     jac = {s: dict(zip(names, map(float, J_a[i]), strict=True)) for i, s in enumerate(SIGNALS)}
     return GradientResult(dict(zip(SIGNALS, map(float, sig_a), strict=True)), jac, J_a)
