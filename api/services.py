@@ -131,38 +131,6 @@ def etag_matches(if_none_match: str | None, tag: str) -> bool:
 # ---------------------------------------------------------------- submission
 
 
-def _scenario_refs(raw: dict[str, Any]) -> list[tuple[str, Any]]:
-    """(field, value) of every place a job spec may name a scenario."""
-    refs: list[tuple[str, Any]] = []
-    scenarios = raw.get("scenarios")
-    if isinstance(scenarios, list):
-        refs += [(f"scenarios.{i}", s) for i, s in enumerate(scenarios)]
-    validation = raw.get("validation")
-    if isinstance(validation, dict):
-        vs = validation.get("scenarios")
-        if isinstance(vs, list):
-            refs += [(f"validation.scenarios.{i}", s) for i, s in enumerate(vs)]
-        mc = validation.get("monte_carlo")
-        if isinstance(mc, dict) and "base" in mc:
-            refs.append(("validation.monte_carlo.base", mc["base"]))
-    variations = raw.get("variations")
-    if isinstance(variations, dict) and "base" in variations:
-        refs.append(("variations.base", variations["base"]))
-    return refs
-
-
-def reject_file_references(raw: dict[str, Any]) -> None:
-    """Over HTTP a scenario is a preset name or an inline document, never a path: the tuner's
-    loaders also accept file names, and the server must not read files a client names."""
-    for field, value in _scenario_refs(raw):
-        if isinstance(value, str) and value not in PRESET_NAMES:
-            raise InvalidInput(
-                field,
-                f"unknown preset {value!r}: name a preset ({', '.join(PRESET_NAMES)}) or give "
-                "the scenario document inline (the API does not read files)",
-            )
-
-
 def submit_job(
     store: JobStore,
     settings: Settings,
@@ -173,8 +141,7 @@ def submit_job(
     from tuner.service import validate_job
 
     with located("body"):
-        reject_file_references(raw_spec)
-        spec = validate_job(raw_spec)
+        spec = validate_job(raw_spec)  # also refuses scenario strings that are not presets
         spec = apply_caps(raw_spec, spec, settings)
     spec = json_safe(spec)
     return store.submit(spec, idempotency_key=idempotency_key)

@@ -12,7 +12,13 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from models.errors import InvalidInput
-from models.scenario import Scenario, first_error, load_scenario, scenario_from_document
+from models.scenario import (
+    PRESET_NAMES,
+    Scenario,
+    first_error,
+    load_scenario,
+    scenario_from_document,
+)
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 Fraction = Annotated[float, Field(gt=0, le=1)]
@@ -173,8 +179,9 @@ def _check_names(spec: JobSpec) -> None:
                 raise InvalidInput(f"warm_start.{i}.{k}", "must be finite")
 
 
-def parse_job(doc: Any) -> JobSpec:
-    """Validate a job document; scenarios are resolved too, so a bad one names its field."""
+def parse_job(doc: Any, *, allow_files: bool = True) -> JobSpec:
+    """Validate a job document; scenarios are resolved too, so a bad one names its field.
+    `allow_files=False` (the service): a scenario string must be a preset name, never a path."""
     if not isinstance(doc, dict):
         raise InvalidInput("spec", "must be a JSON/YAML object")
     try:
@@ -183,18 +190,25 @@ def parse_job(doc: Any) -> JobSpec:
         raise first_error(exc) from None
     _check_names(spec)
     for i, s in enumerate(spec.scenarios):
-        resolve_scenario(s, f"scenarios.{i}")
+        resolve_scenario(s, f"scenarios.{i}", allow_files)
     for i, s in enumerate(spec.validation.scenarios):
-        resolve_scenario(s, f"validation.scenarios.{i}")
+        resolve_scenario(s, f"validation.scenarios.{i}", allow_files)
     for where, mc in (("variations", spec.variations), ("validation.monte_carlo", spec.validation.monte_carlo)):
         if mc is not None:
-            resolve_scenario(mc.base, f"{where}.base")
+            resolve_scenario(mc.base, f"{where}.base", allow_files)
     return spec
 
 
-def resolve_scenario(s: str | dict[str, Any], field: str) -> Scenario:
+def resolve_scenario(s: str | dict[str, Any], field: str, allow_files: bool = True) -> Scenario:
+    """A scenario from a preset name, an inline document or (if `allow_files`) a file path."""
     if isinstance(s, dict):
         return scenario_from_document(s, prefix=field)
+    if not allow_files and s not in PRESET_NAMES:
+        raise InvalidInput(
+            field,
+            f"unknown preset {s!r}: name a preset ({', '.join(PRESET_NAMES)}) or give "
+            "the scenario document inline (the service does not read files)",
+        )
     try:
         return load_scenario(s)
     except InvalidInput as exc:

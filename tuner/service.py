@@ -1,6 +1,7 @@
 """The tuner as a job runner: the contract the job queue (`jobs/`) calls.
 
 - `validate_job(spec)` -> normalised spec dict; raises `models.errors.InvalidInput` naming the field.
+  Scenario strings must be preset names: the service never reads a file a client names.
 - `run_job(spec, ctx)` -> the gain-set document (dict, spec section 11).
 
 `ctx` is any object with:
@@ -34,7 +35,7 @@ def validate_job(spec: dict[str, Any]) -> dict[str, Any]:
     """Validate a tuning job spec; return it normalised (defaults filled in)."""
     from tuner.jobspec import parse_job
 
-    return parse_job(spec).model_dump(mode="json", by_alias=True)
+    return parse_job(spec, allow_files=False).model_dump(mode="json", by_alias=True)
 
 
 def run_job(spec: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
@@ -43,7 +44,7 @@ def run_job(spec: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
     from tuner.search import Stopped
     from tuner.tune import run_tuning
 
-    job = parse_job(spec)
+    job = parse_job(spec, allow_files=False)
     budget = job.budget.max_simulations
 
     def progress(simulations: int, best: float | None, **extra: Any) -> None:
