@@ -8,7 +8,7 @@ from typing import Any
 
 from models.scenario import Scenario
 from tuner.gainset import build_gainset, scenario_hash, unique_names
-from tuner.jobspec import JobSpec, resolve_scenario
+from tuner.jobspec import Constraints, JobSpec, resolve_scenario
 from tuner.objective import Objective, scenario_violations
 from tuner.search import ProgressFn, Search, StopFn
 from tuner.variations import draw_scenarios
@@ -83,7 +83,7 @@ def run_tuning(
                 per[n] = None
                 ok.append(False)
                 continue
-            viol = scenario_violations(sc, m, type(spec.constraints)())  # hard constraints only
+            viol = scenario_violations(sc, m, Constraints())  # hard constraints only
             hard_ok = all(v <= 0 for v in viol.values())
             ok.append(hard_ok)
             per[n] = m | {"hard_constraints_met": hard_ok}
