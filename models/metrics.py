@@ -1,7 +1,8 @@
 """Tracking metrics (spec section 9).
 
-`summary_expr` is the one definition: CasADi expressions over the sampled trajectories, compiled
-into the rollout so a batch returns a few numbers per gain set, not trajectories.
+`summary_update` is the one definition: CasADi expressions that fold each sample into running
+accumulators, compiled into the rollout loop, so a rollout returns a few numbers per gain set and
+needs no trajectories; `summary_finish` turns the accumulators into the `SUMMARY` vector.
 `metrics_from_summary` turns that vector into the section-9 table.
 """
 
@@ -32,25 +33,48 @@ METRIC_NAMES = (
 SUMMARY = ("rmse_deg", "max_deg", "final_deg", "max_abs_err_deg", "u_tv", "sat_frac", "last_out", "max_abs_xp", "checksum")
 
 
-def summary_expr(phi: Any, phi_d: Any, u: Any, xp: Any, qr: Any, low: Any, high: Any) -> Any:
-    """Row vectors (1 x n) of angle [deg], reference [deg], flow demand, piston position ->
-    the `SUMMARY` column. `last_out` is 1 + the last sample index outside [low, high] (0: none)."""
-    n = phi.numel()
+# Running accumulators of the summary, updated once per sample inside the compiled loop (so a
+# rollout needs no trajectories for its metrics): sample count, sum of squared errors [deg^2],
+# max angle [deg] and its time [s], last angle [deg], max |error| [deg], sum |u_k - u_k-1|, previous u, count of
+# saturated samples, 1 + last index outside the in-place window, max |xp| [m], checksum.
+ACCUMULATORS = ("k", "sse", "max_phi", "t_max_phi", "last_phi", "max_abs_err", "sum_abs_du", "u_prev", "n_sat", "last_out",
+                "max_abs_xp", "checksum")
+
+
+def summary_start() -> list[float]:
+    """The accumulators before the first sample."""
+    return [0.0, 0.0, -math.inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+
+
+def summary_update(acc: Any, t: Any, phi: Any, phi_d: Any, u: Any, xp: Any, qr: Any, low: Any, high: Any) -> list[Any]:
+    """One sample at time t [s] of angle [deg], reference [deg], flow demand u [m^3/s] and piston position
+    [m] folded into the accumulators (a list in `ACCUMULATORS` order); `qr` the rated flow,
+    `[low, high]` the in-place window [deg]. CasADi operations: compiled into the loop."""
+    k, sse, max_phi, t_max_phi, _, max_abs_err, sum_abs_du, u_prev, n_sat, last_out, max_abs_xp, checksum = acc
     err = phi - phi_d
-    du = u[:, 1:] - u[:, : n - 1]
     inside = (phi >= low) * (phi <= high)
-    index1 = ca.DM(np.arange(1, n + 1)).T
-    return ca.vertcat(
-        ca.sqrt(ca.sumsqr(err) / n),
-        ca.mmax(phi),
-        phi[n - 1],
-        ca.mmax(ca.fabs(err)),
-        ca.sum2(ca.fabs(du)),
-        ca.sum2(ca.fabs(u) >= qr) / n,
-        ca.mmax((1 - inside) * index1),
-        ca.mmax(ca.fabs(xp)),
-        ca.sum2(phi) + ca.sum2(u) + ca.sum2(xp),
-    )
+    return [
+        k + 1,
+        sse + err * err,
+        ca.fmax(max_phi, phi),
+        ca.if_else(phi > max_phi, t, t_max_phi),
+        phi,
+        ca.fmax(max_abs_err, ca.fabs(err)),
+        sum_abs_du + ca.if_else(k > 0, ca.fabs(u - u_prev), 0),
+        u,
+        n_sat + (ca.fabs(u) >= qr),
+        ca.if_else(inside, last_out, k + 1),
+        ca.fmax(max_abs_xp, ca.fabs(xp)),
+        checksum + phi + u + xp,
+    ]
+
+
+def summary_finish(acc: Any) -> Any:
+    """Accumulators after the last sample -> the `SUMMARY` column (`last_out` is 1 + the last
+    sample index outside the window, 0 if none; `checksum` is non-finite if any sample was)."""
+    k, sse, max_phi, _, last_phi, max_abs_err, sum_abs_du, _, n_sat, last_out, max_abs_xp, checksum = acc
+    return ca.vertcat(ca.sqrt(sse / k), max_phi, last_phi, max_abs_err, sum_abs_du, n_sat / k, last_out,
+                      max_abs_xp, checksum)
 
 
 def metrics_from_summary(sc: Scenario, summary: NDArray[np.float64], t_ref_s: float | None) -> dict[str, Any]:

@@ -1,15 +1,19 @@
 """Compile CasADi functions to native code, cached on disk by a hash of the generated C source.
 
 Falls back to CasADi's virtual machine when no C compiler is available (or `TUNER_NO_COMPILE=1`).
+The compiler flags (`-march` by `arch_flags`) are part of the cache key, so machines with other CPUs
+sharing one cache directory never load each other's code.
 Cache directory: `$TUNER_CACHE_DIR`, else `$XDG_CACHE_HOME/barrel-tuner`, else `~/.cache/barrel-tuner`.
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import logging
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -25,6 +29,9 @@ log = logging.getLogger(__name__)
 # shared library instead of calling them through the PLT; -fno-math-errno lets sqrt compile to one
 # instruction. Neither changes a result (no -ffast-math: NaN and signed-zero semantics are kept).
 CFLAGS = ("-O2", "-fno-math-errno", "-fno-semantic-interposition", "-fPIC", "-shared")
+# x86-64-v3 (AVX2 + FMA) where this CPU has it: fused multiply-adds shorten the step's serial
+# chain (~10 % faster rollouts); results then differ from a non-FMA build in the last bits.
+X86_64_V3 = frozenset({"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave"})
 
 
 def cache_dir() -> Path:
@@ -40,13 +47,29 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
+@functools.lru_cache(maxsize=1)
+def arch_flags() -> tuple[str, ...]:
+    """`-march=...` for this machine: `$TUNER_MARCH` if set (`none`: no flag; else the value,
+    e.g. `native`), else `x86-64-v3` on an x86-64 Linux CPU that has all of its features."""
+    if march := os.environ.get("TUNER_MARCH"):
+        return () if march == "none" else (f"-march={march}",)
+    if platform.machine() not in ("x86_64", "AMD64"):
+        return ()
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ()
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
+    return ("-march=x86-64-v3",) if set(flags) >= X86_64_V3 else ()
+
+
 def compile_library(name: str, functions: list[ca.Function], opt: str = "-O2") -> Path | None:
     """Generate C for `functions`, compile it once per machine (cached by a hash of the source
     and flags) and return the shared library's path; None when no compiler is available."""
     cc = compiler()
     if cc is None:
         return None
-    flags = (opt, *CFLAGS[1:])
+    flags = (opt, *arch_flags(), *CFLAGS[1:])
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for f in functions:

@@ -21,7 +21,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.design import DesignModel
-from models.metrics import reference_entry_s, summary_expr
+from models.metrics import (
+    ACCUMULATORS,
+    SUMMARY,
+    reference_entry_s,
+    summary_finish,
+    summary_start,
+    summary_update,
+)
 from models.plant import PLANT_FIELDS, PlantStructure, plant_parameters, stage_times
 from models.reference import quintic_deg
 from models.scenario import Scenario
@@ -33,7 +40,7 @@ SIGNALS = ("rmse_deg", "max_deg", "final_deg")
 DEFAULT_SUBSTEPS = 2
 BATCH_THREADS = 2
 BLOCK = 8  # samples unrolled into one compiled SX block
-MAPACCUM_BASE = 25  # nesting base of the chains of blocks (fewer levels: fewer copies)
+MAPACCUM_BASE = 25
 
 
 def model_key(sc: Scenario, controller: str, substeps: int = DEFAULT_SUBSTEPS) -> ModelKey:
@@ -121,33 +128,38 @@ class CompiledModel:
         lim = ca.MX.sym("lim", 2)
         X0 = st.init(g, p, cols[5, 0])
         d = st.pre(g, p)
-        plan = _BlockPlan(st.fast, n)
-        X_starts, Y = plan.forward(X0, cols, d)
-        phi_d = cols[1, :] / p[PLANT_FIELDS.index("r")] * (180 / np.pi)
         rows = key.outputs
-        phi = Y[rows.index("phi_deg"), :]
-        summary = summary_expr(
-            phi, phi_d, Y[rows.index("u"), :], Y[rows.index("xp"), :],
-            p[PLANT_FIELDS.index("Qr")], lim[0], lim[1],
-        )
+        # The simulation: the loop state carries the summary accumulators (no trajectory pass).
+        acc_step = _accumulating(st.fast, rows)
+        r, qr = p[PLANT_FIELDS.index("r")], p[PLANT_FIELDS.index("Qr")]
+        da = ca.vertcat(d, 180 / np.pi / r, qr, lim[0], lim[1])
+        Xa0 = ca.vertcat(X0, *summary_start())
+        _, Y, Xa_end = _BlockPlan(acc_step, n).forward(Xa0, cols, da)
+        assert Y is not None
+        starts, _, Xa_end_only = _BlockPlan(acc_step, n, outputs=False).forward(Xa0, cols, da)
         args, names = [g, p, cols, lim], ["g", "p", "cols", "lim"]
+        summary = summary_finish(ca.vertsplit(Xa_end[X0.numel() :]))
         rollout = ca.Function("rollout", args, [summary, Y], names, ["summary", "Y"])
-        summary_fn = ca.Function("summary", args, [summary], names, ["summary"])
+        summary_only = summary_finish(ca.vertsplit(Xa_end_only[X0.numel() :]))
+        summary_fn = ca.Function("summary", args, [summary_only], names, ["summary"])
 
-        # Signals of the angle trajectory and their derivatives with respect to it (n x 3).
-        phi_s, phi_d_s = ca.MX.sym("phi", 1, n), ca.MX.sym("phi_d", 1, n)
-        sig = ca.vertcat(ca.sqrt(ca.sumsqr(phi_s - phi_d_s) / n), ca.mmax(phi_s), phi_s[n - 1])
-        sig_fn = ca.Function("sig", [phi_s, phi_d_s], [sig, ca.jacobian(sig, phi_s).T])
-        signals, phi_bar = sig_fn(phi, phi_d)
+        # The derivatives: the signals from the accumulators, and the adjoint of the plain loop
+        # from the states kept at every block start (their first nx rows), its cotangent seeds on
+        # the angle samples formed inside each block (see `_block_adjoint`).
+        nx = X0.numel()
+        acc = dict(zip(ACCUMULATORS, ca.vertsplit(Xa_end_only[nx:]), strict=True))
+        signals = summary_only[[SUMMARY.index(s) for s in SIGNALS]]
+        aux = ca.vertcat(1 / (n * signals[0]), acc["t_max_phi"], cols[0, n - 1], 180 / np.pi / r)
+        plan = _BlockPlan(st.fast, n)
         dX0_dg, dd_dg = ca.jacobian(X0, g), ca.jacobian(d, g)  # X0 and d carry the gains
 
-        def gain_derivative(seeds: ca.MX) -> ca.MX:
-            """`seeds` (n x k) on the angle samples -> the gain derivative (k x ng)."""
-            lam0, d_bar = plan.adjoint(X_starts, cols, seeds, d, rows.index("phi_deg"))
+        def gain_derivative(nsig: int) -> ca.MX:
+            """The derivative of the first `nsig` signals w.r.t. the gains (nsig x ng)."""
+            lam0, d_bar = plan.adjoint(starts[:nx, :], cols, d, aux, nsig, rows.index("phi_deg"))
             return d_bar.T @ dd_dg + lam0.T @ dX0_dg
 
-        jacobian = ca.Function("jacobian", args, [signals, gain_derivative(phi_bar)], names, ["signals", "J"])
-        grad = gain_derivative(phi_bar[:, 0]).T
+        jacobian = ca.Function("jacobian", args, [signals, gain_derivative(3)], names, ["signals", "J"])
+        grad = gain_derivative(1).T
         gradient = ca.Function("gradient", args, [signals[0], grad], names, ["rmse_deg", "grad"])
         name = f"loop_{key.controller}"
         # Simulation first (seconds to compile); the derivatives, whose code is several times
@@ -173,7 +185,7 @@ class CompiledModel:
 
     def _build_derivatives(self) -> _Derivatives:
         name, fns = self._deriv_functions
-        lib = compile_library(name, fns, "-O1")  # -O1: as fast as -O2 here (measured), half the compile time
+        lib = compile_library(name, fns)
         if lib is None:
             return _Derivatives(fns[0], fns[1], None, None)
         jac, grad = (ca.external(f.name(), str(lib)) for f in fns)
@@ -239,79 +251,112 @@ class CompiledModel:
 
 
 class _BlockPlan:
-    """The N samples as `m` blocks of `BLOCK` unrolled steps followed by one block of the rest."""
+    """The N samples as `m` blocks of `BLOCK` unrolled steps followed by one block of the rest.
+    With `outputs=False` the blocks return their final state only (no `Y` is formed or copied
+    through the levels of the `mapaccum`: a loop that folds what it needs into its state)."""
 
-    def __init__(self, fast: ca.Function, n: int) -> None:
-        self.fast, self.n = fast, n
+    def __init__(self, fast: ca.Function, n: int, outputs: bool = True) -> None:
+        self.fast, self.n, self.outputs = fast, n, outputs
         self.m, self.rest = divmod(n, BLOCK)
         self.split = self.m * BLOCK  # samples [0, split) in full blocks, [split, n) in the rest
-        self._full = _unrolled(fast, BLOCK) if self.m else None
-        self._last = _unrolled(fast, self.rest) if self.rest else None
+        self._full = _unrolled(fast, BLOCK, outputs) if self.m else None
+        self._last = _unrolled(fast, self.rest, outputs) if self.rest else None
 
-    def forward(self, X0: ca.MX, cols: ca.MX, d: ca.MX) -> tuple[ca.MX, ca.MX]:
-        """(state at the start of every block [nx x blocks], outputs Y [ny x n])."""
+    def forward(self, X0: ca.MX, cols: ca.MX, d: ca.MX) -> tuple[ca.MX, ca.MX | None, ca.MX]:
+        """(state at the start of every block [nx x blocks], outputs Y [ny x n] or None, final state)."""
         starts, parts, x = [X0], [], X0
         if self._full is not None:
             loop = self._full.mapaccum("loop", self.m, {"base": MAPACCUM_BASE})
-            ends, Yf = loop(X0, cols[:, : self.split], d)
-            parts.append(Yf)
+            ends, *Yf = loop.call([X0, cols[:, : self.split], d])
+            parts += Yf
             starts.append(ends)
             x = ends[:, self.m - 1]
         if self._last is not None:
-            _, Yr = self._last(x, cols[:, self.split :], d)
-            parts.append(Yr)
-        return ca.horzcat(*starts)[:, : self.m + (self.rest > 0)], ca.horzcat(*parts)
+            x, *Yr = self._last.call([x, cols[:, self.split :], d])
+            parts += Yr
+        Y = ca.horzcat(*parts) if self.outputs else None
+        return ca.horzcat(*starts)[:, : self.m + (self.rest > 0)], Y, x
 
-    def adjoint(self, starts: ca.MX, cols: ca.MX, seeds: ca.MX, d: ca.MX, row: int) -> tuple[ca.MX, ca.MX]:
-        """Adjoint of the loop for `seeds` (n x k) on output row `row`: (dL/dX0 [nx x k], dL/dd [nd x k])."""
-        k = seeds.size2()
+    def adjoint(
+        self, starts: ca.MX, cols: ca.MX, d: ca.MX, aux: ca.MX, nsig: int, row: int
+    ) -> tuple[ca.MX, ca.MX]:
+        """Adjoint of the loop for the first `nsig` signals of `_block_adjoint` on output row `row`
+        (`starts`: the state at every block start): (dL/dX0 [nx x nsig], dL/dd [nd x nsig])."""
         nx = self.fast.size1_in(0)
-        lam = ca.MX.zeros(nx, k)
-        d_bar = ca.MX.zeros(self.fast.size1_in(2), k)
-        sc = ca.vertcat(cols, seeds.T)  # (ncol + k) x n
+        lam = ca.MX.zeros(nx, nsig)
+        d_bar = ca.MX.zeros(self.fast.size1_in(2), nsig)
         if self._last is not None:
-            adj = _block_adjoint(self.fast, self.rest, k, row)
-            lam, db = adj(lam, starts[:, self.m], sc[:, self.split :], d)
+            adj = _block_adjoint(self.fast, self.rest, nsig, row)
+            lam, db = adj(lam, starts[:, self.m], cols[:, self.split :], d, aux)
             d_bar = d_bar + db
         if self._full is not None:
-            adj = _block_adjoint(self.fast, BLOCK, k, row)
+            adj = _block_adjoint(self.fast, BLOCK, nsig, row)
             back = list(range(self.m - 1, -1, -1))
-            sc_blocks = ca.reshape(sc[:, : self.split], sc.size1() * BLOCK, self.m)[:, back]
-            sc_back = ca.reshape(sc_blocks, sc.size1(), self.split)
-            lams, dbs = adj.mapaccum("adjoint", self.m, {"base": MAPACCUM_BASE})(lam, starts[:, back], sc_back, d)
-            lam = lams[:, (self.m - 1) * k :]
+            nc = cols.size1()
+            cols_back = ca.reshape(ca.reshape(cols[:, : self.split], nc * BLOCK, self.m)[:, back], nc, self.split)
+            loop = adj.mapaccum("adjoint", self.m, {"base": MAPACCUM_BASE})
+            lams, dbs = loop(lam, starts[:, back], cols_back, d, aux)
+            lam = lams[:, (self.m - 1) * nsig :]
             nd = d_bar.size1()
-            d_bar = d_bar + ca.reshape(ca.sum2(ca.reshape(dbs, nd * k, self.m)), nd, k)
+            d_bar = d_bar + ca.reshape(ca.sum2(ca.reshape(dbs, nd * nsig, self.m)), nd, nsig)
         return lam, d_bar
 
 
-def _unrolled(fast: ca.Function, k: int) -> ca.Function:
-    """`k` samples of `fast` as one SX function: (X, cols[ncol x k], d) -> (X_k, Y[ny x k])."""
+def _accumulating(fast: ca.Function, rows: tuple[str, ...]) -> ca.Function:
+    """`fast` with the summary accumulators appended to its state:
+    `([X; acc], col, [d; 180/(pi r), Qr, low, high]) -> ([X_next; acc_next], y)`."""
+    nx, nd, na = fast.size1_in(0), fast.size1_in(2), len(ACCUMULATORS)
+    Xa, col, da = ca.SX.sym("Xa", nx + na), ca.SX.sym("col", fast.size1_in(1)), ca.SX.sym("da", nd + 4)
+    X_next, y = fast(Xa[:nx], col, da[:nd])
+    to_deg, qr, low, high = ca.vertsplit(da[nd:])
+    acc = summary_update(
+        ca.vertsplit(Xa[nx:]), col[0], y[rows.index("phi_deg")], col[1] * to_deg, y[rows.index("u")], y[rows.index("xp")],
+        qr, low, high,
+    )
+    return ca.Function("acc_step", [Xa, col, da], [ca.vertcat(X_next, *acc), y], ["Xa", "col", "da"], ["Xa_next", "y"])
+
+
+def _unrolled(fast: ca.Function, k: int, outputs: bool = True) -> ca.Function:
+    """`k` samples of `fast` as one SX function: (X, cols[ncol x k], d) -> (X_k, Y[ny x k]),
+    or -> X_k alone without `outputs`."""
     X, cols, d = ca.SX.sym("X", fast.size1_in(0)), ca.SX.sym("cols", fast.size1_in(1), k), ca.SX.sym("d", fast.size1_in(2))
     x, ys = X, []
     for j in range(k):
         x, y = fast(x, cols[:, j], d)
         ys.append(y)
+    if not outputs:
+        return ca.Function(f"state_block{k}", [X, cols, d], [x], ["X", "cols", "d"], ["X_end"])
     return ca.Function(f"block{k}", [X, cols, d], [x, ca.horzcat(*ys)], ["X", "cols", "d"], ["X_end", "Y"])
 
 
 def _block_adjoint(fast: ca.Function, k: int, nsig: int, row: int) -> ca.Function:
-    """Reverse mode of `k` unrolled samples for `nsig` seeds on output row `row`:
-    `(lam[nx x nsig], X, [cols; seeds][(ncol + nsig) x k], d) -> (lam_start, d_bar[nd x nsig])`,
-    `lam` the adjoint of the block's final state, `seeds` those of its `k` output samples."""
+    """Reverse mode of `k` unrolled samples for the first `nsig` of the signals
+    (rmse_deg, max_deg, final_deg) of output row `row` (the angle [deg]):
+    `(lam[nx x nsig], X, cols[ncol x k], d, aux) -> (lam_start, d_bar[nd x nsig])`, `lam` the
+    adjoint of the block's final state, `aux = (1/(n rmse), t at the max angle, t of the last
+    sample, 180/(pi r))`. The seeds on the block's angle samples are those of the signals:
+    `(phi - phi_d)/(n rmse)`, 1 at the max, 1 at the last sample: the gradients of the local terms
+    `(phi - phi_d)^2 / (2 n rmse)`, `phi [t == t_max]` and `phi [t == t_last]` (the aux values are
+    cotangents, not differentiated)."""
     block = _unrolled(fast, k)
     X, cols, d = block.sx_in()
+    aux = ca.SX.sym("aux", 4)
+    c_rmse, t_max, t_last, to_deg = ca.vertsplit(aux)
     X_end, Y = block(X, cols, d)
+    phi, t = Y[row, :], cols[0, :]
+    local = [
+        0.5 * c_rmse * ca.sumsqr(phi - cols[1, :] * to_deg),
+        ca.sum2(phi * (t == t_max)),
+        ca.sum2(phi * (t == t_last)),
+    ]
     lam = ca.SX.sym("lam", X.numel(), nsig)
-    seeds = ca.SX.sym("seeds", nsig, k)
-    out = ca.vertcat(X_end, ca.vec(Y[row, :]))
     wrt = ca.vertcat(X, d)
-    bars = [ca.jtimes(out, wrt, ca.vertcat(lam[:, j], seeds[j, :].T), True) for j in range(nsig)]
+    bars = [ca.jtimes(ca.vertcat(X_end, local[j]), wrt, ca.vertcat(lam[:, j], 1), True) for j in range(nsig)]
     bar = ca.cse(ca.horzcat(*bars))
     nx = X.numel()
     return ca.Function(
-        f"adjoint{k}x{nsig}", [lam, X, ca.vertcat(cols, seeds), d], [bar[:nx, :], bar[nx:, :]],
-        ["lam", "X", "cols_seeds", "d"], ["lam_start", "d_bar"],
+        f"adjoint{k}x{nsig}", [lam, X, cols, d, aux], [bar[:nx, :], bar[nx:, :]],
+        ["lam", "X", "cols", "d", "aux"], ["lam_start", "d_bar"],
     )
 
 

@@ -118,9 +118,6 @@ def build_step(key: ModelKey) -> Step:
     return Step(step, fast, pre, init)
 
 
-_UNARY = {ca.OP_NEG, ca.OP_EXP, ca.OP_SQRT, ca.OP_TWICE, ca.OP_COS, ca.OP_SIN, ca.OP_FLOOR, ca.OP_FABS, ca.OP_SIGN}
-
-
 def hoist_parameters(f: ca.Function, n_varying: int) -> tuple[ca.Function, ca.Function]:
     """Split an SX function whose first `n_varying` inputs vary per call and whose other inputs
     (`data`) are fixed over a loop into `fast(varying..., d) -> outputs` and `pre(data...) -> d`.
@@ -158,13 +155,13 @@ def hoist_parameters(f: ca.Function, n_varying: int) -> tuple[ca.Function, ca.Fu
             outs[o[0]][o[1]] = symbol(value[i[0]]) if is_data[i[0]] else value[i[0]]
         elif all(is_data[j] for j in i):  # data-only: build as is, hoisted where first used
             args = [value[j] for j in i]
-            value[o[0]] = ca.SX.unary(op, args[0]) if op in _UNARY else ca.SX.binary(op, *args)
+            value[o[0]] = ca.SX.unary(op, args[0]) if len(i) == 1 else ca.SX.binary(op, *args)
             is_data[o[0]] = True
         else:
             args = [symbol(value[j]) if is_data[j] else value[j] for j in i]
             if op == ca.OP_DIV and is_data[i[1]]:
                 value[o[0]] = args[0] * symbol(value[i[1]], reciprocal=True)
-            elif op in _UNARY:
+            elif len(i) == 1:
                 value[o[0]] = ca.SX.unary(op, args[0])
             else:
                 value[o[0]] = ca.SX.binary(op, *args)

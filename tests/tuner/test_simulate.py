@@ -62,3 +62,18 @@ def test_virtual_machine_fallback_without_a_compiler():
     vm = json.loads(r.stdout)["metrics"]
     native = tuner.simulate("paper-ideal", tuner.PAPER_EXPERIMENT_GAINS).metrics
     assert vm == pytest.approx(native, rel=1e-9)
+
+
+def test_metrics_folded_in_the_loop_match_the_trajectories():
+    r = tuner.simulate("paper-30m", tuner.PAPER_EXPERIMENT_GAINS)
+    err = r.phi_deg - r.signals["phi_d_deg"]
+    m = r.metrics
+    assert m["rmse_deg"] == pytest.approx(np.sqrt(np.mean(err**2)), rel=1e-9)
+    assert m["max_deg"] == pytest.approx(r.phi_deg.max(), abs=1e-12)
+    assert m["max_abs_err_deg"] == pytest.approx(np.abs(err).max(), abs=1e-12)
+    assert m["u_tv"] == pytest.approx(np.abs(np.diff(r.u)).sum(), rel=1e-9)
+    summary_only = tuner.simulate_many("paper-30m", [tuner.PAPER_EXPERIMENT_GAINS])[0]
+    assert summary_only == pytest.approx(m, rel=1e-12)
+    g = tuner.gradient("paper-30m", tuner.PAPER_EXPERIMENT_GAINS)
+    assert g.signals["rmse_deg"] == pytest.approx(m["rmse_deg"], rel=1e-12)
+    assert g.signals["max_deg"] == pytest.approx(m["max_deg"], rel=1e-12)
