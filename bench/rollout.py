@@ -2,13 +2,17 @@
 
 Times, in one run on this machine: one compiled rollout (with and without trajectories), one
 exact gradient of rmse_deg (the optimiser's objective) and one exact Jacobian of (rmse, max
-angle, final angle) w.r.t. all gains, batch throughput on 1 and 2
-threads, and the same model as four per-sample loops with the controller held per sample:
-a straightforward NumPy-array loop (bench/numpy_loop.py: array state, array RHS, array RK4 with
-the same substep count) and the same RHS under scipy `solve_ivp`, and the independent
-pure-Python scalar loop (tests/reference_model.py, `math` on floats, same RK4) and its
-`solve_ivp` variant. Prints the ratios, and each comparator's rmse_deg next to the compiled
-one's (they simulate the same model). Run: `.venv/bin/python -m bench.rollout [--repeat N]`.
+angle, final angle) w.r.t. all gains, batch throughput on 1 and 2 threads, and the same model as
+per-sample loops with the controller held per sample: the straightforward NumPy loop of the
+issue (bench/numpy_loop.py: array state, NumPy RHS, array RK4 with the same substep count) and
+the same RHS under scipy `solve_ivp`, which carry the targets; and, for comparison, the
+independent pure-Python scalar loop (tests/reference_model.py, `math` on floats, same RK4; faster
+than the NumPy one) and its `solve_ivp` variant. Each comparator's rmse_deg is printed next to
+the compiled one's (they simulate the same model).
+
+This machine's speed drifts by +-25 % over minutes (a shared VM), so every ratio is measured in
+pairs: the compiled rollout is timed right before and after each comparator call (`paired`) and
+the ratio is the median over rounds. Run: `.venv/bin/python -m bench.rollout [--rounds N]`.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import argparse
 import statistics
 import time
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import TypeVar
 
 import numpy as np
 
@@ -48,16 +52,30 @@ def best_of(fn: Callable[[], object], repeat: int) -> float:
     return best_of_with_result(fn, repeat)[0]
 
 
-def median_of_3(fn: Callable[[], dict[str, Any]]) -> tuple[float, dict[str, Any]]:
-    """Median over 3 rounds of (warm-up + 1 timed call): for the slow per-sample loops."""
-    runs = [best_of_with_result(fn, 1) for _ in range(3)]
-    return statistics.median(t for t, _ in runs), runs[-1][1]
+def paired(slow: Callable[[], R], fast: Callable[[], object], rounds: int) -> tuple[float, float, R]:
+    """Side by side on this noisy, shared machine: after a warm-up call of each, `rounds` times
+    (best of 20 `fast` calls, one `slow` call, best of 20 `fast` calls); returns the median
+    `slow` time, the median over rounds of slow / fast (the faster of the two `fast` bests
+    around it: both measured within a couple of seconds), and the last `slow` result."""
+    result = slow()
+    fast()
+    times, ratios = [], []
+    for _ in range(rounds):
+        before = best_of(fast, 20)
+        t0 = time.perf_counter()
+        result = slow()
+        t = time.perf_counter() - t0
+        base = min(before, best_of(fast, 20))
+        times.append(t)
+        ratios.append(t / base)
+    return statistics.median(times), statistics.median(ratios), result
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=20)
     ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--rounds", type=int, default=3, help="paired rounds per per-sample comparator")
     args = ap.parse_args()
 
     sc = preset("paper-30m")
@@ -67,33 +85,38 @@ def main() -> None:
     g = gain_vector("absmc", gains)
     G = np.column_stack([g * (1 + 0.01 * k) for k in range(args.batch)])
 
+    def rollout() -> object:
+        return m.summary_of(g, i)  # the direct native call: the tuner's path
+
     t_roll, (summary, _) = best_of_with_result(lambda: m.rollout(g, i.p, i.cols, i.lim), args.repeat)
-    t_sum = best_of(lambda: m.summary_of(g, i), args.repeat)  # direct native call: the tuner's path
-    t_grad = best_of(lambda: m.gradient_of(g, i), max(3, args.repeat // 4))
-    t_jac = best_of(lambda: m.jacobian_of(g, i), max(3, args.repeat // 4))
+    t_sum = best_of(rollout, args.repeat)
+    t_grad, r_grad, _ = paired(lambda: m.gradient_of(g, i), rollout, max(5, args.repeat // 2))
+    t_jac, r_jac, _ = paired(lambda: m.jacobian_of(g, i), rollout, max(5, args.repeat // 4))
     t_b1 = best_of(lambda: m.summaries(G, i, threads=1), 3) / args.batch
     t_b2 = best_of(lambda: m.summaries(G, i, threads=2), 3) / args.batch
     doc = sc.document()
-    t_arr, r_arr = median_of_3(lambda: simulate_numpy(doc, gains, substeps=DEFAULT_SUBSTEPS))
-    t_arr_ivp, r_arr_ivp = best_of_with_result(lambda: simulate_numpy(doc, gains, integrator="solve_ivp"), 1)
-    t_np, r_np = median_of_3(lambda: simulate_reference(doc, gains, substeps=DEFAULT_SUBSTEPS))
-    t_ivp, r_ivp = best_of_with_result(lambda: simulate_reference(doc, gains, integrator="solve_ivp"), 1)
+    k = args.rounds
+    t_arr, q_arr, r_arr = paired(lambda: simulate_numpy(doc, gains, substeps=DEFAULT_SUBSTEPS), rollout, k)
+    t_arr_ivp, q_arr_ivp, r_arr_ivp = paired(lambda: simulate_numpy(doc, gains, integrator="solve_ivp"), rollout, k)
+    t_np, q_np, r_np = paired(lambda: simulate_reference(doc, gains, substeps=DEFAULT_SUBSTEPS), rollout, k)
+    t_ivp, q_ivp, r_ivp = paired(lambda: simulate_reference(doc, gains, integrator="solve_ivp"), rollout, k)
     rmse_c = float(summary[SUMMARY.index("rmse_deg")])
 
-    def slower(t: float, target: int) -> str:
-        return f"{t / t_sum:.0f}x slower than one compiled rollout (target >= {target})"
+    def slower(q: float, target: int | None) -> str:
+        return f"{q:.0f}x slower than one compiled rollout" + (f" (target >= {target})" if target else "")
 
     rows: list[tuple[str, float, str, float | None]] = [
         ("compiled rollout -> metrics (native call)", t_sum, "the base of the ratios", rmse_c),
         ("compiled rollout + trajectories (CasADi call)", t_roll, "", rmse_c),
-        ("exact gradient, d rmse / d 11 gains", t_grad, f"{t_grad / t_sum:.2f}x one rollout (target <= 4)", None),
-        ("exact Jacobian, 3 signals x 11 gains", t_jac, f"{t_jac / t_sum:.2f}x one rollout", None),
+        ("exact gradient, d rmse / d 11 gains", t_grad, f"{r_grad:.2f}x one rollout (target <= 4)", None),
+        ("exact Jacobian, 3 signals x 11 gains", t_jac, f"{r_jac:.2f}x one rollout", None),
         ("batch, 1 thread, per rollout", t_b1, "", None),
         ("batch, 2 threads, per rollout", t_b2, f"throughput {t_b1 / t_b2:.2f}x single-core (target >= 1.6)", None),
-        ("NumPy-array per-sample loop (bench/numpy_loop.py)", t_arr, slower(t_arr, 300), r_arr["metrics"]["rmse_deg"]),
-        ("scipy solve_ivp, NumPy-array RHS", t_arr_ivp, slower(t_arr_ivp, 1000), r_arr_ivp["metrics"]["rmse_deg"]),
-        ("pure-Python scalar loop (tests/reference_model.py)", t_np, slower(t_np, 300), r_np["metrics"]["rmse_deg"]),
-        ("scipy solve_ivp, pure-Python scalar RHS", t_ivp, slower(t_ivp, 1000), r_ivp["metrics"]["rmse_deg"]),
+        ("NumPy per-sample loop (bench/numpy_loop.py)", t_arr, slower(q_arr, 300), r_arr["metrics"]["rmse_deg"]),
+        ("scipy solve_ivp, NumPy RHS (bench/numpy_loop.py)", t_arr_ivp, slower(q_arr_ivp, 1000),
+         r_arr_ivp["metrics"]["rmse_deg"]),
+        ("pure-Python scalar loop (tests/reference_model.py)", t_np, slower(q_np, None) + " (no target: not NumPy)", r_np["metrics"]["rmse_deg"]),
+        ("scipy solve_ivp, pure-Python scalar RHS", t_ivp, slower(q_ivp, None) + " (no target)", r_ivp["metrics"]["rmse_deg"]),
     ]
     print(f"paper-30m, experimental gains, {sc.n_samples + 1} samples, RK4 substeps {DEFAULT_SUBSTEPS}")
     print(f"{'what':<52} {'time':>12}  {'rmse_deg':>12} {'vs compiled':>11}  ratio")

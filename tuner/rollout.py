@@ -152,11 +152,14 @@ class CompiledModel:
         aux = ca.vertcat(1 / (n * signals[0]), acc["t_max_phi"], cols[0, n - 1], 180 / np.pi / r)
         plan = _BlockPlan(st.fast, n)
         dX0_dg, dd_dg = ca.jacobian(X0, g), ca.jacobian(d, g)  # X0 and d carry the gains
+        # Only the entries of d that depend on the gains need adjoints (15 of 44 for the ABSMC):
+        # the reverse sweep skips the accumulation into plant-parameter entries.
+        d_rows = sorted(set(dd_dg.sparsity().row()))
 
         def gain_derivative(nsig: int) -> ca.MX:
             """The derivative of the first `nsig` signals w.r.t. the gains (nsig x ng)."""
-            lam0, d_bar = plan.adjoint(starts[:nx, :], cols, d, aux, nsig, rows.index("phi_deg"))
-            return d_bar.T @ dd_dg + lam0.T @ dX0_dg
+            lam0, d_bar = plan.adjoint(starts[:nx, :], cols, d, aux, nsig, rows.index("phi_deg"), d_rows)
+            return d_bar.T @ dd_dg[d_rows, :] + lam0.T @ dX0_dg
 
         jacobian = ca.Function("jacobian", args, [signals, gain_derivative(3)], names, ["signals", "J"])
         grad = gain_derivative(1).T
@@ -278,19 +281,19 @@ class _BlockPlan:
         return ca.horzcat(*starts)[:, : self.m + (self.rest > 0)], Y, x
 
     def adjoint(
-        self, starts: ca.MX, cols: ca.MX, d: ca.MX, aux: ca.MX, nsig: int, row: int
+        self, starts: ca.MX, cols: ca.MX, d: ca.MX, aux: ca.MX, nsig: int, row: int, d_rows: list[int]
     ) -> tuple[ca.MX, ca.MX]:
         """Adjoint of the loop for the first `nsig` signals of `_block_adjoint` on output row `row`
-        (`starts`: the state at every block start): (dL/dX0 [nx x nsig], dL/dd [nd x nsig])."""
+        (`starts`: the state at every block start): (dL/dX0 [nx x nsig], dL/dd[d_rows] [len x nsig])."""
         nx = self.fast.size1_in(0)
         lam = ca.MX.zeros(nx, nsig)
-        d_bar = ca.MX.zeros(self.fast.size1_in(2), nsig)
+        d_bar = ca.MX.zeros(len(d_rows), nsig)
         if self._last is not None:
-            adj = _block_adjoint(self.fast, self.rest, nsig, row)
+            adj = _block_adjoint(self.fast, self.rest, nsig, row, d_rows)
             lam, db = adj(lam, starts[:, self.m], cols[:, self.split :], d, aux)
             d_bar = d_bar + db
         if self._full is not None:
-            adj = _block_adjoint(self.fast, BLOCK, nsig, row)
+            adj = _block_adjoint(self.fast, BLOCK, nsig, row, d_rows)
             back = list(range(self.m - 1, -1, -1))
             nc = cols.size1()
             cols_back = ca.reshape(ca.reshape(cols[:, : self.split], nc * BLOCK, self.m)[:, back], nc, self.split)
@@ -329,10 +332,11 @@ def _unrolled(fast: ca.Function, k: int, outputs: bool = True) -> ca.Function:
     return ca.Function(f"block{k}", [X, cols, d], [x, ca.horzcat(*ys)], ["X", "cols", "d"], ["X_end", "Y"])
 
 
-def _block_adjoint(fast: ca.Function, k: int, nsig: int, row: int) -> ca.Function:
+def _block_adjoint(fast: ca.Function, k: int, nsig: int, row: int, d_rows: list[int]) -> ca.Function:
     """Reverse mode of `k` unrolled samples for the first `nsig` of the signals
     (rmse_deg, max_deg, final_deg) of output row `row` (the angle [deg]):
-    `(lam[nx x nsig], X, cols[ncol x k], d, aux) -> (lam_start, d_bar[nd x nsig])`, `lam` the
+    `(lam[nx x nsig], X, cols[ncol x k], d, aux) -> (lam_start, d_bar[len(d_rows) x nsig])`, the
+    adjoints of the state and of the entries `d_rows` of d; `lam` the
     adjoint of the block's final state, `aux = (1/(n rmse), t at the max angle, t of the last
     sample, 180/(pi r))`. The seeds on the block's angle samples are those of the signals:
     `(phi - phi_d)/(n rmse)`, 1 at the max, 1 at the last sample: the gradients of the local terms
@@ -350,7 +354,7 @@ def _block_adjoint(fast: ca.Function, k: int, nsig: int, row: int) -> ca.Functio
         ca.sum2(phi * (t == t_last)),
     ]
     lam = ca.SX.sym("lam", X.numel(), nsig)
-    wrt = ca.vertcat(X, d)
+    wrt = ca.vertcat(X, d[d_rows])
     bars = [ca.jtimes(ca.vertcat(X_end, local[j]), wrt, ca.vertcat(lam[:, j], 1), True) for j in range(nsig)]
     bar = ca.cse(ca.horzcat(*bars))
     nx = X.numel()
