@@ -18,6 +18,7 @@ the ratio is the median over rounds. Run: `.venv/bin/python -m bench.rollout [--
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import time
 from collections.abc import Callable
@@ -52,20 +53,25 @@ def best_of(fn: Callable[[], object], repeat: int) -> float:
     return best_of_with_result(fn, repeat)[0]
 
 
-def paired(slow: Callable[[], R], fast: Callable[[], object], rounds: int) -> tuple[float, float, R]:
+def paired(
+    slow: Callable[[], R], fast: Callable[[], object], rounds: int, slow_repeat: int = 1, fast_repeat: int = 20
+) -> tuple[float, float, R]:
     """Side by side on this noisy, shared machine: after a warm-up call of each, `rounds` times
-    (best of 20 `fast` calls, one `slow` call, best of 20 `fast` calls); returns the median
-    `slow` time, the median over rounds of slow / fast (the faster of the two `fast` bests
-    around it: both measured within a couple of seconds), and the last `slow` result."""
+    (best of `fast_repeat` `fast` calls, best of `slow_repeat` `slow` calls, best of
+    `fast_repeat` `fast` calls); returns the median `slow` time, the median over rounds of
+    slow / fast (the faster of the two `fast` bests around it: all measured within a couple of
+    seconds), and the last `slow` result."""
     result = slow()
     fast()
     times, ratios = [], []
     for _ in range(rounds):
-        before = best_of(fast, 20)
-        t0 = time.perf_counter()
-        result = slow()
-        t = time.perf_counter() - t0
-        base = min(before, best_of(fast, 20))
+        before = best_of(fast, fast_repeat)
+        t = math.inf
+        for _ in range(slow_repeat):
+            t0 = time.perf_counter()
+            result = slow()
+            t = min(t, time.perf_counter() - t0)
+        base = min(before, best_of(fast, fast_repeat))
         times.append(t)
         ratios.append(t / base)
     return statistics.median(times), statistics.median(ratios), result
@@ -90,10 +96,13 @@ def main() -> None:
 
     t_roll, (summary, _) = best_of_with_result(lambda: m.rollout(g, i.p, i.cols, i.lim), args.repeat)
     t_sum = best_of(rollout, args.repeat)
-    t_grad, r_grad, _ = paired(lambda: m.gradient_of(g, i), rollout, max(5, args.repeat // 2))
-    t_jac, r_jac, _ = paired(lambda: m.jacobian_of(g, i), rollout, max(5, args.repeat // 4))
-    t_b1 = best_of(lambda: m.summaries(G, i, threads=1), 3) / args.batch
-    t_b2 = best_of(lambda: m.summaries(G, i, threads=2), 3) / args.batch
+    t_grad, r_grad, _ = paired(lambda: m.gradient_of(g, i), rollout, 5, slow_repeat=5)
+    t_jac, r_jac, _ = paired(lambda: m.jacobian_of(g, i), rollout, 5, slow_repeat=5)
+    # 2 threads against 1 thread, paired the same way: throughput = 1 / median(t_2 / t_1).
+    t_b2, q_batch, _ = paired(lambda: m.summaries(G, i, threads=2), lambda: m.summaries(G, i, threads=1), 5, 3, 3)
+    r_batch = 1 / q_batch
+    t_b2 /= args.batch
+    t_b1 = t_b2 * r_batch
     doc = sc.document()
     k = args.rounds
     t_arr, q_arr, r_arr = paired(lambda: simulate_numpy(doc, gains, substeps=DEFAULT_SUBSTEPS), rollout, k)
@@ -111,7 +120,7 @@ def main() -> None:
         ("exact gradient, d rmse / d 11 gains", t_grad, f"{r_grad:.2f}x one rollout (target <= 4)", None),
         ("exact Jacobian, 3 signals x 11 gains", t_jac, f"{r_jac:.2f}x one rollout", None),
         ("batch, 1 thread, per rollout", t_b1, "", None),
-        ("batch, 2 threads, per rollout", t_b2, f"throughput {t_b1 / t_b2:.2f}x single-core (target >= 1.6)", None),
+        ("batch, 2 threads, per rollout", t_b2, f"throughput {r_batch:.2f}x single-core (target >= 1.6)", None),
         ("NumPy per-sample loop (bench/numpy_loop.py)", t_arr, slower(q_arr, 300), r_arr["metrics"]["rmse_deg"]),
         ("scipy solve_ivp, NumPy RHS (bench/numpy_loop.py)", t_arr_ivp, slower(q_arr_ivp, 1000),
          r_arr_ivp["metrics"]["rmse_deg"]),
