@@ -39,3 +39,24 @@ def test_gradient_signals_match_the_simulation():
     assert gr.signals["rmse_deg"] == pytest.approx(r.metrics["rmse_deg"], rel=1e-12)
     assert gr.signals["max_deg"] == pytest.approx(r.metrics["max_deg"], rel=1e-12)
     assert gr.signals["final_deg"] == pytest.approx(r.metrics["final_err_deg"] + 95, rel=1e-12)
+
+
+@pytest.mark.parametrize("controller", ["smc_dob", "smc", "pi"])
+def test_baseline_controllers_gradients_match_central_differences(controller):
+    from tuner.gains import DEFAULT_GAINS
+
+    sc = preset("paper-ideal")
+    gains = DEFAULT_GAINS[controller]
+    exact = tuner.gradient(sc, gains, controller)
+    row = exact.jacobian["rmse_deg"]
+    scale = max(abs(v) for v in row.values())
+    checked = 0
+    for g, v in row.items():
+        if g not in gains or abs(v) < 1e-3 * scale:
+            continue
+        h = 1e-4 * abs(gains[g])
+        up = tuner.gradient(sc, dict(gains, **{g: gains[g] + h}), controller).signals["rmse_deg"]
+        down = tuner.gradient(sc, dict(gains, **{g: gains[g] - h}), controller).signals["rmse_deg"]
+        assert abs((up - down) / (2 * h) - v) <= 1e-4 * abs(v), (g, v)
+        checked += 1
+    assert checked >= 2
