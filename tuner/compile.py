@@ -63,6 +63,13 @@ def arch_flags() -> tuple[str, ...]:
     return ("-march=x86-64-v3",) if set(flags) >= X86_64_V3 else ()
 
 
+def code_flavour() -> str:
+    """How models run here, for provenance: the compiler flags (the last bits of the results
+    depend on them, e.g. FMA) or `casadi-vm`."""
+    cc = compiler()
+    return "casadi-vm" if cc is None else " ".join((Path(cc).name, "-O2", *arch_flags(), *CFLAGS[1:3]))
+
+
 def compile_library(name: str, functions: list[ca.Function], opt: str = "-O2") -> Path | None:
     """Generate C for `functions`, compile it once per machine (cached by a hash of the source
     and flags) and return the shared library's path; None when no compiler is available."""

@@ -14,6 +14,7 @@ from typing import Any
 from models.certificate import certify
 from models.design import DesignModel
 from models.scenario import Scenario
+from tuner.compile import code_flavour
 
 SCHEMA = "gainset/v1"
 UNITS = {"position": "m", "velocity": "m/s", "pressure": "MPa", "flow": "m^3/s", "angle": "deg", "time": "s"}
@@ -30,6 +31,7 @@ def software_versions() -> dict[str, str]:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             out[pkg] = "unknown"
+    out["model_code"] = code_flavour()
     return out
 
 
