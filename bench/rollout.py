@@ -96,10 +96,10 @@ def main() -> None:
 
     t_roll, (summary, _) = best_of_with_result(lambda: m.rollout(g, i.p, i.cols, i.lim), args.repeat)
     t_sum = best_of(rollout, args.repeat)
-    t_grad, r_grad, _ = paired(lambda: m.gradient_of(g, i), rollout, 5, slow_repeat=5)
+    t_grad, r_grad, _ = paired(lambda: m.gradient_of(g, i), rollout, 7, slow_repeat=5)
     t_jac, r_jac, _ = paired(lambda: m.jacobian_of(g, i), rollout, 5, slow_repeat=5)
     # 2 threads against 1 thread, paired the same way: throughput = 1 / median(t_2 / t_1).
-    t_b2, q_batch, _ = paired(lambda: m.summaries(G, i, threads=2), lambda: m.summaries(G, i, threads=1), 5, 3, 3)
+    t_b2, q_batch, _ = paired(lambda: m.summaries(G, i, threads=2), lambda: m.summaries(G, i, threads=1), 11, 3, 3)
     r_batch = 1 / q_batch
     t_b2 /= args.batch
     t_b1 = t_b2 * r_batch
