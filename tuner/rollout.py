@@ -107,14 +107,16 @@ class CompiledModel:
     The loop runs `fast` (the sample step with its gain/parameter-only part `d = pre(g, p)`
     computed once, see `tuner.steps`) over blocks of `BLOCK` samples unrolled into one SX
     function, chained by `mapaccum` over the blocks: no per-sample copies of g, p or of the
-    state, and no per-sample call.
+    state, and no per-sample call. The loop state carries the metric accumulators of
+    `models.metrics` (`summary` forms no trajectory at all).
 
     Gradients use a hand-rolled discrete adjoint: the forward loop keeps the state at every block
     boundary; then each block's vector-Jacobian product (SX reverse mode of the unrolled block:
-    its forward intermediates are computed once and reused by the backward sweep) runs backwards
-    in time in a second `mapaccum`. That is exact (the same arithmetic as CasADi's reverse mode)
-    and costs a small multiple of one rollout, where differentiating through `mapaccum` directly
-    costs ~10x. The gain derivative is accumulated on `d` and mapped to `g` once at the end.
+    its forward intermediates are computed once and reused by the backward sweep, the seeds of
+    the signals formed in the block from its angle samples) runs backwards in time in a second
+    `mapaccum`. That is exact (the same arithmetic as CasADi's reverse mode) and costs ~3.5
+    rollouts, where differentiating through `mapaccum` directly costs ~10x. The gain derivative
+    is accumulated on the gain-dependent entries of `d` and mapped to `g` once at the end.
     """
 
     def __init__(self, key: ModelKey) -> None:
