@@ -15,37 +15,37 @@ import casadi as ca
 
 from models.scenario import Load
 
-LoadFn = Callable[[Any, Any, Any, Any, Sequence[Any]], Any]
+LoadFn = Callable[[Any, Any, Any, Any, Sequence[Any], Any], Any]
 
 
-def _gravity(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+def _gravity(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any], scale: Any) -> Any:
     mass, cg, g = p
-    return mass * g * cg * ca.cos(phi) / r
+    return (scale * mass * g * cg / r) * ca.cos(phi)
 
 
-def _drag(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+def _drag(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any], scale: Any) -> Any:
     (k,) = p
-    return k * dphi * ca.fabs(dphi) / r
+    return (scale * k / r) * (dphi * ca.fabs(dphi))
 
 
-def _decaying(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+def _decaying(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any], scale: Any) -> Any:
     f0, tc = p
-    return f0 * ca.exp(-t / tc)
+    return (scale * f0) * ca.exp(-t / tc)
 
 
-def _sine(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+def _sine(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any], scale: Any) -> Any:
     amp, freq, phase = p
-    return amp * ca.sin(2 * ca.pi * freq * t + phase)
+    return (scale * amp) * ca.sin(2 * ca.pi * freq * t + phase)
 
 
-def _constant(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+def _constant(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any], scale: Any) -> Any:
     (f,) = p
-    return f
+    return scale * f
 
 
-def _step(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any]) -> Any:
+def _step(t: Any, phi: Any, dphi: Any, r: Any, p: Sequence[Any], scale: Any) -> Any:
     f, t0 = p
-    return ca.if_else(t >= t0, f, 0)
+    return ca.if_else(t >= t0, scale * f, 0)
 
 
 # kind -> (force function, parameter field names in order)
@@ -77,16 +77,26 @@ def load_parameters(loads: Sequence[Load]) -> list[float]:
     return out
 
 
-def load_force(
-    kinds: Sequence[str], p: Sequence[Any], t: Any, phi: Any, dphi: Any, r: Any, part: str = "all"
-) -> Any:
-    """Load force [N] of the terms `kinds` with flat parameters `p`: all of them, or only the
-    `"time"` (functions of t alone) or `"state"` (functions of phi, phi') ones."""
-    total: Any = 0
+def load_terms(
+    kinds: Sequence[str], p: Sequence[Any], t: Any, phi: Any, dphi: Any, r: Any, part: str = "all", scale: Any = 1
+) -> list[Any]:
+    """The load terms `kinds` with flat parameters `p`, each in newtons times `scale`: all of
+    them, or only the `"time"` (functions of t alone) or `"state"` (functions of phi, phi') ones."""
+    terms: list[Any] = []
     i = 0
     for kind in kinds:
         fn, fields = LOAD_KINDS[kind]
         if part == "all" or (part == "state") == (kind in STATE_DEPENDENT):
-            total = total + fn(t, phi, dphi, r, p[i : i + len(fields)])
+            terms.append(fn(t, phi, dphi, r, p[i : i + len(fields)], scale))
         i += len(fields)
+    return terms
+
+
+def load_force(
+    kinds: Sequence[str], p: Sequence[Any], t: Any, phi: Any, dphi: Any, r: Any, part: str = "all"
+) -> Any:
+    """Load force [N] of the terms `kinds` (see `load_terms`), their sum."""
+    total: Any = 0
+    for term in load_terms(kinds, p, t, phi, dphi, r, part):
+        total = total + term
     return total

@@ -12,7 +12,7 @@ from typing import Any
 
 import casadi as ca
 
-from models.loads import load_force, load_kinds, load_parameters
+from models.loads import load_force, load_kinds, load_parameters, load_terms
 from models.scenario import Scenario
 
 # Numeric parameters of the truth plant, in vector order (true = nominal x truth factor).
@@ -78,17 +78,23 @@ def positive_part(x: Any) -> Any:
 
 def derivative(st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, f_time: Any) -> list[Any]:
     """`x'` for valve command `i` in [-1, 1]; `f_time` [N] is the time-only part of `F_L` now."""
-    P, _ = unpack(p)
+    P, pl = unpack(p)
     xp, vp, PL, xv = x
     spool = xv if st.valve_dynamic else i
+    # Both equations are divided through term by term (m for the piston, Vt/(4 be) for the
+    # pressure) so that the step's two serial chains, PL -> sqrt -> PL' and
+    # xp -> cos -> vp', have one multiply-add per term after the cos / sqrt.
+    k_p = 4 * P["be"] / P["Vt"]
+    dPL = -(k_p * P["Ap"]) * vp - (k_p * P["Ctp"]) * PL
     if st.pressure_flow_nonlinearity:
-        drop = positive_part(P["Ps"] - ca.sign(spool) * PL) / P["Ps"]
-        QL = P["Qr"] * spool * ca.sqrt(drop + SQRT_FLOOR)
+        drop = positive_part(1 - (ca.sign(spool) / P["Ps"]) * PL)
+        dPL = dPL + (k_p * P["Qr"]) * spool * ca.sqrt(drop + SQRT_FLOOR)
     else:
-        QL = P["Qr"] * spool
-    FL = f_time + load_at(st, p, 0, xp, vp, part="state")
-    dvp = (P["Ap"] * PL - P["Bp"] * vp - FL) / P["m"]
-    dPL = 4 * P["be"] / P["Vt"] * (QL - P["Ap"] * vp - P["Ctp"] * PL)
+        dPL = dPL + (k_p * P["Qr"]) * spool
+    inv_m = 1 / P["m"]
+    dvp = (P["Ap"] * inv_m) * PL - (P["Bp"] * inv_m) * vp - f_time * inv_m
+    for term in load_terms(st.load_kinds, pl, 0, xp / P["r"], vp / P["r"], P["r"], "state", inv_m):
+        dvp = dvp - term
     dxv = (i - xv) / P["tv"] if st.valve_dynamic else 0
     return [vp, dvp, dPL, dxv]
 
