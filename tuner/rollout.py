@@ -240,19 +240,26 @@ class CompiledModel:
         return self._native(g, *inputs.arrays)[0].ravel()
 
     def summaries(self, G: NDArray[np.float64], inputs: Inputs, threads: int = BATCH_THREADS) -> NDArray[np.float64]:
-        """`summary` of every gain column of `G` (ng x B) -> (len(SUMMARY), B), split over
-        `threads` (at most 2) threads; the compiled code runs without the GIL."""
+        """`summary` of every gain column of `G` (ng x B) -> (len(SUMMARY), B) on `threads`
+        (at most 2) threads; the compiled code runs without the GIL. The threads take the next
+        column as they finish one, so a core slowed by other work does not hold the batch up."""
         B = G.shape[1]
-        parts = [c for c in np.array_split(np.arange(B), max(1, min(threads, BATCH_THREADS))) if c.size]
+        n_threads = max(1, min(threads, BATCH_THREADS, B))
         if self._native is None:
+            parts = np.array_split(np.arange(B), n_threads)
             i = inputs
             jobs = [self._pool.submit(self._serial_map(c.size), ca.DM(G[:, c]), i.p, i.cols, i.lim) for c in parts]
             return np.hstack([np.array(j.result()) for j in jobs])
+        out = np.empty((len(SUMMARY), B))
+        columns = iter(range(B))  # shared: next() on it is atomic under the GIL
 
-        def run(cols: NDArray[np.int64]) -> NDArray[np.float64]:
-            return np.column_stack([self.summary_of(G[:, k], inputs) for k in cols])
+        def run() -> None:
+            for k in columns:
+                out[:, k] = self.summary_of(G[:, k], inputs)
 
-        return np.hstack([j.result() for j in [self._pool.submit(run, c) for c in parts]])
+        for job in [self._pool.submit(run) for _ in range(n_threads)]:
+            job.result()
+        return out
 
 
 class _BlockPlan:
