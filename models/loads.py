@@ -1,8 +1,11 @@
 """Load terms on the piston (spec section 4): `F_L > 0` opposes opening; terms are summed.
 
 Each kind is a pure function of time `t` [s], angle `phi` [rad], angular rate `dphi` [rad/s],
-lever arm `r` [m] and its own parameters, written with CasADi operations so that the same
-expression serves simulation and gradients. Scenario terms are data (`models.scenario.Load`);
+lever arm `r` [m], its own parameters and a factor `scale` (1: newtons), written with CasADi
+operations so that the same expression serves simulation and gradients, as
+`(scale x amplitude of the parameters) x profile(t, phi, dphi)`: the plant asks for the force per
+unit mass, and the factor joins the parameter-only amplitude (computed once per rollout) instead
+of adding a multiplication to the step's serial chain. Scenario terms are data (`models.scenario.Load`);
 `load_parameters` flattens them to the numeric vector that feeds the symbolic parameters.
 """
 
