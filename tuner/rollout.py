@@ -40,7 +40,7 @@ SIGNALS = ("rmse_deg", "max_deg", "final_deg")
 DEFAULT_SUBSTEPS = 2
 BATCH_THREADS = 2
 BLOCK = 8  # samples unrolled into one compiled SX block
-MAPACCUM_BASE = 25
+MAPACCUM_BASE = 25  # nesting base of the chains of blocks (fewer levels: fewer copies)
 
 
 def model_key(sc: Scenario, controller: str, substeps: int = DEFAULT_SUBSTEPS) -> ModelKey:
@@ -271,20 +271,18 @@ class _BlockPlan:
         self.fast, self.n, self.outputs = fast, n, outputs
         self.m, self.rest = divmod(n, BLOCK)
         self.split = self.m * BLOCK  # samples [0, split) in full blocks, [split, n) in the rest
-        self._full = _unrolled(fast, BLOCK, outputs) if self.m else None
-        self._last = _unrolled(fast, self.rest, outputs) if self.rest else None
 
     def forward(self, X0: ca.MX, cols: ca.MX, d: ca.MX) -> tuple[ca.MX, ca.MX | None, ca.MX]:
         """(state at the start of every block [nx x blocks], outputs Y [ny x n] or None, final state)."""
         starts, parts, x = [X0], [], X0
-        if self._full is not None:
-            loop = self._full.mapaccum("loop", self.m, {"base": MAPACCUM_BASE})
+        if self.m:
+            loop = _unrolled(self.fast, BLOCK, self.outputs).mapaccum("loop", self.m, {"base": MAPACCUM_BASE})
             ends, *Yf = loop.call([X0, cols[:, : self.split], d])
             parts += Yf
             starts.append(ends)
             x = ends[:, self.m - 1]
-        if self._last is not None:
-            x, *Yr = self._last.call([x, cols[:, self.split :], d])
+        if self.rest:
+            x, *Yr = _unrolled(self.fast, self.rest, self.outputs).call([x, cols[:, self.split :], d])
             parts += Yr
         Y = ca.horzcat(*parts) if self.outputs else None
         return ca.horzcat(*starts)[:, : self.m + (self.rest > 0)], Y, x
@@ -297,11 +295,11 @@ class _BlockPlan:
         nx = self.fast.size1_in(0)
         lam = ca.MX.zeros(nx, nsig)
         d_bar = ca.MX.zeros(len(d_rows), nsig)
-        if self._last is not None:
+        if self.rest:
             adj = _block_adjoint(self.fast, self.rest, nsig, row, d_rows)
             lam, db = adj(lam, starts[:, self.m], cols[:, self.split :], d, aux)
             d_bar = d_bar + db
-        if self._full is not None:
+        if self.m:
             adj = _block_adjoint(self.fast, BLOCK, nsig, row, d_rows)
             back = list(range(self.m - 1, -1, -1))
             nc = cols.size1()
