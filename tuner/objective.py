@@ -110,12 +110,10 @@ class Objective:
         self.rejected = 0  # candidates refused by the certificate, never simulated
         self.started = time.monotonic()
 
-    def certify(self, gains: Mapping[str, float]) -> bool:
-        return all(certify(self.controller, gains, th1).admissible for th1 in self.th1)
-
     def evaluate(self, candidates: Sequence[Mapping[str, float]]) -> list[Evaluation]:
         parsed = [parse_gains(self.controller, g) for g in candidates]
-        ok = [i for i, g in enumerate(parsed) if self.certify(g)]
+        certs = [[certify(self.controller, g, th1) for th1 in self.th1] for g in parsed]
+        ok = [i for i, c in enumerate(certs) if all(x.admissible for x in c)]
         self.rejected += len(parsed) - len(ok)
         per: dict[int, list[dict[str, Any]]] = {i: [] for i in ok}
         if ok:
@@ -129,7 +127,7 @@ class Objective:
         out = []
         for i, g in enumerate(parsed):
             if i not in per:
-                cert = certify(self.controller, g, self.th1[0])
+                cert = certs[i][0]
                 minors = cert.q_minors or (0.0,)
                 amount = 1.0 + (max(0.0, -min(minors)) if cert.gains_positive else 1.0)
                 out.append(Evaluation(g, False, None, {"certificate": amount}, []))

@@ -21,9 +21,9 @@ from optuna.distributions import BaseDistribution, FloatDistribution
 from scipy.optimize import minimize
 
 from models.certificate import q_minors
-from tuner.gains import PAPER_EXPERIMENT_GAINS
+from tuner.gains import DEFAULT_GAINS
 from tuner.jobspec import Bound, JobSpec
-from tuner.objective import GRADIENT_COST, Evaluation, Objective
+from tuner.objective import GRADIENT_COST, INFEASIBLE, Evaluation, Objective
 
 log = logging.getLogger(__name__)
 optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -88,13 +88,9 @@ def _sampler(spec: JobSpec) -> optuna.samplers.BaseSampler:
         return optuna.samplers.TPESampler(
             seed=seed, n_startup_trials=min(40, max(10, spec.budget.max_simulations // 50)), multivariate=True,
         )
-    if kind == "random":
-        return optuna.samplers.RandomSampler(seed=seed)
-    # The warm starts are enqueued as the first trials; CMA-ES starts at the centre of the
-    # (log) box with a step of a sixth of its width, and adapts from there.
-    return optuna.samplers.CmaEsSampler(
-        seed=seed, popsize=max(spec.strategy.batch_size, 8), warn_independent_sampling=False
-    )
+    # "random", and "cmaes", which runs in `Search._cma` (the cmaes package) and only adds its
+    # finished trials to the study: the study's own sampler then never samples.
+    return optuna.samplers.RandomSampler(seed=seed)
 
 
 class Search:
@@ -175,12 +171,7 @@ class Search:
         }
 
     def _warm_starts(self) -> list[dict[str, float]]:
-        starts = [dict(PAPER_EXPERIMENT_GAINS)] if self.obj.controller == "absmc" else []
-        if self.obj.controller != "absmc":
-            from tuner.gains import DEFAULT_GAINS
-
-            starts.append(dict(DEFAULT_GAINS[self.obj.controller]))
-        return starts + [dict(w) for w in self.spec.warm_start]
+        return [dict(DEFAULT_GAINS[self.obj.controller])] + [dict(w) for w in self.spec.warm_start]
 
     def _global(self, fraction: float) -> optuna.Study:
         """The sampler works on an in-memory study (every candidate, for the sampler and the
@@ -217,7 +208,7 @@ class Search:
             for t, e in zip(trials, evals, strict=True):
                 t.set_user_attr("feasible", e.feasible)
                 t.set_constraint("violation", 0.0 if e.feasible else max(e.violation, 1e-9))
-                value = (e.objective if e.objective is not None else 100.0) if tpe and e.admissible else e.penalised
+                value = (e.objective if e.objective is not None else INFEASIBLE) if tpe and e.admissible else e.penalised
                 study.tell(t, value)
             self._mirror([t.params for t in trials], evals)
             self._consider(evals)
@@ -366,7 +357,7 @@ class Search:
         def df(z: np.ndarray) -> np.ndarray:
             if worst:
                 return np.r_[np.zeros(n), 1.0]
-            return np.r_[rmse_and_grad(z[:n])[1].mean(axis=0), np.zeros(int(worst))]
+            return rmse_and_grad(z[:n])[1].mean(axis=0)
 
         def cons(z: np.ndarray) -> np.ndarray:
             res = jac_at(z[:n])
@@ -389,12 +380,16 @@ class Search:
                     rows.append(np.r_[-drmse, 1.0])
             return np.array(rows)
 
+        def minors(g: Mapping[str, float]) -> tuple[float, ...]:
+            return q_minors(g["k1"], g["k2"], g["k3"], g["c1"], g["c2"], self.obj.th1[0])
+
+        absmc = self.obj.controller == "absmc"
+        scale = [abs(s) for s in minors(start)] if absmc else []  # the start's minors: constant
+
         def q_cons(z: np.ndarray) -> np.ndarray:
-            if self.obj.controller != "absmc":
+            if not absmc:
                 return np.array([1.0])
-            g = gains_of(z[:n])
-            return np.array([m / abs(s) for m, s in zip(q_minors(g["k1"], g["k2"], g["k3"], g["c1"], g["c2"], self.obj.th1[0]),
-                                                         q_minors(start["k1"], start["k2"], start["k3"], start["c1"], start["c2"], self.obj.th1[0]), strict=True)])
+            return np.array([m / s for m, s in zip(minors(gains_of(z[:n])), scale, strict=True)])
 
         z0 = x0 if not worst else np.r_[x0, rmse_and_grad(x0)[0].max()]
         bnds = list(zip(lo, hi, strict=True)) + ([(0.0, None)] if worst else [])
@@ -410,8 +405,7 @@ class Search:
         # Re-check with the full evaluator (all constraints, incl. u_tv): SLSQP's end point and the
         # visited point with the best objective among those meeting the gradient-side constraints.
         def merit(item: tuple[bytes, list[tuple[np.ndarray, np.ndarray]]]) -> float:
-            z = np.r_[np.frombuffer(item[0]), [0.0] * worst]
-            ok = bool(np.all(cons(z)[: 3 * n_sc if not worst else None] >= -1e-9)) if not worst else True
+            ok = worst or bool(np.all(cons(np.frombuffer(item[0])) >= -1e-9))
             return float(np.mean([s[0] for s, _ in item[1]])) if ok else math.inf
 
         visited = sorted(cache.items(), key=merit)[:1]

@@ -96,7 +96,8 @@ def run_tuning(
             "scenarios": per,
             "scenario_sha256": [scenario_hash(sc) for sc in validation],
         }
-    integration = integration_check(spec, tuning, best.gains, best.metrics)
+    tuning_metrics = best.metrics or [{}] * len(tuning)  # [] when even the best was never simulated
+    integration = integration_check(spec, tuning, best.gains, tuning_metrics)
     extra = {
         "integration": integration,
         "objective": {
@@ -118,6 +119,6 @@ def run_tuning(
         "wall_s": round(time.monotonic() - t0, 3),
     }
     return build_gainset(
-        controller=spec.controller, gains=best.gains, tuning=tuning, tuning_metrics=best.metrics or [{}] * len(tuning),
+        controller=spec.controller, gains=best.gains, tuning=tuning, tuning_metrics=tuning_metrics,
         extra=extra, provenance=provenance,
     )

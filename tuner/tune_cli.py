@@ -13,6 +13,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from pathlib import Path
 from typing import Any
 
+from models.controllers import CONTROLLERS
 from models.errors import InvalidInput
 from models.scenario import read_document
 
@@ -220,9 +221,6 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
 
 # -- compare --------------------------------------------------------------------------------
-
-CONTROLLERS = ("absmc", "smc_dob", "smc", "pi")
-
 
 def compare_table(docs: dict[str, dict[str, Any]], scenario: str) -> list[dict[str, Any]]:
     rows = []
