@@ -69,16 +69,13 @@ def certify(controller: str, gains: Mapping[str, float], th1: float) -> Certific
     bad = [n for n in POSITIVE.get(controller, ()) if not gains.get(n, 0.0) > 0]
     bad += [n for n in NON_NEGATIVE.get(controller, ()) if gains.get(n, 0.0) < 0]
     positive = not bad
+    reason = None if positive else f"gains must be positive: {', '.join(bad)}"
     if controller != "absmc":
-        reason = None if positive else f"gains must be positive: {', '.join(bad)}"
         return Certificate(None, None, positive, positive, reason)
     k1, k2, k3, c1, c2 = (float(gains[n]) for n in ("k1", "k2", "k3", "c1", "c2"))
     minors = q_minors(k1, k2, k3, c1, c2, th1)
     eig = float(np.linalg.eigvalsh(q_matrix(k1, k2, k3, c1, c2, th1)).min())
     pd = all(m > 0 for m in minors)
-    reason = None
-    if not positive:
-        reason = f"gains must be positive: {', '.join(bad)}"
-    elif not pd:
+    if positive and not pd:
         reason = "Q is not positive definite (minors " + ", ".join(f"{m:.4g}" for m in minors) + ")"
     return Certificate(minors, eig, positive, positive and pd, reason)

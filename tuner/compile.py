@@ -67,16 +67,16 @@ def code_flavour() -> str:
     """How models run here, for provenance: the compiler flags (the last bits of the results
     depend on them, e.g. FMA) or `casadi-vm`."""
     cc = compiler()
-    return "casadi-vm" if cc is None else " ".join((Path(cc).name, "-O2", *arch_flags(), *CFLAGS[1:3]))
+    return "casadi-vm" if cc is None else " ".join((Path(cc).name, CFLAGS[0], *arch_flags(), *CFLAGS[1:3]))
 
 
-def compile_library(name: str, functions: list[ca.Function], opt: str = "-O2") -> Path | None:
+def compile_library(name: str, functions: list[ca.Function]) -> Path | None:
     """Generate C for `functions`, compile it once per machine (cached by a hash of the source
     and flags) and return the shared library's path; None when no compiler is available."""
     cc = compiler()
     if cc is None:
         return None
-    flags = (opt, *arch_flags(), *CFLAGS[1:])
+    flags = (CFLAGS[0], *arch_flags(), *CFLAGS[1:])
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for f in functions:

@@ -82,10 +82,10 @@ class Inputs:
         p = parameter_vector(sc)
         cols = input_columns(sc, key, p)
         phi_d = cols[1] / sc.kinematics.lever_arm_m * (180 / np.pi)
-        lim = ca.DM([sc.limits.in_place_low_deg, sc.limits.in_place_high_deg])
+        lim = np.array([sc.limits.in_place_low_deg, sc.limits.in_place_high_deg])
         t_ref = reference_entry_s(sc, cols[0], phi_d)
-        arrays = (p, np.asfortranarray(cols), np.array([sc.limits.in_place_low_deg, sc.limits.in_place_high_deg]))
-        return cls(ca.DM(p), ca.DM(cols), lim, cols[0], phi_d, t_ref, arrays)
+        arrays = (p, np.asfortranarray(cols), lim)
+        return cls(ca.DM(p), ca.DM(cols), ca.DM(lim), cols[0], phi_d, t_ref, arrays)
 
 
 @dataclass(frozen=True)
@@ -170,11 +170,12 @@ class CompiledModel:
         # Simulation first (seconds to compile); the derivatives, whose code is several times
         # larger, in a second library compiled on first use or in the background (`prefetch`).
         lib = compile_library(f"{name}_sim", [rollout, summary_fn])
+        self.summary = summary_fn  # the virtual machine's; compiled, `summary_of` calls `_native`
         if lib is None:  # no compiler: the CasADi virtual machine
-            self.rollout, self.summary = rollout, summary_fn
+            self.rollout = rollout
             self._native: NativeFunction | None = None
         else:
-            self.rollout, self.summary = ca.external("rollout", str(lib)), ca.external("summary", str(lib))
+            self.rollout = ca.external("rollout", str(lib))
             self._native = NativeFunction(lib, summary_fn)
         self._deriv_functions = (f"{name}_grad", [jacobian, gradient])
         self._derivs: Future[_Derivatives] | None = None

@@ -23,6 +23,7 @@ import casadi as ca
 import numpy as np
 
 from models.controllers import CONTROLLERS, ControllerLaw, Measurement, Reference, Theta
+from models.controllers.base import sat
 from models.plant import PLANT_FIELDS, PlantStructure, initial_state, load_at, rk4_interval, unpack
 from models.sensors import SENSOR_FIELDS, SensorStructure, measure
 
@@ -98,7 +99,7 @@ def build_step(key: ModelKey) -> Step:
     plant_x, cstate, x1m_prev, v_prev = xs[:4], xs[4 : 4 + nc], xs[4 + nc], xs[5 + nc]
     x1m, x2m, x3m = measure(key.sensors, sens, P["r"], ts, plant_x[0], plant_x[1], plant_x[2], noise, x1m_prev, v_prev)
     u, c_next, diag = law.step(gains, th, Measurement(x1m, x2m, x3m), Reference(x1d, d1, d2, d3), cstate, ts)
-    i_cmd = ca.fmin(ca.fmax(u / P["Qr"], -1), 1)
+    i_cmd = sat(u / P["Qr"])  # the valve's command, clipped to [-1, 1]
     x_next = rk4_interval(key.plant, plant_p, plant_x, i_cmd, ts, key.substeps, f_stage)
     X_next = ca.vertcat(*x_next, *c_next, x1m, x2m)
     phi_deg = plant_x[0] / P["r"] * (180 / ca.pi)

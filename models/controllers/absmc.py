@@ -30,6 +30,7 @@ from models.controllers.base import (
     Measurement,
     Reference,
     Theta,
+    observer_start,
     observer_update,
     sat,
 )
@@ -38,7 +39,7 @@ PROJECTION = (0.2, 5.0)
 
 
 def _init(g: Gains, th: Theta, m: Measurement) -> list[Any]:
-    return [-th.th1 * m.x3 + th.th2 * m.x2 - g["b"] * m.x2, th.th2, th.th3, th.th4]
+    return [observer_start(g["b"], th.th1, th.th2, m.x2, m.x3), th.th2, th.th3, th.th4]
 
 
 def _step(

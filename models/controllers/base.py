@@ -66,8 +66,14 @@ class ControllerLaw:
 
 
 def sat(x: Any) -> Any:
-    """Saturation to [-1, 1] (the boundary-layer switching function)."""
+    """Saturation to [-1, 1] (the boundary-layer switching function; the valve command)."""
     return ca.fmin(ca.fmax(x, -1), 1)
+
+
+def observer_start(b: Any, th1: Any, th2: Any, x2: Any, x3: Any) -> Any:
+    """The observer state that makes `Dh = z + b x2` cancel the design model's acceleration at
+    rest: `z0 = -th1 x3 + th2 x2 - b x2`."""
+    return -th1 * x3 + th2 * x2 - b * x2
 
 
 def observer_update(b: Any, z: Any, w: Any, ts: float) -> Any:

@@ -26,6 +26,7 @@ from models.controllers.base import (
     Measurement,
     Reference,
     Theta,
+    observer_start,
     observer_update,
     sat,
 )
@@ -50,7 +51,7 @@ def _smc_step(
 
 
 def _dob_init(g: Gains, th: Theta, m: Measurement) -> list[Any]:
-    return [-th.th1 * m.x3 + th.th2 * m.x2 - g["b"] * m.x2]
+    return [observer_start(g["b"], th.th1, th.th2, m.x2, m.x3)]
 
 
 def _dob_step(
