@@ -27,7 +27,7 @@ from api.schemas import (
     SimulateResponse,
 )
 from api.settings import Settings
-from jobs.store import TERMINAL_STATES, Job, JobState, JobStore
+from jobs.store import Job, JobState, JobStore
 from models.errors import InvalidInput
 from models.scenario import PRESET_NAMES, Scenario, preset
 
@@ -176,8 +176,7 @@ def get_result(store: StoreDep, job_id: JobId) -> Any:
 )
 def cancel_job(store: StoreDep, job_id: JobId) -> Any:
     job = store.request_cancel(job_id)
-    done = JobState(job.state) in TERMINAL_STATES
-    return _status_response(job, 200 if done else 202)
+    return _status_response(job, 200 if job.finished else 202)
 
 
 def existing_job(store: StoreDep, job_id: JobId) -> Job:

@@ -8,11 +8,12 @@ import math
 import threading
 from collections import OrderedDict
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, get_args
 
 from api.budget import BUDGET_KEY, apply_caps
 from api.problems import located
 from api.schemas import (
+    ControllerName,
     GainSet,
     JobLinks,
     JobProgress,
@@ -212,7 +213,7 @@ def resolve_gains(gains: dict[str, Any], controller: str | None) -> tuple[str, d
             raise InvalidInput(f"{prefix}.gains", "a gain-set document needs a gains object")
         doc_controller = gains.get("controller")
         if controller is None and doc_controller is not None:
-            if doc_controller not in ("absmc", "smc_dob", "smc", "pi"):
+            if doc_controller not in get_args(ControllerName):
                 raise InvalidInput(f"{prefix}.controller", f"unknown controller {doc_controller!r}")
             controller = str(doc_controller)
         values = {str(k): _number(v, f"{prefix}.gains.{k}") for k, v in inner.items()}

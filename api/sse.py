@@ -13,7 +13,7 @@ from anyio import to_thread
 from starlette.requests import Request
 
 from api.services import job_status
-from jobs.store import TERMINAL_STATES, Job
+from jobs.store import Job
 
 KEEPALIVE_S = 15.0
 
@@ -73,13 +73,15 @@ async def job_events(
     current = job
     retry: int | None = RETRY_MS  # sent once, with the first event
     while True:
-        doc = job_status(current).model_dump(mode="json")
-        if last_version is None or current.version > last_version:
+        changed = last_version is None or current.version > last_version
+        # the document only when an event carries it (not on every poll of an unchanged job)
+        doc = job_status(current).model_dump(mode="json") if changed or current.finished else {}
+        if changed:
             last_version = current.version
             last_sent = anyio.current_time()
             yield format_event("progress", doc, str(current.version), retry)
             retry = None
-        if current.state in TERMINAL_STATES:
+        if current.finished:
             yield format_event("done", doc, str(current.version), retry)
             return
         now = anyio.current_time()
