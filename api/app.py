@@ -11,6 +11,7 @@ import anyio
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from api.dashboard import install_dashboard
 from api.metrics import Metrics
 from api.middleware import (
     AUTH_EXEMPT_PATHS,
@@ -70,6 +71,7 @@ def create_app(settings: Settings | None = None, store: JobStore | None = None) 
     app.include_router(jobs)
     app.include_router(sim)
     app.include_router(ops)
+    install_dashboard(app)
 
     # added innermost first: metrics -> auth -> size limit -> app
     app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_request_bytes)

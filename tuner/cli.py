@@ -114,6 +114,12 @@ def _registrars() -> list[Registrar]:
     except ImportError:
         pass
     try:
+        from tuner import calibrate_cli  # type: ignore[attr-defined,unused-ignore]
+
+        out.append(calibrate_cli.register)
+    except ImportError:
+        pass
+    try:
         from jobs import cli as jobs_cli
 
         out.append(jobs_cli.register)
