@@ -69,9 +69,35 @@ class TruthFactors(StrictModel):
 
 
 class Valve(StrictModel):
+    """Servo valve (spec sections 3, 12). `deadband_fraction` d: the overlapped spool's dead
+    band as a fraction of the rated command (0: critically lapped, off), smoothed over
+    `deadband_smoothing_fraction` delta (`i_db = delta (softplus((i-d)/delta) - softplus((-i-d)/delta))`)."""
+
     rated_flow_m3_per_s: PositiveFloat = 6.667e-4
     time_constant_s: NonNegFloat = 0.005
     pressure_flow_nonlinearity: bool = True
+    deadband_fraction: Annotated[float, Field(ge=0, le=0.2)] = 0.0
+    deadband_smoothing_fraction: Annotated[float, Field(gt=0, le=0.2)] = 0.002
+
+
+class Friction(StrictModel):
+    """Seal friction (spec section 12): `F_f = (Fc + (Fs - Fc) exp(-(vp/vs)^2)) tanh(vp/eps)` [N].
+    Both forces 0 (the default): no friction."""
+
+    coulomb_n: NonNegFloat = 0.0
+    static_n: NonNegFloat = 0.0
+    stribeck_velocity_m_per_s: PositiveFloat = 0.005
+    smoothing_velocity_m_per_s: PositiveFloat = 5e-4
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Friction:
+        if self.static_n < self.coulomb_n:
+            raise ValueError("static_n: must not be below coulomb_n (Fs >= Fc)")
+        return self
+
+    @property
+    def active(self) -> bool:
+        return self.coulomb_n > 0 or self.static_n > 0
 
 
 class Kinematics(StrictModel):
@@ -148,8 +174,15 @@ class Sensors(StrictModel):
     noise_seed: Annotated[int, Field(ge=0)] = 0
 
 
+MAX_DELAY_SAMPLES = 5
+# The rig effects of spec section 12 that are left out of a scenario's document when off (their
+# defaults), so that the documents (and hashes) of scenarios without them stay as they were.
+_RIG_DEFAULTS: dict[str, Any] = {"deadband_fraction": 0.0, "deadband_smoothing_fraction": 0.002}
+
+
 class Scenario(StrictModel):
-    """One simulated situation: plant truth, valve, loads, sensors, reference, limits."""
+    """One simulated situation: plant truth, valve, loads, sensors, reference, limits, and the
+    optional rig effects (spec section 12: seal friction, valve dead band, control delay)."""
 
     name: str = "custom"
     duration_s: PositiveFloat = 8.0
@@ -162,6 +195,8 @@ class Scenario(StrictModel):
     kinematics: Kinematics = Kinematics()
     load: list[Load] = Field(default_factory=_default_loads)
     sensors: Sensors = Sensors()
+    friction: Friction = Friction()
+    control_delay_samples: Annotated[int, Field(strict=True, ge=0, le=MAX_DELAY_SAMPLES)] = 0
 
     @model_validator(mode="after")
     def _grid(self) -> Scenario:
@@ -178,8 +213,16 @@ class Scenario(StrictModel):
         return round(self.duration_s / self.sample_time_s)
 
     def document(self) -> dict[str, Any]:
-        """The JSON document of this scenario."""
-        return self.model_dump(mode="json")
+        """The JSON document of this scenario; rig effects at their (off) defaults are left out."""
+        doc = self.model_dump(mode="json")
+        if self.friction == Friction():
+            del doc["friction"]
+        if self.control_delay_samples == 0:
+            del doc["control_delay_samples"]
+        if all(doc["valve"][k] == v for k, v in _RIG_DEFAULTS.items()):
+            for k in _RIG_DEFAULTS:
+                del doc["valve"][k]
+        return doc
 
 
 def _paper_30m() -> Scenario:
@@ -206,12 +249,22 @@ def _paper_ideal() -> Scenario:
     )
 
 
-_PRESETS = {"paper-30m": _paper_30m, "paper-50m": _paper_50m, "paper-ideal": _paper_ideal}
+def _rig_30m() -> Scenario:
+    """`paper-30m` with seal friction, a 2 % valve dead band and a 1-sample delay (spec section 12)."""
+    return Scenario(
+        name="rig-30m",
+        friction=Friction(coulomb_n=400.0, static_n=600.0, stribeck_velocity_m_per_s=0.005, smoothing_velocity_m_per_s=5e-4),
+        valve=Valve(deadband_fraction=0.02),
+        control_delay_samples=1,
+    )
+
+
+_PRESETS = {"paper-30m": _paper_30m, "paper-50m": _paper_50m, "paper-ideal": _paper_ideal, "rig-30m": _rig_30m}
 PRESET_NAMES: tuple[str, ...] = tuple(_PRESETS)
 
 
 def preset(name: str) -> Scenario:
-    """A named preset scenario (`paper-30m`, `paper-50m`, `paper-ideal`)."""
+    """A named preset scenario (`paper-30m`, `paper-50m`, `paper-ideal`, `rig-30m`)."""
     try:
         return _PRESETS[name]()
     except KeyError:

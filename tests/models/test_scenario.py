@@ -8,7 +8,7 @@ from models.scenario import PRESET_NAMES, load_scenario, preset, scenario_from_d
 
 
 def test_presets_follow_the_spec():
-    assert set(PRESET_NAMES) == {"paper-30m", "paper-50m", "paper-ideal"}
+    assert set(PRESET_NAMES) == {"paper-30m", "paper-50m", "paper-ideal", "rig-30m"}
     s30, s50, ideal = preset("paper-30m"), preset("paper-50m"), preset("paper-ideal")
     assert s30.n_samples == 8000
     loads50 = {t.kind: t for t in s50.load}
@@ -34,6 +34,17 @@ def test_spec_example_document_round_trips():
         ({"load": [{"kind": "wind"}]}, "load.0"),
         ({"sensors": {"noise_seed": -3}}, "sensors.noise_seed"),
         ({"duration_s": 8.0005}, "duration_s"),
+        ({"friction": {"coulomb_n": 500, "static_n": 400}}, "friction.static_n"),
+        ({"friction": {"coulomb_n": -1}}, "friction.coulomb_n"),
+        ({"friction": {"static_n": -1}}, "friction.static_n"),
+        ({"friction": {"smoothing_velocity_m_per_s": 0}}, "friction.smoothing_velocity_m_per_s"),
+        ({"valve": {"deadband_fraction": 0.25}}, "valve.deadband_fraction"),
+        ({"valve": {"deadband_fraction": -0.01}}, "valve.deadband_fraction"),
+        ({"valve": {"deadband_smoothing_fraction": 0}}, "valve.deadband_smoothing_fraction"),
+        ({"control_delay_samples": 6}, "control_delay_samples"),
+        ({"control_delay_samples": -1}, "control_delay_samples"),
+        ({"control_delay_samples": 1.5}, "control_delay_samples"),
+        ({"control_delay_samples": "1"}, "control_delay_samples"),
     ],
 )
 def test_bad_fields_are_named(doc, field):
@@ -49,3 +60,19 @@ def test_yaml_and_json_files(tmp_path):
     assert load_scenario(tmp_path / "s.yaml") == load_scenario(str(tmp_path / "s.json")) == preset("paper-50m")
     with pytest.raises(NotFound):
         load_scenario("no-such-preset")
+
+
+def test_rig_preset_and_absent_rig_effects():
+    rig, s30 = preset("rig-30m"), preset("paper-30m")
+    assert rig.friction.coulomb_n == 400 and rig.friction.static_n == 600
+    assert rig.friction.stribeck_velocity_m_per_s == 0.005 and rig.friction.smoothing_velocity_m_per_s == 5e-4
+    assert rig.valve.deadband_fraction == 0.02 and rig.control_delay_samples == 1
+    assert rig.model_copy(update={"name": "paper-30m", "friction": s30.friction, "valve": s30.valve,
+                                  "control_delay_samples": 0}) == s30
+    # Absent = off: documents without rig effects carry none of their fields (hashes unchanged).
+    doc = s30.document()
+    assert "friction" not in doc and "control_delay_samples" not in doc
+    assert set(doc["valve"]) == {"rated_flow_m3_per_s", "time_constant_s", "pressure_flow_nonlinearity"}
+    rdoc = rig.document()
+    assert rdoc["control_delay_samples"] == 1 and rdoc["valve"]["deadband_fraction"] == 0.02
+    assert scenario_from_document(json.loads(json.dumps(rdoc))) == rig

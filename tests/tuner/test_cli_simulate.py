@@ -42,6 +42,9 @@ def test_gains_file_bare_or_gainset(tmp_path, capsys):
         (["--gains", "k1=240,k2=150,k3=60,c1=40,c2=80,tau2=0,tau3=0,tau4=0,b=nan"], None, "gains.b: must be finite"),
         (["--gains", "k1=240,k2=150"], None, "gains.k3: missing"),
         (["--scenario", "nowhere"], None, "nowhere"),
+        (["--scenario", "{f}"], {"friction": {"coulomb_n": 500, "static_n": 400}}, "friction.static_n"),
+        (["--scenario", "{f}"], {"control_delay_samples": 7}, "control_delay_samples"),
+        (["--scenario", "{f}"], {"valve": {"deadband_fraction": 0.3}}, "valve.deadband_fraction"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, args, doc, needle):
@@ -56,6 +59,6 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, args, doc, needle):
 
 def test_scenarios_lists_and_prints(capsys):
     assert main(["scenarios"]) == 0
-    assert capsys.readouterr().out.split() == ["paper-30m", "paper-50m", "paper-ideal"]
+    assert capsys.readouterr().out.split() == ["paper-30m", "paper-50m", "paper-ideal", "rig-30m"]
     assert main(["scenarios", "paper-50m"]) == 0
     assert json.loads(capsys.readouterr().out)["name"] == "paper-50m"
