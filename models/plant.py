@@ -1,7 +1,14 @@
-"""The truth plant (spec section 3) and its fixed-step RK4 integration, pure SI units.
+"""The truth plant (spec sections 3 and 12) and its fixed-step RK4 integration, pure SI units.
 
 State `x = (xp [m], vp [m/s], PL [Pa], xv [-])`. All functions are pure in explicit parameters
 and written with CasADi operations (they are evaluated symbolically, then compiled).
+
+The valve path of one sample, shared by the closed loop (`tuner.steps`) and an open-loop replay
+of recorded commands: `i = valve_input(st, p, u)` (clip to [-1, 1], then the dead band),
+`drive, register = delay_shift(register, i)` (the control delay), then
+`rk4_interval(st, p, x, drive, ...)` (spool lag, friction and loads inside `derivative`).
+The rig effects (`friction`, `deadband`, `delay_samples`) are structure: off, the graph is
+exactly the one without them.
 """
 
 from __future__ import annotations
@@ -12,11 +19,16 @@ from typing import Any
 
 import casadi as ca
 
-from models.loads import load_force, load_kinds, load_parameters, load_terms
+from models.controllers.base import sat
+from models.loads import LOAD_KINDS, load_force, load_kinds, load_parameters, load_terms
 from models.scenario import Scenario
 
 # Numeric parameters of the truth plant, in vector order (true = nominal x truth factor).
 PLANT_FIELDS = ("Ap", "Bp", "be", "Vt", "m", "Ctp", "Ps", "Qr", "tv", "r")
+# Rig-effect parameters (spec section 12), appended after the load parameters when the effect is
+# on: seal friction `Fc, Fs [N], vs, eps [m/s]`; valve dead band `d, delta` (fractions of Qr).
+FRICTION_FIELDS = ("Fc", "Fs", "vs", "eps")
+DEADBAND_FIELDS = ("d", "delta")
 # Floor of the normalised pressure drop under the square root: keeps its derivative finite.
 SQRT_FLOOR = 1e-12
 
@@ -28,14 +40,27 @@ class PlantStructure:
     load_kinds: tuple[str, ...]
     valve_dynamic: bool  # tv > 0: the spool is a state; else xv = i
     pressure_flow_nonlinearity: bool
+    friction: bool = False  # seal friction (coulomb_n or static_n > 0)
+    deadband: bool = False  # valve dead band (deadband_fraction > 0)
+    delay_samples: int = 0  # control delay: the length of the command's shift register
 
     @classmethod
     def of(cls, sc: Scenario) -> PlantStructure:
-        return cls(load_kinds(sc.load), sc.valve.time_constant_s > 0, sc.valve.pressure_flow_nonlinearity)
+        return cls(
+            load_kinds(sc.load), sc.valve.time_constant_s > 0, sc.valve.pressure_flow_nonlinearity,
+            sc.friction.active, sc.valve.deadband_fraction > 0, sc.control_delay_samples,
+        )
+
+    @property
+    def n_parameters(self) -> int:
+        """Length of the plant parameter vector (`plant_parameters`)."""
+        n_load = sum(len(LOAD_KINDS[k][1]) for k in self.load_kinds)
+        return len(PLANT_FIELDS) + n_load + len(FRICTION_FIELDS) * self.friction + len(DEADBAND_FIELDS) * self.deadband
 
 
 def plant_parameters(sc: Scenario) -> list[float]:
-    """`PLANT_FIELDS` values followed by the load parameters."""
+    """`PLANT_FIELDS` values, the load parameters, then `FRICTION_FIELDS` (friction on) and
+    `DEADBAND_FIELDS` (dead band on)."""
     n, f = sc.nominal, sc.truth_factors
     values = {
         "Ap": n.piston_area_m2,
@@ -49,13 +74,64 @@ def plant_parameters(sc: Scenario) -> list[float]:
         "tv": sc.valve.time_constant_s,
         "r": sc.kinematics.lever_arm_m,
     }
-    return [float(values[k]) for k in PLANT_FIELDS] + load_parameters(sc.load)
+    out = [float(values[k]) for k in PLANT_FIELDS] + load_parameters(sc.load)
+    st = PlantStructure.of(sc)
+    if st.friction:
+        fr = sc.friction
+        out += [fr.coulomb_n, fr.static_n, fr.stribeck_velocity_m_per_s, fr.smoothing_velocity_m_per_s]
+    if st.deadband:
+        out += [sc.valve.deadband_fraction, sc.valve.deadband_smoothing_fraction]
+    return [float(v) for v in out]
 
 
 def unpack(p: Sequence[Any]) -> tuple[dict[str, Any], Sequence[Any]]:
     """Split a plant parameter vector into named plant values and the load parameters."""
     named = dict(zip(PLANT_FIELDS, p[: len(PLANT_FIELDS)], strict=True))
     return named, p[len(PLANT_FIELDS) :]
+
+
+def rig_values(st: PlantStructure, p: Sequence[Any]) -> dict[str, Any]:
+    """The rig-effect parameters present in a plant parameter vector, by `FRICTION_FIELDS` /
+    `DEADBAND_FIELDS` name."""
+    names = FRICTION_FIELDS * st.friction + DEADBAND_FIELDS * st.deadband
+    tail = list(p[st.n_parameters - len(names) : st.n_parameters])
+    return dict(zip(names, tail, strict=True))
+
+
+def friction_force(vp: Any, fc: Any, fs: Any, vs: Any, eps: Any, scale: Any = 1) -> Any:
+    """Seal friction times `scale` (1: newtons) at piston velocity `vp` [m/s] (spec section 12):
+    `(Fc + (Fs - Fc) exp(-(vp/vs)^2)) tanh(vp/eps)`, Stribeck peak `Fs` smoothed over `eps`."""
+    return (scale * fc + (scale * (fs - fc)) * ca.exp(-((vp / vs) ** 2))) * ca.tanh(vp / eps)
+
+
+def softplus(x: Any) -> Any:
+    """`log(1 + exp(x))`, written as `max(x, 0) + log1p(exp(-|x|))` (no overflow for large x)."""
+    return positive_part(x) + ca.log1p(ca.exp(-ca.fabs(x)))
+
+
+def deadband(i: Any, d: Any, delta: Any) -> Any:
+    """Smooth dead band of half-width `d` on a command `i` in [-1, 1], smoothed over `delta`
+    (spec section 12): `delta (softplus((i - d)/delta) - softplus((-i - d)/delta))`."""
+    return delta * (softplus((i - d) / delta) - softplus((-i - d) / delta))
+
+
+def valve_input(st: PlantStructure, p: Sequence[Any], u: Any) -> Any:
+    """The spool input for a flow demand `u` [m^3/s]: `i = clip(u/Qr, -1, 1)`, then the dead band."""
+    P, _ = unpack(p)
+    i = sat(u / P["Qr"])
+    if st.deadband:
+        rig = rig_values(st, p)
+        i = deadband(i, rig["d"], rig["delta"])
+    return i
+
+
+def delay_shift(register: Sequence[Any], i: Any) -> tuple[Any, list[Any]]:
+    """The control delay as a shift register of `len(register)` samples (oldest first, zeros at
+    the start): returns the command that drives the plant over this interval (`i` itself without
+    delay) and the register after `i` is pushed."""
+    if not register:
+        return i, []
+    return register[0], [*register[1:], i]
 
 
 def load_at(st: PlantStructure, p: Sequence[Any], t: Any, xp: Any, vp: Any, part: str = "all") -> Any:
@@ -77,7 +153,8 @@ def positive_part(x: Any) -> Any:
 
 
 def derivative(st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, f_time: Any) -> list[Any]:
-    """`x'` for valve command `i` in [-1, 1]; `f_time` [N] is the time-only part of `F_L` now."""
+    """`x'` for spool input `i` in [-1, 1] (after clip, dead band and delay); `f_time` [N] is the
+    time-only part of `F_L` now."""
     P, pl = unpack(p)
     xp, vp, PL, xv = x
     spool = xv if st.valve_dynamic else i
@@ -95,6 +172,9 @@ def derivative(st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, f
     dvp = (P["Ap"] * inv_m) * PL - (P["Bp"] * inv_m) * vp - f_time * inv_m
     for term in load_terms(st.load_kinds, pl, 0, xp / P["r"], vp / P["r"], P["r"], "state", inv_m):
         dvp = dvp - term
+    if st.friction:
+        fr = rig_values(st, p)
+        dvp = dvp - friction_force(vp, fr["Fc"], fr["Fs"], fr["vs"], fr["eps"], inv_m)
     dxv = (i - xv) / P["tv"] if st.valve_dynamic else 0
     return [vp, dvp, dPL, dxv]
 

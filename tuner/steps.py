@@ -8,7 +8,7 @@ function built once: measure -> control law -> valve command -> RK4 over one sam
 into `pre` (evaluated once per rollout, not once per sample), and every division by such a value
 turned into a multiplication by its precomputed reciprocal (the same values up to rounding).
 
-`X = (xp, vp, PL, xv, controller state..., x1m_prev, v_prev)`; `col` holds the per-sample inputs
+`X = (xp, vp, PL, xv, controller state..., x1m_prev, v_prev, delayed spool inputs...)`; `col` holds the per-sample inputs
 (`t, x1d` and its derivatives 1-3, pressure noise, then the time-only load at the 2*substeps+1
 RK4 stage times of the interval); `g` the gains in `law.all_gains` order; `p` the numeric
 parameters (plant, sensors, design model, loads).
@@ -23,8 +23,16 @@ import casadi as ca
 import numpy as np
 
 from models.controllers import CONTROLLERS, ControllerLaw, Measurement, Reference, Theta
-from models.controllers.base import sat
-from models.plant import PLANT_FIELDS, PlantStructure, initial_state, load_at, rk4_interval, unpack
+from models.plant import (
+    PLANT_FIELDS,
+    PlantStructure,
+    delay_shift,
+    initial_state,
+    load_at,
+    rk4_interval,
+    unpack,
+    valve_input,
+)
 from models.sensors import SENSOR_FIELDS, SensorStructure, measure
 
 COLUMN_ROWS = ("t", "x1d", "x1d_1", "x1d_2", "x1d_3", "noise_mpa")
@@ -49,10 +57,7 @@ class ModelKey:
 
     @property
     def n_params(self) -> int:
-        from models.loads import LOAD_KINDS
-
-        n_load = sum(len(LOAD_KINDS[k][1]) for k in self.plant.load_kinds)
-        return len(PLANT_FIELDS) + len(SENSOR_FIELDS) + len(THETA_FIELDS) + n_load
+        return self.plant.n_parameters + len(SENSOR_FIELDS) + len(THETA_FIELDS)
 
     @property
     def outputs(self) -> tuple[str, ...]:
@@ -83,8 +88,8 @@ class Step:
 def build_step(key: ModelKey) -> Step:
     """The sample step above, its hoisted form and `init(g, p, noise0) -> X0`."""
     law = key.law
-    ng, nc = len(law.all_gains), len(law.state_names)
-    nx = 4 + nc + 2
+    ng, nc, nd = len(law.all_gains), len(law.state_names), key.plant.delay_samples
+    nx = 4 + nc + 2 + nd
     X = ca.SX.sym("X", nx)
     col = ca.SX.sym("col", len(COLUMN_ROWS) + 2 * key.substeps + 1)
     g_vec = ca.SX.sym("g", ng)
@@ -97,11 +102,13 @@ def build_step(key: ModelKey) -> Step:
     t, x1d, d1, d2, d3, noise, *f_stage = ca.vertsplit(col)
     xs = ca.vertsplit(X)
     plant_x, cstate, x1m_prev, v_prev = xs[:4], xs[4 : 4 + nc], xs[4 + nc], xs[5 + nc]
+    register = xs[6 + nc :]  # the delayed spool inputs, oldest first
     x1m, x2m, x3m = measure(key.sensors, sens, P["r"], ts, plant_x[0], plant_x[1], plant_x[2], noise, x1m_prev, v_prev)
     u, c_next, diag = law.step(gains, th, Measurement(x1m, x2m, x3m), Reference(x1d, d1, d2, d3), cstate, ts)
-    i_cmd = sat(u / P["Qr"])  # the valve's command, clipped to [-1, 1]
-    x_next = rk4_interval(key.plant, plant_p, plant_x, i_cmd, ts, key.substeps, f_stage)
-    X_next = ca.vertcat(*x_next, *c_next, x1m, x2m)
+    i_cmd = valve_input(key.plant, plant_p, u)  # clipped to [-1, 1], then the dead band
+    i_drive, register_next = delay_shift(register, i_cmd)
+    x_next = rk4_interval(key.plant, plant_p, plant_x, i_drive, ts, key.substeps, f_stage)
+    X_next = ca.vertcat(*x_next, *c_next, x1m, x2m, *register_next)
     phi_deg = plant_x[0] / P["r"] * (180 / ca.pi)
     y = ca.vertcat(phi_deg, u, x1m, x2m, x3m, *plant_x, *(diag[n] for n in law.diagnostics))
     both = ca.cse(ca.vertcat(X_next, y))  # merge repeated parameter-only subexpressions
@@ -113,7 +120,7 @@ def build_step(key: ModelKey) -> Step:
     x1m0, _, x3m0 = measure(key.sensors, sens, P["r"], ts, x0[0], x0[1], x0[2], noise0, 0, 0)
     # The measured velocity at k = 0 is 0 (v_raw_0 = 0, v_-1 = 0), or the true one (0) unfiltered.
     c0 = law.init(gains, th, Measurement(x1m0, 0, x3m0))
-    X0 = ca.vertcat(*x0, *c0, x1m0, 0)
+    X0 = ca.vertcat(*x0, *c0, x1m0, 0, *([0] * nd))  # the delay's first commands are 0
     init = ca.Function("init", [g_vec, p, noise0], [X0], ["g", "p", "noise0"], ["X0"])
     fast, pre = hoist_parameters(step, n_varying=2)
     return Step(step, fast, pre, init)
