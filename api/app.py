@@ -11,14 +11,10 @@ import anyio
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from api.auth import AUTH_EXEMPT_PATHS, AuthMiddleware
 from api.dashboard import install_dashboard
 from api.metrics import Metrics
-from api.middleware import (
-    AUTH_EXEMPT_PATHS,
-    ApiKeyMiddleware,
-    BodySizeLimitMiddleware,
-    MetricsMiddleware,
-)
+from api.middleware import BodySizeLimitMiddleware, MetricsMiddleware
 from api.problems import PROBLEM_MEDIA_TYPE, install_handlers
 from api.routes import jobs, ops, sim
 from api.services import PlotCache
@@ -75,7 +71,7 @@ def create_app(settings: Settings | None = None, store: JobStore | None = None) 
 
     # added innermost first: metrics -> auth -> size limit -> app
     app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_request_bytes)
-    app.add_middleware(ApiKeyMiddleware, keys=settings.api_keys)
+    app.add_middleware(AuthMiddleware, keyring=settings.keyring)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
 
     def openapi() -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""Pure-ASGI middleware: API-key auth, request-size limit, request metrics.
+"""Pure-ASGI middleware: request-size limit, request metrics (auth: `api.auth`).
 
 Order (outermost first): metrics -> auth -> size limit -> the app, so a rejected request is
 still counted and an unauthenticated client learns nothing about body limits.
@@ -6,9 +6,7 @@ still counted and an unauthenticated client learns nothing about body limits.
 
 from __future__ import annotations
 
-import hmac
 import time
-from collections.abc import Iterable
 
 from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException
@@ -16,55 +14,6 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api.metrics import Metrics
 from api.problems import problem_response
-
-AUTH_EXEMPT_PATHS = frozenset({"/healthz", "/readyz"})
-
-
-def extract_api_key(headers: Headers) -> str | None:
-    key = headers.get("x-api-key")
-    if key:
-        return key
-    auth = headers.get("authorization", "")
-    scheme, _, token = auth.partition(" ")
-    if scheme.lower() == "bearer" and token.strip():
-        return token.strip()
-    return None
-
-
-class ApiKeyMiddleware:
-    """401 problem+json unless `X-API-Key` or `Authorization: Bearer` carries an accepted key."""
-
-    def __init__(self, app: ASGIApp, keys: Iterable[str]) -> None:
-        self.app = app
-        self.keys = [k.encode() for k in keys]
-
-    def _accepted(self, key: str | None) -> bool:
-        if key is None:
-            return False
-        given = key.encode()
-        # compare against every key (no early exit) in constant time per key
-        ok = False
-        for k in self.keys:
-            ok |= hmac.compare_digest(given, k)
-        return ok
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not self.keys or scope["path"] in AUTH_EXEMPT_PATHS:
-            await self.app(scope, receive, send)
-            return
-        key = extract_api_key(Headers(scope=scope))
-        if self._accepted(key):
-            await self.app(scope, receive, send)
-            return
-        detail = "missing API key" if key is None else "invalid API key"
-        response = problem_response(
-            401,
-            f"{detail}: send it in the X-API-Key header or as Authorization: Bearer <key>",
-            slug="unauthorized",
-            instance=scope["path"],
-            headers={"WWW-Authenticate": 'Bearer realm="tuner"'},
-        )
-        await response(scope, receive, send)
 
 
 class BodyTooLarge(HTTPException):

@@ -2,6 +2,7 @@
 project's error hierarchy (`models.errors`) to HTTP statuses.
 
     InvalidInput -> 422    NotFound -> 404    Conflict -> 409
+    jobs.errors.QuotaExceeded -> 429 (Retry-After)
     jobs.errors.StoreUnavailable -> 503 (Retry-After)    any other error -> 500
 
 Field names in `errors[].field` are dotted paths prefixed with the request part they sit in
@@ -24,7 +25,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from jobs.errors import StoreUnavailable
+from jobs.errors import QuotaExceeded, StoreUnavailable
 from models.errors import Conflict, InvalidInput, NotFound, TunerError
 
 log = logging.getLogger("api")
@@ -175,6 +176,19 @@ async def _unavailable(request: Request, exc: Exception) -> ProblemResponse:
     )
 
 
+QUOTA_RETRY_AFTER_S = 30
+
+
+async def _quota(request: Request, exc: Exception) -> ProblemResponse:
+    return problem_response(
+        429,
+        str(exc),
+        slug="quota-exceeded",
+        instance=request.url.path,
+        headers={"Retry-After": str(QUOTA_RETRY_AFTER_S)},
+    )
+
+
 async def _api_problem(request: Request, exc: Exception) -> ProblemResponse:
     assert isinstance(exc, ApiProblem)
     return problem_response(
@@ -228,6 +242,7 @@ def install_handlers(app: FastAPI) -> None:
     app.add_exception_handler(NotFound, _not_found)
     app.add_exception_handler(Conflict, _conflict)
     app.add_exception_handler(StoreUnavailable, _unavailable)
+    app.add_exception_handler(QuotaExceeded, _quota)
     app.add_exception_handler(TunerError, _tuner_error)
     app.add_exception_handler(ApiProblem, _api_problem)
     app.add_exception_handler(RequestValidationError, _request_validation)

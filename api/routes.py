@@ -11,6 +11,7 @@ from fastapi import APIRouter, Body, Depends, Header, Path, Query, Request, Resp
 from fastapi.responses import JSONResponse, StreamingResponse
 
 from api import services, sse
+from api.auth import Principal
 from api.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from api.metrics import Metrics
 from api.problems import ApiProblem, located, problem_responses
@@ -49,7 +50,16 @@ def get_metrics(request: Request) -> Metrics:
     return metrics
 
 
+def get_principal(request: Request) -> Principal | None:
+    """The request's tenant (`api.auth.AuthMiddleware`); None when auth is off."""
+    principal: Principal | None = getattr(request.state, "principal", None)
+    if principal is None and get_settings(request).auth_enabled:  # never fail open
+        raise ApiProblem(401, "missing API key", slug="unauthorized")
+    return principal
+
+
 StoreDep = Annotated[JobStore, Depends(get_store)]
+PrincipalDep = Annotated[Principal | None, Depends(get_principal)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 JobId = Annotated[str, Path(min_length=1, max_length=200, description="job id")]
 
@@ -77,12 +87,13 @@ def _status_response(job: Job, status_code: int, headers: dict[str, str] | None 
     summary="Submit a tuning job",
     responses={
         200: {"model": JobStatus, "description": "Replay: the job this Idempotency-Key made"},
-        **problem_responses(400, 401, 409, 413, 422, 500, 503),
+        **problem_responses(400, 401, 409, 413, 415, 422, 429, 500, 503),
     },
 )
 def submit_job(
     store: StoreDep,
     settings: SettingsDep,
+    principal: PrincipalDep,
     spec: Annotated[
         dict[str, Any],
         Body(
@@ -100,7 +111,9 @@ def submit_job(
         ),
     ] = None,
 ) -> Any:
-    job, created = services.submit_job(store, settings, spec, idempotency_key)
+    job, created = services.submit_job(
+        store, settings, spec, idempotency_key, principal=principal
+    )
     location = f"/v1/jobs/{job.id}"
     return _status_response(job, 202 if created else 200, {"Location": location})
 
@@ -113,6 +126,7 @@ def submit_job(
 )
 def list_jobs(
     store: StoreDep,
+    principal: PrincipalDep,
     state: Annotated[JobState | None, Query(description="only jobs in this state")] = None,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     cursor: Annotated[
@@ -120,7 +134,9 @@ def list_jobs(
     ] = None,
 ) -> JobPage:
     with located("query"):
-        items, next_cursor = store.list(state=state, limit=limit, cursor=cursor)
+        items, next_cursor = services.list_jobs(
+            store, principal=principal, state=state, limit=limit, cursor=cursor
+        )
     next_link = None
     if next_cursor is not None:
         params = {"state": state.value} if state is not None else {}
@@ -143,10 +159,11 @@ def list_jobs(
 )
 def get_job(
     store: StoreDep,
+    principal: PrincipalDep,
     job_id: JobId,
     if_none_match: Annotated[str | None, Header(alias="If-None-Match")] = None,
 ) -> Any:
-    job = store.get(job_id)
+    job = services.get_job(store, job_id, principal=principal)
     tag = services.etag(job)
     if services.etag_matches(if_none_match, tag):
         return Response(status_code=304, headers={"ETag": tag})
@@ -159,9 +176,9 @@ def get_job(
     summary="The job's gain set (409 until the job succeeded)",
     responses=problem_responses(401, 404, 409, 422, 500, 503),
 )
-def get_result(store: StoreDep, job_id: JobId) -> Any:
-    job = store.get(job_id)
-    return JSONResponse(services.gainset_document(job), headers={"ETag": services.etag(job)})
+def get_result(store: StoreDep, principal: PrincipalDep, job_id: JobId) -> Any:
+    job, doc = services.job_result(store, job_id, principal=principal)
+    return JSONResponse(doc, headers={"ETag": services.etag(job)})
 
 
 @jobs.post(
@@ -174,14 +191,14 @@ def get_result(store: StoreDep, job_id: JobId) -> Any:
         **problem_responses(401, 404, 409, 422, 500, 503),
     },
 )
-def cancel_job(store: StoreDep, job_id: JobId) -> Any:
-    job = store.request_cancel(job_id)
+def cancel_job(store: StoreDep, principal: PrincipalDep, job_id: JobId) -> Any:
+    job = services.cancel_job(store, job_id, principal=principal)
     return _status_response(job, 200 if job.finished else 202)
 
 
-def existing_job(store: StoreDep, job_id: JobId) -> Job:
+def existing_job(store: StoreDep, principal: PrincipalDep, job_id: JobId) -> Job:
     """Dependency: resolves before a stream starts, so an unknown id is a plain 404."""
-    return store.get(job_id)
+    return services.get_job(store, job_id, principal=principal)
 
 
 @jobs.get(
@@ -233,9 +250,10 @@ def job_events(
         **problem_responses(401, 404, 409, 422, 500, 503),
     },
 )
-def get_plot(request: Request, store: StoreDep, job_id: JobId) -> Response:
-    job = store.get(job_id)
-    png = request.app.state.plots.get(job)
+def get_plot(
+    request: Request, store: StoreDep, principal: PrincipalDep, job_id: JobId
+) -> Response:
+    job, png = services.job_plot(store, request.app.state.plots, job_id, principal=principal)
     return Response(png, media_type="image/png", headers={"ETag": services.etag(job)})
 
 

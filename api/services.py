@@ -10,6 +10,7 @@ from collections import OrderedDict
 from datetime import UTC, datetime
 from typing import Any, get_args
 
+from api.auth import Principal
 from api.budget import BUDGET_KEY, apply_caps
 from api.problems import located
 from api.schemas import (
@@ -24,7 +25,8 @@ from api.schemas import (
     Trajectories,
 )
 from api.settings import Settings
-from jobs.store import Job, JobState, JobStore
+from jobs.errors import JobNotFound
+from jobs.store import Job, JobPage, JobState, JobStore
 from models.errors import Conflict, InvalidInput
 from models.scenario import PRESET_NAMES, scenario_from_document
 
@@ -137,15 +139,76 @@ def submit_job(
     settings: Settings,
     raw_spec: dict[str, Any],
     idempotency_key: str | None,
+    *,
+    principal: Principal | None = None,
 ) -> tuple[Job, bool]:
-    """Validate (tuner), apply the server's caps, enqueue. Field errors are named `body.*`."""
+    """Validate (tuner), apply the server's caps, enqueue as `principal`'s job (at most
+    `TUNER_MAX_ACTIVE_JOBS_PER_TENANT` active: `QuotaExceeded`). Field errors are `body.*`.
+    Idempotency keys are per tenant."""
     from tuner.service import validate_job
 
     with located("body"):
         spec = validate_job(raw_spec)  # also refuses scenario strings that are not presets
         spec = apply_caps(raw_spec, spec, settings)
     spec = json_safe(spec)
-    return store.submit(spec, idempotency_key=idempotency_key)
+    owner = None if principal is None else principal.name
+    if idempotency_key is not None and owner is not None:
+        idempotency_key = f"{owner}\x1f{idempotency_key}"
+    return store.submit(
+        spec,
+        idempotency_key=idempotency_key,
+        owner=owner,
+        max_active=None if principal is None else settings.max_active_jobs_per_tenant,
+    )
+
+
+# ---------------------------------------------------------------- tenant visibility
+
+
+def can_see(job: Job, principal: Principal | None) -> bool:
+    """None (auth off) and admins see every job; a tenant only its own (not ownerless ones)."""
+    return principal is None or principal.admin or job.owner == principal.name
+
+
+def get_job(store: JobStore, job_id: str, *, principal: Principal | None) -> Job:
+    """The job, or `JobNotFound` if it does not exist or belongs to someone else."""
+    job = store.get(job_id)
+    if not can_see(job, principal):
+        raise JobNotFound(job_id)
+    return job
+
+
+def list_jobs(
+    store: JobStore,
+    *,
+    principal: Principal | None,
+    state: JobState | None = None,
+    limit: int = 50,
+    cursor: str | None = None,
+) -> JobPage:
+    """A page of the jobs `principal` may see, newest first."""
+    owner = None if principal is None or principal.admin else principal.name
+    return store.list(state=state, limit=limit, cursor=cursor, owner=owner)
+
+
+def cancel_job(store: JobStore, job_id: str, *, principal: Principal | None) -> Job:
+    """Request the job's cancellation (see `JobStore.request_cancel`)."""
+    get_job(store, job_id, principal=principal)
+    return store.request_cancel(job_id)
+
+
+def job_result(store: JobStore, job_id: str, *, principal: Principal | None) -> tuple[Job, Any]:
+    """(job, its gain-set document); `Conflict` while there is none."""
+    job = get_job(store, job_id, principal=principal)
+    return job, gainset_document(job)
+
+
+def job_plot(
+    store: JobStore, plots: PlotCache, job_id: str, *, principal: Principal | None
+) -> tuple[Job, bytes]:
+    """(job, PNG of its gain set); `Conflict` while there is none."""
+    job = get_job(store, job_id, principal=principal)
+    return job, plots.get(job)
 
 
 def require_result(job: Job) -> dict[str, Any]:

@@ -2,6 +2,7 @@
 
 `api/` maps them by their base classes: `JobNotFound` is a `NotFound`, `JobConflict` and
 `IdempotencyConflict` are `Conflict`s, `InvalidCursor` is an `InvalidInput` (field ``cursor``).
+`QuotaExceeded` (too many active jobs of one owner) is meant for 429.
 `StoreUnavailable` (the database cannot be reached) is meant for 503 / a failing readiness probe.
 """
 
@@ -39,10 +40,36 @@ class IdempotencyConflict(Conflict):
 
 
 class InvalidCursor(InvalidInput):
-    """A pagination cursor that this store did not hand out."""
+    """A pagination cursor not of the form this store hands out (``j1.<digits>``)."""
 
-    def __init__(self, message: str = "not a cursor returned by a previous page") -> None:
+    def __init__(self, message: str = "not a page cursor (j1.<digits>, as next_cursor gives)") -> None:
         super().__init__("cursor", message)
+
+
+class QuotaExceeded(TunerError):
+    """The owner already has the most queued + running jobs allowed (HTTP 429)."""
+
+    def __init__(self, owner: str | None, limit: int) -> None:
+        self.owner = owner
+        self.limit = limit
+        super().__init__(
+            f"tenant {owner!r} already has {limit} queued or running jobs (the most allowed); "
+            "retry when one finished"
+        )
+
+    def __reduce__(self) -> tuple[type, tuple[str | None, int]]:
+        return (type(self), (self.owner, self.limit))
+
+
+class NoSuchPage(NotFound):
+    """A well-formed pagination cursor that no page handed out (HTTP 404)."""
+
+    def __init__(self, cursor: str) -> None:
+        self.cursor = cursor
+        super().__init__("page", f"no such page: cursor {cursor!r} was not returned by a page")
+
+    def __reduce__(self) -> tuple[type, tuple[str]]:  # type: ignore[override]
+        return (type(self), (self.cursor,))
 
 
 class StoreUnavailable(TunerError):

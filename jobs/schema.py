@@ -64,9 +64,12 @@ jobs = sa.Table(
     sa.Column("finished_at", UTCDateTime, nullable=True),
     sa.Column("updated_at", UTCDateTime, nullable=False),
     sa.Column("version", sa.Integer, nullable=False),
+    # the submitting tenant (migration 0002); NULL: no auth at submission, or older than owners
+    sa.Column("owner", sa.String(255), nullable=True),
     sa.UniqueConstraint("id", name="uq_jobs_id"),
     sa.UniqueConstraint("idempotency_key", name="uq_jobs_idempotency_key"),
     sa.CheckConstraint(f"state IN {STATES!r}", name="ck_jobs_state"),
     sa.Index("ix_jobs_state_seq", "state", "seq"),
     sa.Index("ix_jobs_state_lease_expires_at", "state", "lease_expires_at"),
+    sa.Index("ix_jobs_owner_seq", "owner", "seq"),
 )

@@ -12,11 +12,10 @@ Times come from the application clock (UTC); workers on several hosts need synch
 
 from __future__ import annotations
 
-import base64
-import binascii
 import json
 import logging
 import math
+import re
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager, nullcontext
@@ -36,6 +35,8 @@ from jobs.errors import (
     InvalidCursor,
     JobConflict,
     JobNotFound,
+    NoSuchPage,
+    QuotaExceeded,
     StoreUnavailable,
 )
 from jobs.schema import UTCDateTime, jobs
@@ -46,7 +47,9 @@ log = logging.getLogger(__name__)
 
 MAX_PAGE = 1000
 MIGRATION_LOCK_KEY = 0x6A6F6273  # pg advisory lock id ("jobs") held while migrating
-_CURSOR_PREFIX = "j1:"
+_CURSOR_PREFIX = "j1."
+CURSOR_PATTERN = r"^j1\.[0-9]{1,18}$"
+"""The form of a page cursor: ``j1.`` and the sequence number of the previous page's last job."""
 _UNAVAILABLE = (sa.exc.OperationalError, sa.exc.InterfaceError, sa.exc.TimeoutError)
 
 Q, R = JobState.QUEUED.value, JobState.RUNNING.value
@@ -70,18 +73,13 @@ def json_doc(value: Any, field: str) -> Any:
 
 
 def _encode_cursor(seq: int) -> str:
-    return base64.urlsafe_b64encode(f"{_CURSOR_PREFIX}{seq}".encode()).decode().rstrip("=")
+    return f"{_CURSOR_PREFIX}{seq}"
 
 
 def _decode_cursor(cursor: str) -> int:
-    try:
-        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode("ascii")
-    except (binascii.Error, ValueError, UnicodeDecodeError):
-        raise InvalidCursor() from None
-    digits = raw.removeprefix(_CURSOR_PREFIX)
-    if not raw.startswith(_CURSOR_PREFIX) or not digits.isdigit() or len(digits) > 19:
+    if not isinstance(cursor, str) or not re.fullmatch(CURSOR_PATTERN, cursor):
         raise InvalidCursor()
-    return int(digits)
+    return int(cursor.removeprefix(_CURSOR_PREFIX))
 
 
 def _check_lease(lease_s: float) -> timedelta:
@@ -203,6 +201,7 @@ class SqlJobStore:
             finished_at=m["finished_at"],
             updated_at=m["updated_at"],
             version=m["version"],
+            owner=m["owner"],
         )
 
     def _insert(self) -> Any:
@@ -224,7 +223,13 @@ class SqlJobStore:
     # -- the API side -----------------------------------------------------------------------
 
     def submit(
-        self, spec: dict[str, Any], *, idempotency_key: str | None = None, max_attempts: int = 3
+        self,
+        spec: dict[str, Any],
+        *,
+        idempotency_key: str | None = None,
+        max_attempts: int = 3,
+        owner: str | None = None,
+        max_active: int | None = None,
     ) -> tuple[Job, bool]:
         if not isinstance(spec, dict):
             raise InvalidInput("spec", "must be a JSON object")
@@ -235,6 +240,8 @@ class SqlJobStore:
             isinstance(idempotency_key, str) and 1 <= len(idempotency_key) <= 255
         ):
             raise InvalidInput("idempotency_key", "must be a string of 1 to 255 characters")
+        if owner is not None and not (isinstance(owner, str) and 1 <= len(owner) <= 255):
+            raise InvalidInput("owner", "must be a string of 1 to 255 characters")
         now = self._now()
         values = {
             "id": uuid4().hex,
@@ -249,17 +256,28 @@ class SqlJobStore:
             "created_at": now,
             "updated_at": now,
             "version": 1,
+            "owner": owner,
         }
+        by_key = sa.select(jobs).where(jobs.c.idempotency_key == idempotency_key)
         with self._tx(write=True) as conn:
+            if max_active is not None:
+                replay = None
+                if idempotency_key is not None:
+                    replay = conn.execute(by_key).one_or_none()
+                if replay is None:
+                    if self.backend == "postgresql":  # one owner's submissions one at a time
+                        conn.execute(
+                            sa.select(sa.func.pg_advisory_xact_lock(sa.func.hashtext(owner or "")))
+                        )
+                    if self._active(conn, owner) >= max_active:
+                        raise QuotaExceeded(owner, max_active)
             stmt = self._insert().values(values).returning(*jobs.c)
             if idempotency_key is not None:
                 stmt = stmt.on_conflict_do_nothing(index_elements=["idempotency_key"])
             row = conn.execute(stmt).one_or_none()
             if row is not None:
                 return self._job(row), True
-            existing = conn.execute(
-                sa.select(jobs).where(jobs.c.idempotency_key == idempotency_key)
-            ).one()
+            existing = conn.execute(by_key).one()
         job = self._job(existing)
         if job.spec != doc:
             assert idempotency_key is not None
@@ -273,8 +291,23 @@ class SqlJobStore:
             raise JobNotFound(job_id)
         return self._job(row)
 
+    @staticmethod
+    def _active(conn: Connection, owner: str | None) -> int:
+        mine = jobs.c.owner.is_(None) if owner is None else jobs.c.owner == owner
+        q = sa.select(sa.func.count()).where(mine, jobs.c.state.in_((Q, R)))
+        return int(conn.execute(q).scalar_one())
+
+    def active_count(self, owner: str | None) -> int:
+        with self._tx(write=False) as conn:
+            return self._active(conn, owner)
+
     def list(
-        self, *, state: JobState | None = None, limit: int = 50, cursor: str | None = None
+        self,
+        *,
+        state: JobState | None = None,
+        limit: int = 50,
+        cursor: str | None = None,
+        owner: str | None = None,
     ) -> JobPage:
         if isinstance(limit, bool) or not isinstance(limit, int) or not 1 <= limit <= MAX_PAGE:
             raise InvalidInput("limit", f"must be an integer from 1 to {MAX_PAGE}")
@@ -286,9 +319,16 @@ class SqlJobStore:
                 raise InvalidInput(
                     "state", f"must be one of {[s.value for s in JobState]}"
                 ) from None
-        if cursor is not None:
-            q = q.where(jobs.c.seq < _decode_cursor(cursor))
+        after = None if cursor is None else _decode_cursor(cursor)
+        if after is not None:
+            q = q.where(jobs.c.seq < after)
+        if owner is not None:
+            q = q.where(jobs.c.owner == owner)
         with self._tx(write=False) as conn:
+            if after is not None:
+                issued = sa.select(jobs.c.seq).where(jobs.c.seq == after)
+                if conn.execute(issued).one_or_none() is None:
+                    raise NoSuchPage(cursor or "")
             rows = conn.execute(q).all()
         page = [self._job(r) for r in rows[:limit]]
         nxt = _encode_cursor(rows[limit - 1].seq) if len(rows) > limit else None

@@ -71,6 +71,9 @@ class Job:
     finished_at: datetime | None
     updated_at: datetime
     version: int
+    owner: str | None = None
+    """The tenant that submitted the job; None: submitted without auth, or before owners were
+    recorded (such jobs are visible to admins only once auth is on)."""
 
     @property
     def finished(self) -> bool:
@@ -105,10 +108,18 @@ class JobStore(Protocol):
     """What the API and the workers need from the queue. All methods are thread-safe."""
 
     def submit(
-        self, spec: dict[str, Any], *, idempotency_key: str | None = None, max_attempts: int = 3
+        self,
+        spec: dict[str, Any],
+        *,
+        idempotency_key: str | None = None,
+        max_attempts: int = 3,
+        owner: str | None = None,
+        max_active: int | None = None,
     ) -> tuple[Job, bool]:
-        """Enqueue a job; returns (job, created). A known idempotency key returns the existing
-        job with created=False (`IdempotencyConflict` if the spec differs)."""
+        """Enqueue a job owned by `owner`; returns (job, created). A known idempotency key
+        returns the existing job with created=False (`IdempotencyConflict` if the spec differs).
+        With `max_active`, `QuotaExceeded` if `owner` already has that many queued + running
+        jobs (checked atomically with the insert; a replay is never refused)."""
         ...
 
     def get(self, job_id: str) -> Job:
@@ -116,10 +127,20 @@ class JobStore(Protocol):
         ...
 
     def list(
-        self, *, state: JobState | None = None, limit: int = 50, cursor: str | None = None
+        self,
+        *,
+        state: JobState | None = None,
+        limit: int = 50,
+        cursor: str | None = None,
+        owner: str | None = None,
     ) -> JobPage:
-        """Jobs newest first, `limit` (1..1000) at a time; pass the returned cursor for the next
-        page. A bad cursor raises `InvalidCursor` (an `InvalidInput` on field ``cursor``)."""
+        """Jobs newest first (only `owner`'s when given), `limit` (1..1000) at a time; pass the
+        returned cursor for the next page. A malformed cursor raises `InvalidCursor` (an
+        `InvalidInput` on field ``cursor``)."""
+        ...
+
+    def active_count(self, owner: str | None) -> int:
+        """Queued + running jobs of `owner` (None: of no owner)."""
         ...
 
     def claim(self, worker_id: str, lease_s: float) -> Job | None:

@@ -83,8 +83,8 @@ def test_unreachable_server_is_exit_1(capsys):
 
 
 def test_api_key_from_the_environment(capsys, store, monkeypatch):
-    with LiveServer(create_app(make_settings(api_keys=["s3cret"]), store=store)) as server:
-        job = seed_job(store)
+    with LiveServer(create_app(make_settings(api_keys=["me:s3cret"]), store=store)) as server:
+        job, _ = store.submit({"seeded": True}, owner="me")
         monkeypatch.delenv("TUNER_API_KEY", raising=False)
         code, _, err = run(capsys, "status", job.id, "--url", server.url)
         assert code == 2 and "401" in err

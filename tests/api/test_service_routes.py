@@ -72,7 +72,11 @@ def test_two_apps_in_one_process_have_separate_metrics(store, settings):
 
 def test_scenarios(client):
     r = client.get("/v1/scenarios")
-    assert r.json()["names"] == ["paper-30m", "paper-50m", "paper-ideal"]
+    from models.scenario import PRESET_NAMES
+
+    names = r.json()["names"]
+    assert names == list(PRESET_NAMES)
+    assert {"paper-30m", "paper-50m", "paper-ideal"} <= set(names)
     doc = client.get("/v1/scenarios/paper-50m").json()
     assert doc["name"] == "paper-50m"
     forces = {t["kind"]: t for t in doc["load"]}
