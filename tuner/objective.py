@@ -2,7 +2,9 @@
 aggregated objective, and the simulation count (the budget's currency).
 
 A gain set failing the certificate (non-positive gain, Q not positive definite) is rejected
-before any simulation. Admissible candidates are simulated in batches on both cores.
+before any simulation. Admissible candidates are simulated in batches through the evaluation
+seam (`tuner.executor`: local threads by default, or a Dask cluster); results come back and are
+reduced in (candidate, scenario) order, so they do not depend on where they ran.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 from models.certificate import certify
 from models.design import DesignModel
 from models.scenario import Scenario
+from tuner.executor import Executor, LocalExecutor, ScenarioBlock
 from tuner.gains import gain_vector, law, parse_gains
 from tuner.jobspec import Aggregation, Constraints
 from tuner.rollout import DEFAULT_SUBSTEPS
@@ -96,6 +99,7 @@ class Objective:
         aggregation: Aggregation | None = None,
         constraints: Constraints | None = None,
         substeps: int | None = None,
+        executor: Executor | None = None,
     ) -> None:
         self.controller = controller
         self.law = law(controller)
@@ -104,6 +108,8 @@ class Objective:
         self.constraints = constraints or Constraints()
         self.preps: list[Prepared] = [prepare(sc, controller, substeps or DEFAULT_SUBSTEPS) for sc in scenarios]
         self.th1 = [DesignModel.from_nominal(sc.nominal).th1 for sc in scenarios]
+        self.block = ScenarioBlock(self.preps)
+        self.executor: Executor = executor or LocalExecutor()
         self.simulations = 0  # rollouts + GRADIENT_COST x gradient evaluations
         self.rollouts = 0
         self.gradients = 0
@@ -118,10 +124,10 @@ class Objective:
         per: dict[int, list[dict[str, Any]]] = {i: [] for i in ok}
         if ok:
             G = np.column_stack([gain_vector(self.controller, parsed[i]) for i in ok])
-            for prep in self.preps:
-                S = prep.model.summaries(G, prep.inputs)
+            S = self.executor.summaries(self.block, G)  # [scenario, summary, candidate]
+            for k, prep in enumerate(self.preps):
                 for j, i in enumerate(ok):
-                    per[i].append(prep.metrics(S[:, j]))
+                    per[i].append(prep.metrics(S[k, :, j]))
             self.rollouts += len(ok) * len(self.preps)
             self.simulations += len(ok) * len(self.preps)
         out = []
@@ -146,12 +152,14 @@ class Objective:
 
     def jacobians(self, gains: Mapping[str, float]) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per scenario: (signals [rmse, max, final], J [3 x n_gains]) of one gain set."""
-        g = gain_vector(self.controller, parse_gains(self.controller, gains))
-        out = []
-        for prep in self.preps:
-            out.append(prep.model.jacobian_of(g, prep.inputs))
-        self.gradients += len(self.preps)
-        self.simulations += GRADIENT_COST * len(self.preps)
+        return self.jacobians_many([gains])[0]
+
+    def jacobians_many(self, candidates: Sequence[Mapping[str, float]]) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+        """`jacobians` of several gain sets in one call of the executor: out[candidate][scenario]."""
+        G = np.column_stack([gain_vector(self.controller, parse_gains(self.controller, g)) for g in candidates])
+        out = self.executor.jacobians(self.block, G)
+        self.gradients += len(self.preps) * len(candidates)
+        self.simulations += GRADIENT_COST * len(self.preps) * len(candidates)
         return out
 
     @property

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from typing import Any
 
 from models.scenario import Scenario
+from tuner.executor import Executor
 from tuner.gainset import build_gainset, scenario_hash, unique_names
 from tuner.jobspec import Constraints, JobSpec, resolve_scenario
 from tuner.objective import Objective, scenario_violations
@@ -59,11 +60,13 @@ def run_tuning(
     progress: ProgressFn | None = None,
     should_stop: StopFn | None = None,
     on_phase: Callable[[str], None] | None = None,
+    executor: Executor | None = None,
 ) -> dict[str, Any]:
-    """Tune, validate on the validation scenarios (never tuned on), return the gain-set document."""
+    """Tune, validate on the validation scenarios (never tuned on), return the gain-set document.
+    `executor` runs the simulations (`tuner.executor`; default: local threads)."""
     t0 = time.monotonic()
     tuning = tuning_scenarios(spec)
-    objective = Objective(spec.controller, tuning, spec.aggregation, spec.constraints, spec.substeps)
+    objective = Objective(spec.controller, tuning, spec.aggregation, spec.constraints, spec.substeps, executor)
     search = Search(spec, objective, storage=storage, study_name=study_name, progress=progress, should_stop=should_stop)
     result = search.run()
     best = result.best
@@ -72,7 +75,7 @@ def run_tuning(
     validation = validation_scenarios(spec)
     val_doc: dict[str, Any] = {}
     if validation:
-        vobj = Objective(spec.controller, validation, spec.aggregation, spec.constraints, spec.substeps)
+        vobj = Objective(spec.controller, validation, spec.aggregation, spec.constraints, spec.substeps, executor)
         (vev,) = vobj.evaluate([best.gains])
         names = unique_names(validation)
         ok = []
@@ -110,7 +113,9 @@ def run_tuning(
         "validation": val_doc or None,
         "history": [{"simulations": s, "best_objective": v} for s, v in result.history],
         "importances": result.importances,
-        "search": result.stats | {"strategy": spec.strategy.model_dump(by_alias=True)},
+        "search": result.stats | {
+            "strategy": spec.strategy.model_dump(by_alias=True), "executor": objective.executor.info(),
+        },
     }
     provenance = {
         "spec": spec.model_dump(mode="json", by_alias=True),

@@ -117,15 +117,17 @@ def plot_gainset(doc: dict[str, Any], path: str | Path) -> None:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
+    from tuner.executor import open_executor
     from tuner.tune import run_tuning
 
     spec = load_spec_file(args.spec)
     name = Path(args.spec).stem
-    rep = Reporter({name: spec.budget.max_simulations})
-    try:
-        doc = run_tuning(spec, progress=rep.for_job(name))
-    finally:
-        rep.close()
+    with open_executor(args.dask, field="--dask") as executor:
+        rep = Reporter({name: spec.budget.max_simulations})
+        try:
+            doc = run_tuning(spec, progress=rep.for_job(name), executor=executor)
+        finally:
+            rep.close()
     write_json_atomic(Path(args.output), doc)
     if args.plot:
         plot_gainset(doc, args.plot)
@@ -285,6 +287,8 @@ def register(sub: Any) -> None:
     p.add_argument("spec")
     p.add_argument("-o", "--output", required=True, metavar="OUT.json")
     p.add_argument("--plot", metavar="OUT.png")
+    p.add_argument("--dask", metavar="tcp://HOST:PORT",
+                   help="run the simulations on this Dask scheduler's workers (same gains as locally)")
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("batch", help="tune many specs; resumable (existing outputs are skipped)")
