@@ -2,7 +2,7 @@
 
 This module is the independent reference used by the acceptance tests and the benchmarks to
 check the product's CasADi rollout.  It is written only from the engineering specification
-(``shared/spec/PROBLEM.md``, sections 1-9 and 11) and the implementation conventions in
+(``shared/spec/PROBLEM.md``, sections 1-9, 11 and 12) and the implementation conventions in
 ``docs/simulation.md``; it deliberately imports nothing from the product.
 
 What it covers:
@@ -15,7 +15,9 @@ What it covers:
   backward-difference velocity);
 * the ABSMC controller with disturbance observer of section 7 (pressure in MPa), with the
   optional boundary-layer term ``-eta*sat(s/phi_b)/th5`` (``eta = 0`` by default);
-* the metrics of section 9.
+* the metrics of section 9;
+* the rig effects of section 12: seal friction in the piston's force balance, the smooth valve
+  dead band after the clip, and the control delay (a queue of spool commands, zeros first).
 
 It is written plainly on purpose: one Python loop over the samples, scalar ``math`` inside
 it, NumPy only for the recorded arrays and the metrics.
@@ -101,10 +103,27 @@ def _paper_ideal() -> dict[str, Any]:
     return sc
 
 
+def _rig_30m() -> dict[str, Any]:
+    """``paper-30m`` plus seal friction, a 2 % dead band and a 1-sample delay (spec section 12)."""
+    sc = _paper_30m()
+    sc["name"] = "rig-30m"
+    sc["friction"] = {
+        "coulomb_n": 400,
+        "static_n": 600,
+        "stribeck_velocity_m_per_s": 0.005,
+        "smoothing_velocity_m_per_s": 5e-4,
+    }
+    sc["valve"]["deadband_fraction"] = 0.02
+    sc["valve"]["deadband_smoothing_fraction"] = 0.002
+    sc["control_delay_samples"] = 1
+    return sc
+
+
 PRESETS: dict[str, dict] = {
     "paper-30m": _paper_30m(),
     "paper-50m": _paper_50m(),
     "paper-ideal": _paper_ideal(),
+    "rig-30m": _rig_30m(),
 }
 
 # Paper gain sets (spec section 7), pressure in MPa, position in m, flow in m^3/s.
@@ -191,6 +210,20 @@ def _round_half_away(x: float) -> float:
     return math.copysign(math.floor(abs(x) + 0.5), x)
 
 
+def _softplus(x: float) -> float:
+    """log(1 + exp(x)), evaluated without overflow."""
+    if x > 0.0:
+        return x + math.log1p(math.exp(-x))
+    return math.log1p(math.exp(x))
+
+
+def valve_deadband(i_cmd: float, d: float, delta: float) -> float:
+    """Smooth dead band of spec section 12 on the clipped command; ``d = 0``: none."""
+    if d <= 0.0:
+        return i_cmd
+    return delta * (_softplus((i_cmd - d) / delta) - _softplus((-i_cmd - d) / delta))
+
+
 def _sign(x: float) -> float:
     if x > 0.0:
         return 1.0
@@ -217,6 +250,21 @@ class _Plant:
         self.r = float(scenario["kinematics"]["lever_arm_m"])
         self.loads = list(scenario["load"])
         self.kc = 4.0 * self.be / self.vt  # PL' = kc*(Q_L - Ap vp - Ctp PL)
+        fr = scenario.get("friction") or {}
+        self.fc = float(fr.get("coulomb_n", 0.0))
+        self.fs = float(fr.get("static_n", 0.0))
+        self.vs = float(fr.get("stribeck_velocity_m_per_s", 0.005))
+        self.eps = float(fr.get("smoothing_velocity_m_per_s", 5e-4))
+        self.deadband = float(valve.get("deadband_fraction", 0.0))
+        self.deadband_smoothing = float(valve.get("deadband_smoothing_fraction", 0.002))
+        self.delay = int(scenario.get("control_delay_samples", 0))
+
+    def friction(self, vp: float) -> float:
+        """Seal friction [N] (spec section 12): Stribeck curve times tanh(vp/eps)."""
+        if self.fc == 0.0 and self.fs == 0.0:
+            return 0.0
+        level = self.fc + (self.fs - self.fc) * math.exp(-((vp / self.vs) ** 2))
+        return level * math.tanh(vp / self.eps)
 
     def flow(self, xv: float, pl: float) -> float:
         """Load flow Q_L [m^3/s] for spool position ``xv`` and load pressure ``pl`` [Pa]."""
@@ -230,7 +278,7 @@ class _Plant:
         """Time derivative of (xp, vp, PL, xv); dxv = 0 when tv = 0 (xv = i held)."""
         f_load = load_force(t, xp / self.r, vp / self.r, self.loads, self.r)
         dxp = vp
-        dvp = (self.ap * pl - self.bp * vp - f_load) / self.m
+        dvp = (self.ap * pl - self.bp * vp - f_load - self.friction(vp)) / self.m
         dpl = self.kc * (self.flow(xv, pl) - self.ap * vp - self.ctp * pl)
         dxv = (i_cmd - xv) / self.tv if self.tv > 0.0 else 0.0
         return dxp, dvp, dpl, dxv
@@ -336,6 +384,9 @@ def simulate_reference(
     x1m_prev = 0.0
     v_filt = 0.0
     diverged = False
+    # Control delay: the spool command computed at sample k drives interval k + delay; the
+    # first `delay` intervals are driven by 0.
+    pending = [0.0] * plant.delay
 
     deg = 180.0 / math.pi
     rad = math.pi / 180.0
@@ -404,8 +455,11 @@ def simulate_reference(
         h3 = min(max(h3 + ts * dh3, h_lo[1]), h_hi[1])
         h4 = min(max(h4 + ts * dh4, h_lo[2]), h_hi[2])
 
-        # ---- plant over [t_k, t_k + Ts] with u_k held ----
+        # ---- plant over [t_k, t_k + Ts] with the (delayed) command held ----
         i_cmd = max(-1.0, min(1.0, u / qr))
+        i_cmd = valve_deadband(i_cmd, plant.deadband, plant.deadband_smoothing)
+        pending.append(i_cmd)
+        i_cmd = pending.pop(0)
         if plant.tv <= 0.0:
             xv = i_cmd
         try:

@@ -32,5 +32,7 @@ def test_reference_presets_are_the_products():
         ours = preset(name).document()
         theirs = PRESETS[name]
         assert ours["load"] == [dict(t) | {k: v for k, v in ours_t.items() if k not in t} for t, ours_t in zip(theirs["load"], ours["load"], strict=True)]
-        for section in ("nominal", "truth_factors", "valve", "sensors", "kinematics", "limits"):
+        for section in ("nominal", "truth_factors", "valve", "sensors", "kinematics", "limits", "friction"):
+            if section not in theirs and section not in ours:  # a rig effect left out: off
+                continue
             assert {k: float(v) for k, v in theirs[section].items()} == {k: float(v) for k, v in ours[section].items()}, section

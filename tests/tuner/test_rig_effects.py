@@ -1,0 +1,102 @@
+"""Acceptance (issue 8): the rig effects of spec section 12 (seal friction, valve dead band,
+control delay) in the compiled rollout agree with the independent reference, keep exact
+gradients exact, and keep the substep rule; scenarios without them are untouched."""
+
+import json
+
+import numpy as np
+import pytest
+
+import tuner
+from models.scenario import Scenario, preset
+from tests.reference_model import PRESETS, simulate_reference
+from tuner.cli import main
+from tuner.rollout import DEFAULT_SUBSTEPS, model_key
+
+GAINS = tuner.PAPER_EXPERIMENT_GAINS
+
+
+def _alone(effect: str) -> Scenario:
+    """`paper-30m` with one rig effect of `rig-30m` alone."""
+    rig, s30 = preset("rig-30m"), preset("paper-30m")
+    update = {
+        "friction": {"friction": rig.friction},
+        "deadband": {"valve": rig.valve},
+        "delay": {"control_delay_samples": rig.control_delay_samples},
+    }[effect]
+    return s30.model_copy(update={"name": f"paper-30m-{effect}", **update})
+
+
+SCENARIOS = {"rig-30m": preset("rig-30m"), **{e: _alone(e) for e in ("friction", "deadband", "delay")}}
+
+
+def test_reference_rig_preset_is_the_products():
+    ours, theirs = preset("rig-30m").document(), PRESETS["rig-30m"]
+    assert {k: float(v) for k, v in theirs["friction"].items()} == ours["friction"]
+    assert theirs["valve"]["deadband_fraction"] == ours["valve"]["deadband_fraction"]
+    assert theirs["control_delay_samples"] == ours["control_delay_samples"]
+
+
+@pytest.mark.parametrize("name", list(SCENARIOS))
+def test_rig_effects_match_reference(name, tmp_path, capsys):
+    sc = SCENARIOS[name]
+    path = tmp_path / "scenario.json"
+    path.write_text(json.dumps(sc.document()))
+    assert main(["simulate", "--scenario", str(path), "--json"]) == 0  # the user's command
+    ours = json.loads(capsys.readouterr().out)["metrics"]
+    ref = simulate_reference(sc.document(), GAINS, substeps=DEFAULT_SUBSTEPS)["metrics"]
+    assert not ours["diverged"] and not ref["diverged"]
+    assert ours["rmse_deg"] == pytest.approx(ref["rmse_deg"], rel=5e-3)
+    assert abs(ours["max_deg"] - ref["max_deg"]) <= 0.002
+    assert ours["u_tv"] == pytest.approx(ref["u_tv"], rel=5e-3)
+    # Each effect moves the result measurably away from paper-30m (the effect is really on).
+    base = tuner.simulate("paper-30m", GAINS).metrics["rmse_deg"]
+    assert abs(ours["rmse_deg"] / base - 1) > 0.02
+
+
+def test_rig_trajectories_match_reference_sample_by_sample():
+    sc = preset("rig-30m")
+    ours = tuner.simulate(sc, GAINS)
+    ref = simulate_reference(sc.document(), GAINS, substeps=DEFAULT_SUBSTEPS)
+    assert np.max(np.abs(ours.phi_deg - ref["phi_deg"])) < 1e-4
+    assert np.max(np.abs(ours.u - ref["u"])) < 1e-7
+
+
+def test_delay_and_effects_are_structure():
+    keys = {e: model_key(sc, "absmc") for e, sc in SCENARIOS.items()}
+    assert keys["delay"].plant.delay_samples == 1 and keys["rig-30m"].plant.delay_samples == 1
+    assert keys["friction"].plant.friction and not keys["friction"].plant.deadband
+    assert keys["deadband"].plant.deadband and not keys["deadband"].plant.friction
+    assert len(set(keys.values())) == 4 and model_key(preset("paper-30m"), "absmc") not in keys.values()
+
+
+def test_rig_gradients_match_central_differences():
+    """All three effects on (encoder off: the quantiser is piecewise constant)."""
+    rig = preset("rig-30m")
+    sc = rig.model_copy(update={"sensors": rig.sensors.model_copy(update={"encoder_resolution_deg": 0.0})})
+    gains = dict(GAINS, tau2=10.0, tau3=1e4, tau4=0.1)
+    tuned = ("k1", "k2", "k3", "c1", "c2", "tau2", "tau3", "tau4", "b")
+    exact = tuner.gradient(sc, gains)
+    steps = {g: 1e-4 * abs(gains[g]) for g in tuned}
+    sets = [dict(gains, **{g: gains[g] + s * steps[g]}) for g in tuned for s in (1, -1)]
+    runs = tuner.simulate_many(sc, sets)
+    signal_of = {"rmse_deg": lambda m: m["rmse_deg"], "max_deg": lambda m: m["max_deg"],
+                 "final_deg": lambda m: m["final_err_deg"] + 95}
+    checked = 0
+    for signal, row in exact.jacobian.items():
+        scale = max(abs(row[g]) for g in tuned)
+        for j, g in enumerate(tuned):
+            h = steps[g]
+            if abs(row[g]) < 1e-3 * scale or abs(row[g] * h) < 1e-8 * abs(exact.signals[signal]):
+                continue
+            fd = (signal_of[signal](runs[2 * j]) - signal_of[signal](runs[2 * j + 1])) / (2 * h)
+            assert abs(fd - row[g]) <= 1e-4 * abs(row[g]), (signal, g, row[g], fd)
+            checked += 1
+    assert checked >= 12
+
+
+@pytest.mark.parametrize("gains", [tuner.PAPER_EXPERIMENT_GAINS, tuner.PAPER_SIMULATION_GAINS], ids=["exp", "sim"])
+def test_rig_substeps_converged(gains):
+    base = tuner.simulate("rig-30m", gains, substeps=DEFAULT_SUBSTEPS).metrics["rmse_deg"]
+    fine = tuner.simulate("rig-30m", gains, substeps=4 * DEFAULT_SUBSTEPS).metrics["rmse_deg"]
+    assert base == pytest.approx(fine, rel=5e-3)
