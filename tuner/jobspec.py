@@ -9,10 +9,11 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from models.errors import InvalidInput
 from models.scenario import (
+    MAX_DELAY_SAMPLES,
     PRESET_NAMES,
     Scenario,
     first_error,
@@ -88,9 +89,17 @@ class Range(Strict):
         return self
 
 
+DelayChoice = Annotated[int, Field(strict=True, ge=0, le=MAX_DELAY_SAMPLES)]
+
+
 class MonteCarlo(Strict):
     """`draws` scenarios around `base`, each factor drawn uniformly from its range (seeded).
-    `load_scale` multiplies every load amplitude except gravity (the cover's own weight)."""
+    `load_scale` multiplies every load amplitude except gravity (the cover's own weight).
+
+    The rig effects (spec section 12) are drawn only when given (else the base's own are kept):
+    `friction_scale` multiplies both friction forces of the base, `deadband_fraction` is the
+    valve dead band, `control_delay_samples` a list of delays or an integer range, each value
+    equally likely."""
 
     base: str | dict[str, Any] = "paper-30m"
     draws: Annotated[int, Field(ge=1, le=1000)] = 50
@@ -100,6 +109,32 @@ class MonteCarlo(Strict):
     load_scale: Range = Range(low=0.7, high=1.3)
     encoder_resolution_deg: Range = Range(low=0.0027, high=0.01)
     pressure_noise_mpa: Range = Range(low=0.005, high=0.02)
+    friction_scale: Range | None = None
+    deadband_fraction: Range | None = None
+    control_delay_samples: Annotated[list[DelayChoice], Field(min_length=1)] | None = None
+
+    @field_validator("control_delay_samples", mode="before")
+    @classmethod
+    def _delay_range(cls, v: Any) -> Any:
+        """`{low, high}` (integers, both ends included) is the list `[low, ..., high]`."""
+        if not isinstance(v, dict):
+            return v
+        low, high = v.get("low"), v.get("high")
+        if set(v) != {"low", "high"} or not isinstance(low, int) or not isinstance(high, int) or not 0 <= low <= high:
+            raise ValueError("low: give a list of delays or {low, high}, integers with 0 <= low <= high")
+        return list(range(low, high + 1))
+
+    @model_validator(mode="after")
+    def _rig_ranges(self) -> MonteCarlo:
+        if self.friction_scale is not None and self.friction_scale.low < 0:
+            raise ValueError("friction_scale.low: must be >= 0")
+        if self.deadband_fraction is not None and not 0 <= self.deadband_fraction.low <= self.deadband_fraction.high <= 0.2:
+            raise ValueError("deadband_fraction: must lie in [0, 0.2]")
+        return self
+
+    def delays(self) -> list[int] | None:
+        """The delays to draw from (None: keep the base's)."""
+        return None if self.control_delay_samples is None else list(self.control_delay_samples)
 
 
 class Validation(Strict):
@@ -195,7 +230,9 @@ def parse_job(doc: Any, *, allow_files: bool = True) -> JobSpec:
         resolve_scenario(s, f"validation.scenarios.{i}", allow_files)
     for where, mc in (("variations", spec.variations), ("validation.monte_carlo", spec.validation.monte_carlo)):
         if mc is not None:
-            resolve_scenario(mc.base, f"{where}.base", allow_files)
+            base = resolve_scenario(mc.base, f"{where}.base", allow_files)
+            if mc.friction_scale is not None and not base.friction.active:
+                raise InvalidInput(f"{where}.friction_scale", "the base scenario has no friction to scale (give it a `friction`)")
     return spec
 
 
