@@ -1,0 +1,685 @@
+"""Calibration of scenario parameters from recorded runs (spec section 13): the job spec, the
+parameter paths, the weighted least-squares fit with exact Jacobians and the result document.
+
+    run_calibration(spec_doc, {file name: CSV text}) -> calibration/v1 document
+
+Parameters are named by their path in the scenario document (`truth_factors.bulk_modulus`,
+`load[2].force_n`, `friction.coulomb_n`, ...). The plant vector `p` (`models.plant.plant_parameters`)
+is affine in every scenario field (values, or a nominal times its factor), so
+`p(theta) = p_ref + B (theta - theta_ref)` holds exactly; `B` is measured once from the models'
+own map and the affinity is checked (a field that multiplies another fitted one is refused).
+The integer `control_delay_samples` is searched over its range (a shift of the commands).
+
+Fit: `scipy.optimize.least_squares` (trust-region reflective inside the bounds) on the residuals
+`(replayed - measured) / noise` of every fitted run, angle [deg] and load pressure [MPa], with the
+exact Jacobian of `tuner.replay`, in coordinates scaled to [0, 1] per bound (log for `log: true`),
+from `starts` starting points: the base's values and seeded random points inside the bounds,
+each delay in range. Every (delay, start) pair gets a short screening fit; the best two are run
+to convergence. Same spec and seed -> same result.
+
+Uncertainty: `cov = s^2 (J^T J)^-1` at the optimum with `s^2 = sum(r^2) / (m - n)` (the
+Gauss-Newton covariance scaled by the residual variance); see docs/calibration.md for what that
+assumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import hashlib
+import json
+import math
+import re
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from models.errors import InvalidInput, TunerError
+from models.plant import PlantStructure, plant_parameters
+from models.scenario import (
+    MAX_DELAY_SAMPLES,
+    PRESET_NAMES,
+    Scenario,
+    first_error,
+    load_scenario,
+    read_document,
+    scenario_from_document,
+)
+from tuner.recordings import Recording, parse_recording
+from tuner.replay import ReplayKey, ReplayTask, evaluate_many
+
+SCHEMA = "calibration/v1"
+DELAY_PATH = "control_delay_samples"
+CORRELATION_WARNING = 0.95
+Z95 = 1.959963984540054
+SCREEN_NFEV = 12  # function evaluations of each screening fit
+SCREEN_S = 2.0  # the screening fits use the first seconds of every run (open-loop drift grows with time)
+MIN_SCREEN_SAMPLES = 500
+POLISH = 2  # screened (delay, start) pairs run to convergence
+
+ProgressFn = Callable[..., None]
+StopFn = Callable[[], bool]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class ParameterBound(Strict):
+    """Bounds of one fitted parameter; `log: true` scales the search logarithmically (low > 0)."""
+
+    low: float
+    high: float
+    log: bool = False
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ParameterBound:
+        if not self.low < self.high:
+            raise ValueError("low: must be below high")
+        if self.log and self.low <= 0:
+            raise ValueError("low: must be positive with log: true")
+        return self
+
+
+class Noise(Strict):
+    """Noise levels that weight the residuals: angle [deg], load pressure [MPa] (null: the
+    pressure is not fitted, only reported)."""
+
+    angle_deg: Annotated[float, Field(gt=0)] = 0.0027
+    load_pressure_mpa: Annotated[float, Field(gt=0)] | None = 0.01
+
+
+class CalibrationSpec(Strict):
+    """A calibration job (JSON or YAML); run files by absolute path or relative to the spec."""
+
+    name: str = "calibrated"
+    base: str | dict[str, Any] = "paper-30m"
+    runs: list[str] = Field(min_length=1)
+    holdout: list[str] = Field(default_factory=list)
+    parameters: dict[str, ParameterBound] = Field(min_length=1)
+    noise: Noise = Noise()
+    seed: Annotated[int, Field(ge=0)] = 0
+    starts: Annotated[int, Field(ge=1, le=32)] = 4
+    max_evaluations: Annotated[int, Field(ge=10, le=5000)] = 200
+    substeps: Annotated[int, Field(ge=1, le=16)] = 2
+
+    @model_validator(mode="after")
+    def _distinct_runs(self) -> CalibrationSpec:
+        seen: set[str] = set()
+        for where, names in (("runs", self.runs), ("holdout", self.holdout)):
+            for i, n in enumerate(names):
+                if n in seen:
+                    raise ValueError(f"{where}.{i}: run {n!r} is named twice")
+                seen.add(n)
+        return self
+
+
+# -- paths ------------------------------------------------------------------------------------
+
+_TOKEN = re.compile(r"([A-Za-z_]\w*)|\[(\d+)\]|\.(\d+)(?=\.|\[|$)|\.([A-Za-z_]\w*)")
+
+
+def parse_path(path: str) -> list[str | int]:
+    """`load[2].force_n` (or `load.2.force_n`) -> `["load", 2, "force_n"]`."""
+    out: list[str | int] = []
+    pos = 0
+    for m in _TOKEN.finditer(path):
+        if m.start() != pos or (pos == 0 and m.group(1) is None):
+            break
+        name = m.group(1) or m.group(4)
+        out.append(name if name is not None else int(m.group(2) or m.group(3)))
+        pos = m.end()
+    if pos != len(path) or not out:
+        raise InvalidInput(f"parameters.{path}", "not a path into the scenario (e.g. truth_factors.bulk_modulus, load[2].force_n)")
+    return out
+
+
+def get_path(doc: Any, path: str) -> Any:
+    """The value at `path` in a scenario document; `InvalidInput` naming the field if absent."""
+    node = doc
+    for i, key in enumerate(parse_path(path)):
+        where = ".".join(str(k) for k in parse_path(path)[: i + 1])
+        if isinstance(key, int):
+            if not isinstance(node, list) or key >= len(node):
+                raise InvalidInput(f"parameters.{path}", f"no such field in the scenario ({where})")
+        elif not isinstance(node, dict) or key not in node:
+            raise InvalidInput(f"parameters.{path}", f"no such field in the scenario ({where})")
+        node = node[key]
+    return node
+
+
+def set_path(doc: Any, path: str, value: Any) -> Any:
+    """A deep copy of `doc` with `value` at `path` (which must exist)."""
+    get_path(doc, path)
+    out = json.loads(json.dumps(doc))
+    keys = parse_path(path)
+    node = out
+    for key in keys[:-1]:
+        node = node[key]
+    node[keys[-1]] = value
+    return out
+
+
+def numeric_target(doc: Any, path: str) -> float | int:
+    """The number at `path`; `InvalidInput` if it is not a number (a switch, a name, a block)."""
+    v = get_path(doc, path)
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        kind = "a switch" if isinstance(v, bool) else type(v).__name__
+        raise InvalidInput(f"parameters.{path}", f"not a numeric field (it is {kind})")
+    return v
+
+
+# -- the prepared problem ---------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Param:
+    path: str
+    low: float
+    high: float
+    log: bool
+    initial: float
+
+    def theta(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Physical value of scaled coordinates z in [0, 1]."""
+        if self.log:
+            return np.exp(math.log(self.low) + z * (math.log(self.high) - math.log(self.low)))
+        return self.low + z * (self.high - self.low)
+
+    def z(self, theta: float) -> float:
+        if self.log:
+            return (math.log(theta) - math.log(self.low)) / (math.log(self.high) - math.log(self.low))
+        return (theta - self.low) / (self.high - self.low)
+
+    def dtheta_dz(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        if self.log:
+            return theta * (math.log(self.high) - math.log(self.low))
+        return np.full_like(theta, self.high - self.low)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """The validated job: base document, fitted parameters, the affine plant map, the runs."""
+
+    spec: CalibrationSpec
+    base_doc: dict[str, Any]  # the full model dump of the base scenario (every field present)
+    base: Scenario
+    params: tuple[Param, ...]
+    delays: tuple[int, ...]
+    key: ReplayKey
+    p_ref: NDArray[np.float64]
+    theta_ref: NDArray[np.float64]
+    B: NDArray[np.float64]  # (np, n_params): dp/dtheta
+    runs: tuple[Recording, ...]
+    holdout: tuple[Recording, ...]
+
+    def p_of(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        return self.p_ref + self.B @ (theta - self.theta_ref)
+
+    def document(self, theta: Sequence[float], delay: int) -> dict[str, Any]:
+        """The scenario document with the fitted values (validated)."""
+        doc = self.base_doc
+        for prm, v in zip(self.params, theta, strict=True):
+            doc = set_path(doc, prm.path, float(v))
+        if DELAY_PATH in self.spec.parameters:
+            doc = set_path(doc, DELAY_PATH, int(delay))
+        doc["name"] = self.spec.name
+        try:
+            sc = Scenario.model_validate(doc)
+        except ValidationError as exc:
+            raise TunerError(f"the fitted values violate the scenario's rules: {first_error(exc)}") from None
+        return sc.document()
+
+
+def _resolve_base(base: str | dict[str, Any], base_dir: Path | None) -> Scenario:
+    if isinstance(base, dict):
+        return scenario_from_document(base, prefix="base")
+    if base in PRESET_NAMES:
+        return load_scenario(base)
+    if base_dir is None:
+        raise InvalidInput("base", f"unknown preset {base!r}: name a preset ({', '.join(PRESET_NAMES)}) or give the scenario inline")
+    path = Path(base) if Path(base).is_absolute() else base_dir / base
+    if not path.exists():
+        raise InvalidInput("base", f"neither a preset ({', '.join(PRESET_NAMES)}) nor a file: {base}")
+    doc = read_document(path)
+    if isinstance(doc, dict) and doc.get("schema") == SCHEMA:  # a calibration result as the base
+        doc = doc.get("scenario")
+    return scenario_from_document(doc, prefix="base")
+
+
+def _validated(doc: dict[str, Any], where: str) -> Scenario | InvalidInput:
+    try:
+        return Scenario.model_validate(doc)
+    except ValidationError as exc:
+        err = first_error(exc)
+        return InvalidInput(where, f"gives an invalid scenario: {err}")
+
+
+def parse_spec(doc: Any) -> CalibrationSpec:
+    if not isinstance(doc, dict):
+        raise InvalidInput("spec", "must be a JSON/YAML object")
+    try:
+        return CalibrationSpec.model_validate(doc)
+    except ValidationError as exc:
+        raise _spec_error(exc) from None
+
+
+def _spec_error(exc: ValidationError) -> InvalidInput:
+    err = first_error(exc)
+    # parameters keys are paths with dots: keep them whole ("parameters.load[2].force_n.low").
+    return err
+
+
+def prepare_problem(
+    spec: CalibrationSpec, run_texts: Mapping[str, str], base_dir: Path | None = None
+) -> Problem:
+    """Validate everything before fitting: base, parameter paths and bounds, every run file."""
+    base = _resolve_base(spec.base, base_dir)
+    doc = base.model_dump(mode="json")
+    params: list[Param] = []
+    delays: tuple[int, ...] = (base.control_delay_samples,)
+    for path, b in spec.parameters.items():
+        field = f"parameters.{path}"
+        value = numeric_target(doc, path)
+        if path == DELAY_PATH or isinstance(value, int):
+            if path != DELAY_PATH:
+                raise InvalidInput(field, "an integer field that a replay does not depend on")
+            if b.low != int(b.low) or b.high != int(b.high):
+                raise InvalidInput(f"{field}.low", "must be whole numbers (an integer field)")
+            if b.low < 0 or b.high > MAX_DELAY_SAMPLES:
+                raise InvalidInput(f"{field}.high", f"must lie within 0..{MAX_DELAY_SAMPLES}")
+            delays = tuple(range(int(b.low), int(b.high) + 1))
+            continue
+        init = min(max(float(value), b.low), b.high)
+        params.append(Param(path, b.low, b.high, b.log, init))
+    if not params:
+        raise InvalidInput("parameters", "name at least one continuous parameter")
+    key, p_ref, theta_ref, B = _affine_map(spec, doc, params, base)
+    runs = tuple(_recording(run_texts, n, f"runs.{i}", base.sample_time_s) for i, n in enumerate(spec.runs))
+    holdout = tuple(_recording(run_texts, n, f"holdout.{i}", base.sample_time_s) for i, n in enumerate(spec.holdout))
+    if spec.noise.load_pressure_mpa is not None and any(r.load_pressure_mpa is None for r in runs):
+        pass  # runs without the pressure column fit the angle alone
+    return Problem(spec, doc, base, tuple(params), delays, key, p_ref, theta_ref, B, runs, holdout)
+
+
+def _recording(texts: Mapping[str, str], name: str, field: str, ts: float) -> Recording:
+    if name not in texts:
+        raise InvalidInput(field, f"no such run: {name}")
+    return parse_recording(texts[name], name, ts)
+
+
+def _with(doc: dict[str, Any], params: Sequence[Param], theta: Sequence[float]) -> dict[str, Any]:
+    for prm, v in zip(params, theta, strict=True):
+        doc = set_path(doc, prm.path, float(v))
+    return doc
+
+
+def _affine_map(
+    spec: CalibrationSpec, doc: dict[str, Any], params: list[Param], base: Scenario
+) -> tuple[ReplayKey, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The replay structure (every effect a fitted parameter can switch on, on) and the exact
+    affine map `p = p_ref + B (theta - theta_ref)` from the models' own `plant_parameters`."""
+    lows = np.array([p.low for p in params])
+    highs = np.array([p.high for p in params])
+    inits = np.array([p.initial for p in params])
+    points: list[tuple[str, NDArray[np.float64]]] = [("initial", inits), ("high", highs), ("low", lows)]
+    scen: dict[str, Scenario] = {}
+    for label, theta in points:
+        sc = _validated(_with(doc, params, theta), "parameters")
+        if isinstance(sc, InvalidInput):
+            raise InvalidInput(f"parameters ({label} values)", sc.message)
+        scen[label] = sc
+    structs = [PlantStructure.of(s) for s in scen.values()]
+    if len({s.valve_dynamic for s in structs}) > 1:
+        raise InvalidInput("parameters.valve.time_constant_s.low", "must be above 0 (0 removes the spool state)")
+    st = dataclasses.replace(
+        structs[0], friction=any(s.friction for s in structs), deadband=any(s.deadband for s in structs), delay_samples=0
+    )
+    candidates = [*points, ("mid", 0.5 * (lows + highs))]
+
+    def vector(theta: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        sc = _validated(_with(doc, params, theta), "")
+        if isinstance(sc, InvalidInput) or dataclasses.replace(PlantStructure.of(sc), delay_samples=0) != st:
+            return None
+        return np.array(plant_parameters(sc))
+
+    ref = next(((t, v) for _, t in candidates if (v := vector(t)) is not None), None)
+    if ref is None:
+        raise InvalidInput("parameters", "no valid scenario within the bounds has every fitted effect on")
+    theta_ref, p_ref = ref
+    n = len(params)
+    B = np.zeros((len(p_ref), n))
+    steps = np.zeros(n)
+    for j, prm in enumerate(params):
+        field = f"parameters.{prm.path}"
+        h = 1e-2 * (prm.high - prm.low)
+        for s in (h, -h):
+            e = np.zeros(n)
+            e[j] = s
+            v1, v2 = vector(theta_ref + e), vector(theta_ref + 2 * e)
+            if v1 is not None and v2 is not None:
+                break
+        else:
+            raise InvalidInput(field, "cannot be varied around the reference point (the scenario becomes invalid)")
+        col = (v1 - p_ref) / s
+        scale = np.abs(p_ref) + np.abs(col * s)
+        if np.any(np.abs(v2 - p_ref - 2 * s * col) > 1e-9 * scale + 1e-300):
+            raise InvalidInput(field, "enters the plant nonlinearly; only fields the plant uses linearly can be fitted")
+        if not np.any(col):
+            raise InvalidInput(field, "does not enter the plant: a replay does not depend on it")
+        B[:, j], steps[j] = col, s
+    for i in range(n):
+        for j in range(i + 1, n):
+            if not np.any((B[:, i] != 0) & (B[:, j] != 0)):
+                continue
+            e = np.zeros(n)
+            e[i], e[j] = steps[i], steps[j]
+            v = vector(theta_ref + e)
+            pred = p_ref + B @ e
+            if v is None or np.any(np.abs(v - pred) > 1e-9 * (np.abs(p_ref) + np.abs(pred)) + 1e-300):
+                raise InvalidInput(
+                    f"parameters.{params[j].path}",
+                    f"multiplies parameters.{params[i].path} in the plant (only their product is seen): fit one of them",
+                )
+    key = ReplayKey(st, base.sample_time_s, spec.substeps, len(p_ref), n)
+    return key, p_ref, theta_ref, B
+
+
+# -- residuals --------------------------------------------------------------------------------
+
+@dataclass
+class Counter:
+    replays: int = 0
+    jacobians: int = 0
+
+
+class Residuals:
+    """Weighted residuals of a set of runs as functions of scaled coordinates z, one delay."""
+
+    def __init__(self, prob: Problem, runs: Sequence[Recording], delay: int, counter: Counter,
+                 check: Callable[[], None] = lambda: None) -> None:
+        self.prob, self.runs, self.delay, self.counter, self.check = prob, runs, delay, counter, check
+        noise = prob.spec.noise
+        self.sig_a = noise.angle_deg
+        self.sig_p = noise.load_pressure_mpa
+
+    def _theta(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.array([p.theta(np.array(zj)) for p, zj in zip(self.prob.params, z, strict=True)], dtype=float)
+
+    def _tasks(self, theta: NDArray[np.float64], P: NDArray[np.float64] | None) -> list[ReplayTask]:
+        p = self.prob.p_of(theta)
+        return [ReplayTask(self.prob.key, p, P, r.command_m3_per_s, self.delay) for r in self.runs]
+
+    def _stack(self, Ys: Sequence[NDArray[np.float64]]) -> NDArray[np.float64]:
+        parts = []
+        for r, Y in zip(self.runs, Ys, strict=True):
+            parts.append((Y[0] - r.angle_deg) / self.sig_a)
+            if self.sig_p is not None and r.load_pressure_mpa is not None:
+                parts.append((Y[1] - r.load_pressure_mpa) / self.sig_p)
+        return np.concatenate(parts)
+
+    def residual(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+        self.check()
+        out = evaluate_many(self._tasks(self._theta(z), None))
+        self.counter.replays += len(self.runs)
+        return self._stack([Y for Y, _ in out])
+
+    def jacobian_theta(self, theta: NDArray[np.float64], scale: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(r, dr/dtheta * scale) at theta: the exact Jacobian, columns scaled by `scale`."""
+        self.check()
+        P = self.prob.B * scale
+        out = evaluate_many(self._tasks(theta, P))
+        self.counter.jacobians += len(self.runs)
+        r = self._stack([Y for Y, _ in out])
+        rows = []
+        for run, (_, dY) in zip(self.runs, out, strict=True):
+            assert dY is not None
+            rows.append(dY[0].T / self.sig_a)
+            if self.sig_p is not None and run.load_pressure_mpa is not None:
+                rows.append(dY[1].T / self.sig_p)
+        return r, np.vstack(rows)
+
+    def jacobian(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+        theta = self._theta(z)
+        scale = np.array([p.dtheta_dz(np.array(t)) for p, t in zip(self.prob.params, theta, strict=True)], dtype=float)
+        return self.jacobian_theta(theta, scale)[1]
+
+
+class Stopped(TunerError):
+    """The calibration was asked to stop (cancelled)."""
+
+
+# -- fit --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class FitResult:
+    theta: NDArray[np.float64]
+    delay: int
+    cost: float  # 0.5 sum r^2
+    delay_costs: dict[int, float]
+    counter: Counter
+    wall_s: float
+    iterations: int
+
+
+def fit(
+    prob: Problem,
+    *,
+    jac: str = "exact",
+    progress: ProgressFn | None = None,
+    should_stop: StopFn | None = None,
+) -> FitResult:
+    """The multi-start, delay-searched least-squares fit (`jac="2-point"`: scipy's finite
+    differences instead of the exact Jacobian, for comparison)."""
+    from scipy.optimize import least_squares
+
+    t0 = time.monotonic()
+    counter = Counter()
+    spec = prob.spec
+    rng = np.random.default_rng(spec.seed)
+    z_init = np.array([p.z(p.initial) for p in prob.params])
+    starts = [np.clip(z_init, 0.0, 1.0)] + [rng.uniform(0.05, 0.95, len(prob.params)) for _ in range(spec.starts - 1)]
+    best = [math.inf]
+    stop = should_stop or (lambda: False)
+    last = [0.0]
+
+    def check() -> None:
+        if stop():
+            raise Stopped("calibration stopped")
+        if progress is not None and time.monotonic() - last[0] >= 0.5:
+            last[0] = time.monotonic()
+            progress(counter.replays + counter.jacobians, None if not math.isfinite(best[0]) else best[0], phase=phase[0])
+
+    phase = ["screening"]
+    n_res = sum(len(r.t_s) * (1 + (spec.noise.load_pressure_mpa is not None and r.load_pressure_mpa is not None)) for r in prob.runs)
+    dof = max(n_res - len(prob.params), 1)
+
+    def solve(res: Residuals, z0: NDArray[np.float64], max_nfev: int) -> Any:
+        jac_arg: Any = res.jacobian if jac == "exact" else "2-point"
+        sol = least_squares(res.residual, z0, jac=jac_arg, bounds=(0.0, 1.0), method="trf", x_scale=1.0,
+                            ftol=1e-12, xtol=1e-10, gtol=1e-10, max_nfev=max_nfev, diff_step=1e-6)
+        best[0] = min(best[0], math.sqrt(2 * sol.cost / dof))
+        return sol
+
+    screened: list[tuple[float, int, int, NDArray[np.float64]]] = []
+    delay_costs: dict[int, float] = {}
+    n_screen = max(MIN_SCREEN_SAMPLES, round(SCREEN_S / prob.base.sample_time_s) + 1)
+    prefix = [_prefix(r, n_screen) for r in prob.runs]
+    for d in prob.delays:
+        res = Residuals(prob, prefix, d, counter, check)
+        for k, z0 in enumerate(starts):
+            phase[0] = f"screening delay {d} start {k + 1}/{len(starts)}"
+            sol = solve(res, z0, SCREEN_NFEV)
+            screened.append((float(sol.cost), d, k, sol.x))
+            delay_costs[d] = min(delay_costs.get(d, math.inf), float(sol.cost))
+    screened.sort(key=lambda s: (s[0], s[1], s[2]))
+    final: tuple[float, int, NDArray[np.float64], int] | None = None
+    polished: set[int] = set()
+    for _cost, d, k, z in screened[:POLISH]:
+        phase[0] = f"fitting delay {d} start {k + 1}"
+        res = Residuals(prob, prob.runs, d, counter, check)
+        sol = solve(res, z, spec.max_evaluations)
+        delay_costs[d] = float(sol.cost) if d not in polished else min(delay_costs[d], float(sol.cost))
+        polished.add(d)
+        if final is None or sol.cost < final[0]:
+            final = (float(sol.cost), d, sol.x, int(sol.nfev))
+    assert final is not None
+    cost, d, z, nfev = final
+    theta = np.array([p.theta(np.array(zj)) for p, zj in zip(prob.params, z, strict=True)], dtype=float)
+    if progress is not None:
+        progress(counter.replays + counter.jacobians, best[0], phase="done")
+    return FitResult(theta, d, cost, delay_costs, counter, time.monotonic() - t0, nfev)
+
+
+def _prefix(run: Recording, n: int) -> Recording:
+    """The first n samples of a run (the whole run if it is shorter)."""
+    if len(run.t_s) <= n:
+        return run
+    p = run.load_pressure_mpa
+    return dataclasses.replace(run, t_s=run.t_s[:n], command_m3_per_s=run.command_m3_per_s[:n],
+                               angle_deg=run.angle_deg[:n], load_pressure_mpa=None if p is None else p[:n])
+
+
+# -- report -----------------------------------------------------------------------------------
+
+def run_metrics(prob: Problem, runs: Sequence[Recording], theta: NDArray[np.float64], delay: int) -> dict[str, Any]:
+    """Per run: angle and pressure RMSE of the replay with theta, delay."""
+    p = prob.p_of(theta)
+    out = evaluate_many([ReplayTask(prob.key, p, None, r.command_m3_per_s, delay) for r in runs])
+    return {r.name: signal_rmse(r, Y) for r, (Y, _) in zip(runs, out, strict=True)}
+
+
+def signal_rmse(run: Recording, Y: NDArray[np.float64]) -> dict[str, Any]:
+    pr = None
+    if run.load_pressure_mpa is not None:
+        pr = float(np.sqrt(np.mean((Y[1] - run.load_pressure_mpa) ** 2)))
+    return {"angle_rmse_deg": float(np.sqrt(np.mean((Y[0] - run.angle_deg) ** 2))), "load_pressure_rmse_mpa": pr,
+            "samples": len(run.t_s)}
+
+
+def uncertainty(prob: Problem, theta: NDArray[np.float64], delay: int) -> tuple[NDArray[np.float64], float, int]:
+    """(covariance of theta, s^2, degrees of freedom) from the exact Jacobian at the optimum."""
+    res = Residuals(prob, prob.runs, delay, Counter())
+    r, J = res.jacobian_theta(theta, np.ones(len(theta)))
+    m, n = J.shape
+    dof = max(m - n, 1)
+    s2 = float(r @ r) / dof
+    # Columns scaled to unit norm first: the parameters' units differ by 10 decades.
+    d = np.linalg.norm(J, axis=0)
+    d[d == 0] = 1.0
+    Jn = J / d
+    cov = s2 * np.linalg.pinv(Jn.T @ Jn) / np.outer(d, d)
+    return cov, s2, dof
+
+
+def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
+    import casadi
+    import scipy
+
+    from tuner.compile import code_flavour
+
+    cov, s2, dof = uncertainty(prob, fr.theta, fr.delay)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    names = [p.path for p in prob.params]
+    parameters: dict[str, Any] = {}
+    for prm, est, s in zip(prob.params, fr.theta, se, strict=True):
+        lo, hi = float(est - Z95 * s), float(est + Z95 * s)
+        if prm.log and est > 0:
+            lo, hi = float(est * math.exp(-Z95 * s / est)), float(est * math.exp(Z95 * s / est))
+        at_bound = bool(min(est - prm.low, prm.high - est) <= 1e-6 * (prm.high - prm.low))
+        parameters[prm.path] = {"estimate": float(est), "std_error": float(s), "ci95": [lo, hi], "initial": prm.initial,
+                                "bounds": [prm.low, prm.high], "at_bound": at_bound}
+    if DELAY_PATH in prob.spec.parameters:
+        parameters[DELAY_PATH] = {
+            "estimate": fr.delay, "std_error": None, "ci95": [fr.delay, fr.delay],
+            "initial": prob.base.control_delay_samples, "bounds": [min(prob.delays), max(prob.delays)],
+            "searched": {str(d): c for d, c in sorted(fr.delay_costs.items())},
+        }
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = cov / np.outer(d, d)
+    warnings = []
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            if abs(corr[i, j]) > CORRELATION_WARNING:
+                warnings.append(f"{names[i]} and {names[j]} are correlated ({corr[i, j]:+.3f}): the data can hardly tell them apart")
+    for name, v in parameters.items():
+        if v.get("at_bound"):
+            warnings.append(f"{name} ended at a bound: widen its bounds (its interval is not meaningful)")
+    scenario = prob.document(fr.theta, fr.delay)
+    fit_m = run_metrics(prob, prob.runs, fr.theta, fr.delay)
+    hold_m = run_metrics(prob, prob.holdout, fr.theta, fr.delay) if prob.holdout else {}
+    base_doc = prob.base.document()
+    return {
+        "schema": SCHEMA,
+        "scenario": scenario,
+        "parameters": parameters,
+        "correlation": {"names": names, "matrix": [[float(v) for v in row] for row in corr]},
+        "fit": fit_m,
+        "holdout": hold_m,
+        "warnings": warnings,
+        "statistics": {"cost": fr.cost, "residual_variance": s2, "degrees_of_freedom": dof,
+                       "weighted_rms": math.sqrt(s2)},
+        "search": {"replays": fr.counter.replays, "jacobians": fr.counter.jacobians, "starts": prob.spec.starts,
+                   "delays": list(prob.delays), "final_evaluations": fr.iterations, "fit_wall_s": round(fr.wall_s, 3)},
+        "provenance": {
+            "spec": prob.spec.model_dump(mode="json"),
+            "base": {"name": prob.base.name, "sha256": _sha(base_doc), "document": base_doc},
+            "runs": {r.name: {"sha256": r.sha256, "rows": len(r.t_s), "fitted": r in prob.runs}
+                     for r in (*prob.runs, *prob.holdout)},
+            "seed": prob.spec.seed,
+            "software": {"casadi": casadi.__version__, "scipy": scipy.__version__, "numpy": np.__version__,
+                         "model_code": code_flavour()},
+            "wall_s": round(wall_s, 3),
+            "created_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        },
+    }
+
+
+def _sha(doc: Any) -> str:
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def run_calibration(
+    spec_doc: dict[str, Any],
+    runs: dict[str, str],
+    *,
+    progress: ProgressFn | None = None,
+    should_stop: StopFn | None = None,
+    base_dir: Path | None = None,
+) -> dict[str, Any]:
+    """One calibration job end to end (the entry point of the CLI and of a queue worker):
+    `runs` maps every file name of `spec_doc`'s `runs` and `holdout` to its CSV text.
+    `progress(evaluations, best_weighted_rms, phase=...)` at most every 0.5 s; `should_stop()`
+    true raises `Stopped`. A string `base` must be a preset unless `base_dir` allows files.
+    Raises `InvalidInput` naming the field, file, row or column before any fitting."""
+    t0 = time.monotonic()
+    spec = parse_spec(spec_doc)
+    prob = prepare_problem(spec, runs, base_dir)
+    fr = fit(prob, progress=progress, should_stop=should_stop)
+    return build_result(prob, fr, time.monotonic() - t0)
+
+
+def read_spec_file(path: str | Path) -> tuple[dict[str, Any], dict[str, str], Path]:
+    """(spec document, {run name: CSV text}, spec folder) of a spec file: run files by absolute
+    path or relative to the spec's folder; a missing file names its field."""
+    p = Path(path)
+    if not p.exists():
+        raise InvalidInput(str(p), "spec file not found")
+    doc = read_document(p)
+    spec = parse_spec(doc)
+    texts: dict[str, str] = {}
+    for where, names in (("runs", spec.runs), ("holdout", spec.holdout)):
+        for i, n in enumerate(names):
+            f = Path(n) if Path(n).is_absolute() else p.parent / n
+            try:
+                texts[n] = f.read_text()
+            except OSError as exc:
+                raise InvalidInput(f"{where}.{i}", f"cannot read run file {n}: {exc.strerror}") from None
+            except UnicodeDecodeError:
+                raise InvalidInput(f"{where}.{i}", f"{n} is not a text (CSV) file") from None
+    return doc, texts, p.parent
