@@ -17,7 +17,7 @@ from api.metrics import Metrics
 from api.middleware import BodySizeLimitMiddleware, MetricsMiddleware
 from api.problems import PROBLEM_MEDIA_TYPE, install_handlers
 from api.routes import jobs, ops, sim
-from api.services import PlotCache
+from api.services import PlotCache, StatusCache
 from api.settings import Settings
 from jobs.store import JobState, JobStore, open_store
 
@@ -61,6 +61,7 @@ def create_app(settings: Settings | None = None, store: JobStore | None = None) 
     app.state.store = job_store
     app.state.metrics = Metrics(job_store.counts, tuple(s.value for s in JobState))
     app.state.plots = PlotCache()
+    app.state.status_cache = StatusCache()
     app.state.sim_limiter = anyio.CapacityLimiter(settings.max_concurrent_simulations)
 
     install_handlers(app)

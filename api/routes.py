@@ -35,25 +35,25 @@ from models.scenario import PRESET_NAMES, Scenario, preset
 # ---------------------------------------------------------------- dependencies
 
 
-def get_store(request: Request) -> JobStore:
+async def get_store(request: Request) -> JobStore:
     store: JobStore = request.app.state.store
     return store
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     metrics: Metrics = request.app.state.metrics
     return metrics
 
 
-def get_principal(request: Request) -> Principal | None:
+async def get_principal(request: Request) -> Principal | None:
     """The request's tenant (`api.auth.AuthMiddleware`); None when auth is off."""
     principal: Principal | None = getattr(request.state, "principal", None)
-    if principal is None and get_settings(request).auth_enabled:  # never fail open
+    if principal is None and request.app.state.settings.auth_enabled:  # never fail open
         raise ApiProblem(401, "missing API key", slug="unauthorized")
     return principal
 
@@ -157,17 +157,23 @@ def list_jobs(
         **problem_responses(401, 404, 422, 500, 503),
     },
 )
-def get_job(
+async def get_job(
+    request: Request,
     store: StoreDep,
     principal: PrincipalDep,
     job_id: JobId,
     if_none_match: Annotated[str | None, Header(alias="If-None-Match")] = None,
 ) -> Any:
-    job = services.get_job(store, job_id, principal=principal)
-    tag = services.etag(job)
-    if services.etag_matches(if_none_match, tag):
+    tag, body = await services.job_status_body_async(
+        store,
+        request.app.state.status_cache,
+        job_id,
+        principal=principal,
+        if_none_match=if_none_match,
+    )
+    if body is None:
         return Response(status_code=304, headers={"ETag": tag})
-    return _status_response(job, 200)
+    return Response(body, media_type="application/json", headers={"ETag": tag})
 
 
 @jobs.get(
@@ -269,7 +275,7 @@ sim = APIRouter(prefix="/v1", tags=["simulation"])
     responses=problem_responses(400, 401, 413, 422, 500),
 )
 async def simulate(request: Request, body: SimulateRequest) -> SimulateResponse:
-    metrics = get_metrics(request)
+    metrics: Metrics = request.app.state.metrics
     try:
         result = await to_thread.run_sync(
             services.simulate, body, limiter=request.app.state.sim_limiter
@@ -343,4 +349,4 @@ def readyz(store: StoreDep) -> Readiness:
     },
 )
 def metrics(request: Request) -> Response:
-    return Response(get_metrics(request).render(), media_type=METRICS_CONTENT_TYPE)
+    return Response(request.app.state.metrics.render(), media_type=METRICS_CONTENT_TYPE)

@@ -3,12 +3,16 @@ synchronous simulation. Kept apart from the routes so they stay thin."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import threading
 from collections import OrderedDict
 from datetime import UTC, datetime
 from typing import Any, get_args
+
+from anyio import to_thread
+from fastapi.responses import JSONResponse
 
 from api.auth import Principal
 from api.budget import BUDGET_KEY, apply_caps
@@ -165,9 +169,13 @@ def submit_job(
 # ---------------------------------------------------------------- tenant visibility
 
 
-def can_see(job: Job, principal: Principal | None) -> bool:
+def owner_visible(owner: str | None, principal: Principal | None) -> bool:
     """None (auth off) and admins see every job; a tenant only its own (not ownerless ones)."""
-    return principal is None or principal.admin or job.owner == principal.name
+    return principal is None or principal.admin or owner == principal.name
+
+
+def can_see(job: Job, principal: Principal | None) -> bool:
+    return owner_visible(job.owner, principal)
 
 
 def get_job(store: JobStore, job_id: str, *, principal: Principal | None) -> Job:
@@ -176,6 +184,86 @@ def get_job(store: JobStore, job_id: str, *, principal: Principal | None) -> Job
     if not can_see(job, principal):
         raise JobNotFound(job_id)
     return job
+
+
+class StatusCache:
+    """Rendered status documents (JSON bytes) by job id, each valid for one job version: a
+    status poll of an unchanged job costs one (version, owner) read and no decoding."""
+
+    def __init__(self, size: int = 4096) -> None:
+        self._size = size
+        self._items: OrderedDict[str, tuple[int, bytes]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, job_id: str, version: int) -> bytes | None:
+        with self._lock:
+            item = self._items.get(job_id)
+            if item is None or item[0] != version:
+                return None
+            self._items.move_to_end(job_id)
+            return item[1]
+
+    def put(self, job: Job) -> bytes:
+        body = JSONResponse(job_status(job).model_dump(mode="json")).body
+        with self._lock:
+            old = self._items.get(job.id)
+            if old is None or old[0] <= job.version:
+                self._items[job.id] = (job.version, bytes(body))
+                self._items.move_to_end(job.id)
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+        return bytes(body)
+
+
+def _peek_visible(
+    store: JobStore, job_id: str, principal: Principal | None, if_none_match: str | None
+) -> tuple[str, bool]:
+    peeked = store.peek(job_id)
+    if peeked is None or not owner_visible(peeked[1], principal):
+        raise JobNotFound(job_id)
+    tag = f'"{job_id}.{peeked[0]}"'
+    return tag, etag_matches(if_none_match, tag)
+
+
+def job_status_body(
+    store: JobStore,
+    cache: StatusCache,
+    job_id: str,
+    *,
+    principal: Principal | None,
+    if_none_match: str | None = None,
+) -> tuple[str, bytes | None]:
+    """(ETag, the status document as JSON bytes), or (ETag, None) when `if_none_match` matches
+    (a 304). `JobNotFound` for an unknown job or someone else's."""
+    tag, matches = _peek_visible(store, job_id, principal, if_none_match)
+    if matches:
+        return tag, None
+    body = cache.get(job_id, int(tag.strip('"').rpartition(".")[2]))
+    if body is None:
+        job = get_job(store, job_id, principal=principal)
+        tag, body = etag(job), cache.put(job)
+    return tag, body
+
+
+async def job_status_body_async(
+    store: JobStore,
+    cache: StatusCache,
+    job_id: str,
+    *,
+    principal: Principal | None,
+    if_none_match: str | None = None,
+) -> tuple[str, bytes | None]:
+    """`job_status_body` for the event loop: the (version, owner) read runs inline (one indexed
+    SELECT, ~20 us on SQLite: cheaper than a hop to the thread pool); only a changed job's full
+    read and render go to a thread."""
+    tag, matches = _peek_visible(store, job_id, principal, if_none_match)
+    if matches:
+        return tag, None
+    body = cache.get(job_id, int(tag.strip('"').rpartition(".")[2]))
+    if body is None:
+        job = await to_thread.run_sync(functools.partial(get_job, store, job_id, principal=principal))
+        tag, body = etag(job), cache.put(job)
+    return tag, body
 
 
 def list_jobs(

@@ -149,6 +149,7 @@ class SqlJobStore:
                 "database_url", f"unsupported database {self.backend!r} (use sqlite or postgresql)"
             )
         self._engine: Engine = engine
+        self._param = "%s" if self.backend == "postgresql" else "?"  # the DBAPI's paramstyle
 
     # -- plumbing ---------------------------------------------------------------------------
 
@@ -361,6 +362,29 @@ class SqlJobStore:
         with self._tx(write=False) as conn:
             found = {state: n for state, n in conn.execute(q).all()}
         return {s.value: int(found.get(s.value, 0)) for s in JobState}
+
+    def peek(self, job_id: str) -> tuple[int, str | None] | None:
+        # The status path's cheap read: one indexed SELECT on a pooled DBAPI connection, no
+        # ORM/Core compile, no JSON decoding (a full `get` costs ~10x as much).
+        sql = f"SELECT version, owner FROM jobs WHERE id = {self._param}"
+        dbapi = self._engine.dialect.loaded_dbapi
+        try:
+            with self._lock:
+                raw = self._engine.raw_connection()
+                try:
+                    cur = raw.cursor()
+                    try:
+                        cur.execute(sql, (job_id,))
+                        row = cur.fetchone()
+                    finally:
+                        cur.close()
+                    if self.backend == "postgresql":
+                        raw.rollback()  # end the read's implicit transaction
+                finally:
+                    raw.close()
+        except dbapi.OperationalError as e:
+            raise StoreUnavailable(f"job database unavailable: {e}") from e
+        return None if row is None else (int(row[0]), row[1])
 
     def ping(self) -> None:
         try:

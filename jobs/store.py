@@ -126,6 +126,10 @@ class JobStore(Protocol):
         """The job; raises `JobNotFound`."""
         ...
 
+    def peek(self, job_id: str) -> tuple[int, str | None] | None:
+        """(version, owner) of the job, or None if there is none: a cheap read for caches."""
+        ...
+
     def list(
         self,
         *,
