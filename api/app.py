@@ -19,6 +19,7 @@ from api.problems import PROBLEM_MEDIA_TYPE, install_handlers
 from api.routes import jobs, ops, sim
 from api.services import PlotCache, StatusCache
 from api.settings import Settings
+from api.sse import JobFeed
 from jobs.store import JobState, JobStore, open_store
 
 DESCRIPTION = """\
@@ -62,6 +63,7 @@ def create_app(settings: Settings | None = None, store: JobStore | None = None) 
     app.state.metrics = Metrics(job_store.counts, tuple(s.value for s in JobState))
     app.state.plots = PlotCache()
     app.state.status_cache = StatusCache()
+    app.state.job_feed = JobFeed(job_store.get, settings.sse_poll_s)
     app.state.sim_limiter = anyio.CapacityLimiter(settings.max_concurrent_simulations)
 
     install_handlers(app)

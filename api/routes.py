@@ -225,15 +225,13 @@ def existing_job(store: StoreDep, principal: PrincipalDep, job_id: JobId) -> Job
 def job_events(
     request: Request,
     job: Annotated[Job, Depends(existing_job)],
-    store: StoreDep,
     settings: SettingsDep,
     last_event_id: Annotated[str | None, Header(alias="Last-Event-ID", max_length=50)] = None,
 ) -> StreamingResponse:
     stream = sse.job_events(
         request,
         job,
-        store.get,
-        poll_s=settings.sse_poll_s,
+        request.app.state.job_feed,
         max_s=settings.sse_max_s,
         last_version=sse.parse_last_event_id(last_event_id),
     )
