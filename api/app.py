@@ -9,13 +9,13 @@ from typing import Any
 
 import anyio
 from fastapi import FastAPI
-from fastapi.openapi.utils import get_openapi
 
-from api.auth import AUTH_EXEMPT_PATHS, AuthMiddleware
+from api.auth import AuthMiddleware
 from api.dashboard import install_dashboard
 from api.metrics import Metrics
 from api.middleware import BodySizeLimitMiddleware, MetricsMiddleware
-from api.problems import PROBLEM_MEDIA_TYPE, install_handlers
+from api.openapi import build_openapi
+from api.problems import install_handlers
 from api.routes import jobs, ops, sim
 from api.services import PlotCache, StatusCache
 from api.settings import Settings
@@ -79,42 +79,8 @@ def create_app(settings: Settings | None = None, store: JobStore | None = None) 
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
-            app.openapi_schema = _openapi(app, settings)
+            app.openapi_schema = build_openapi(app, settings)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
     return app
-
-
-def _openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
-    doc = get_openapi(
-        title=app.title, version=app.version, description=app.description, routes=app.routes
-    )
-    problem_ref = {"$ref": "#/components/schemas/Problem"}
-    for path, item in doc.get("paths", {}).items():
-        for operation in item.values():
-            responses = operation.setdefault("responses", {})
-            for code, response in responses.items():
-                if code.isdigit() and int(code) >= 400:
-                    response["content"] = {PROBLEM_MEDIA_TYPE: {"schema": problem_ref}}
-            if settings.auth_enabled:
-                if path in AUTH_EXEMPT_PATHS:
-                    operation["security"] = []
-                else:
-                    responses.setdefault(
-                        "401",
-                        {
-                            "description": "Unauthorized",
-                            "content": {PROBLEM_MEDIA_TYPE: {"schema": problem_ref}},
-                        },
-                    )
-    if settings.auth_enabled:
-        components = doc.setdefault("components", {})
-        components.setdefault("securitySchemes", {}).update(
-            {
-                "ApiKeyAuth": {"type": "apiKey", "in": "header", "name": "X-API-Key"},
-                "BearerAuth": {"type": "http", "scheme": "bearer"},
-            }
-        )
-        doc["security"] = [{"ApiKeyAuth": []}, {"BearerAuth": []}]
-    return doc

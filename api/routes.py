@@ -3,15 +3,17 @@ mapping in `api.problems`."""
 
 from __future__ import annotations
 
+import functools
 from typing import Annotated, Any
 from urllib.parse import urlencode
 
 from anyio import to_thread
-from fastapi import APIRouter, Body, Depends, Header, Path, Query, Request, Response
+from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
 
 from api import services, sse
 from api.auth import Principal
+from api.bodies import document_request_body, read_document
 from api.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from api.metrics import Metrics
 from api.problems import ApiProblem, located, problem_responses
@@ -84,23 +86,25 @@ def _status_response(job: Job, status_code: int, headers: dict[str, str] | None 
     "",
     status_code=202,
     response_model=JobStatus,
-    summary="Submit a tuning job",
+    summary="Submit a tuning job (JSON or YAML)",
+    description="The body is a tuning job spec (`JobSpec`) as JSON or YAML (`application/yaml`, "
+    "`application/x-yaml`, `text/yaml`). At most TUNER_MAX_ACTIVE_JOBS_PER_TENANT queued + "
+    "running jobs per tenant (429 with Retry-After beyond).",
     responses={
         200: {"model": JobStatus, "description": "Replay: the job this Idempotency-Key made"},
         **problem_responses(400, 401, 409, 413, 415, 422, 429, 500, 503),
     },
+    openapi_extra={
+        "requestBody": document_request_body(
+            {"$ref": "#/components/schemas/JobSpec"}, "the tuning job spec"
+        )
+    },
 )
-def submit_job(
+async def submit_job(
+    request: Request,
     store: StoreDep,
     settings: SettingsDep,
     principal: PrincipalDep,
-    spec: Annotated[
-        dict[str, Any],
-        Body(
-            description="the tuning job spec (see tuner.service.validate_job)",
-            examples=[JOB_EXAMPLE],
-        ),
-    ],
     idempotency_key: Annotated[
         str | None,
         Header(
@@ -111,8 +115,11 @@ def submit_job(
         ),
     ] = None,
 ) -> Any:
-    job, created = services.submit_job(
-        store, settings, spec, idempotency_key, principal=principal
+    spec = await read_document(request)
+    job, created = await to_thread.run_sync(
+        functools.partial(
+            services.submit_job, store, settings, spec, idempotency_key, principal=principal
+        )
     )
     location = f"/v1/jobs/{job.id}"
     return _status_response(job, 202 if created else 200, {"Location": location})

@@ -1,0 +1,120 @@
+"""Request bodies that are documents (tuning jobs, calibrations): JSON or YAML.
+
+Accepted content types: `application/json` (also when none is sent) and `application/yaml`,
+`application/x-yaml`, `text/yaml`; any other -> 415 problem naming these. A body that does not
+parse -> 422 naming the line and column; YAML aliases (``*name``) are refused, so a small body
+cannot expand into a huge document; a document must be a mapping with string keys.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import yaml
+from starlette.requests import Request
+
+from api.problems import ApiProblem
+from models.errors import InvalidInput
+
+JSON_TYPES = ("application/json",)
+YAML_TYPES = ("application/yaml", "application/x-yaml", "text/yaml")
+ACCEPTED_TYPES = JSON_TYPES + YAML_TYPES
+
+
+class _StrictYamlLoader(yaml.SafeLoader):
+    """`yaml.SafeLoader` without aliases."""
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(
+                None, None, "YAML aliases (*name) are not accepted", event.start_mark
+            )
+        return super().compose_node(parent, index)
+
+
+def media_type(request: Request) -> str:
+    """The request's media type, lower case, without parameters ('' when none is sent)."""
+    return request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
+
+
+def _plain(value: Any, path: str) -> Any:
+    """Check that a parsed document holds JSON types only (YAML also has dates, bytes, ...)."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise InvalidInput(f"{path}.{k}", "mapping keys must be strings")
+            _plain(v, f"{path}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _plain(v, f"{path}.{i}")
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            raise InvalidInput(path, "must be a finite number")
+    elif value is not None and not isinstance(value, str | int | bool):
+        raise InvalidInput(path, f"{type(value).__name__} is not a JSON value (quote it)")
+    return value
+
+
+def parse_document(raw: bytes, kind: str) -> dict[str, Any]:
+    """A JSON or YAML (`kind` 'json' / 'yaml') mapping; `InvalidInput` on field ``body``."""
+    if not raw.strip():
+        raise InvalidInput("body", "a document is required")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ApiProblem(400, f"the body is not UTF-8: {exc}", slug="malformed-body") from None
+    if kind == "json":
+        try:
+            doc = json.loads(text, parse_constant=_no_constant)
+        except json.JSONDecodeError as exc:
+            raise InvalidInput(
+                "body", f"invalid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}"
+            ) from None
+    else:
+        try:
+            doc = yaml.load(text, Loader=_StrictYamlLoader)  # noqa: S506 - a SafeLoader
+        except yaml.MarkedYAMLError as exc:
+            mark = exc.problem_mark or exc.context_mark
+            where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+            raise InvalidInput(
+                "body", f"invalid YAML{where}: {exc.problem or exc.context or 'syntax error'}"
+            ) from None
+        except yaml.YAMLError as exc:
+            raise InvalidInput("body", f"invalid YAML: {exc}") from None
+    if not isinstance(doc, dict):
+        raise InvalidInput("body", "must be a mapping (a JSON object)")
+    _plain(doc, "body")
+    return doc
+
+
+def _no_constant(name: str) -> Any:
+    raise InvalidInput("body", f"invalid JSON: {name} is not a JSON number")
+
+
+async def read_document(request: Request) -> dict[str, Any]:
+    """The request's body as a document (see the module docstring)."""
+    kind = media_type(request)
+    if kind in ("", *JSON_TYPES):
+        parser = "json"
+    elif kind in YAML_TYPES:
+        parser = "yaml"
+    else:
+        raise ApiProblem(
+            415,
+            f"unsupported content type {kind!r}: send one of {', '.join(ACCEPTED_TYPES)}",
+            slug="unsupported-media-type",
+            headers={"Accept-Post": ", ".join(ACCEPTED_TYPES)},
+        )
+    return parse_document(await request.body(), parser)
+
+
+def document_request_body(schema: dict[str, Any], description: str) -> dict[str, Any]:
+    """The OpenAPI `requestBody` of a document route: the same schema in every accepted type."""
+    return {
+        "required": True,
+        "description": description,
+        "content": {t: {"schema": schema} for t in ACCEPTED_TYPES},
+    }
