@@ -1,6 +1,8 @@
 """Benchmark of the physics core on paper-30m with the paper's experimental gains.
 
-Times, in one run on this machine: one compiled rollout (with and without trajectories), one
+Times, in one run on this machine: one compiled rollout (with and without trajectories; the
+public `tuner.simulate` call against the native rollout with trajectories; the `rig-30m`
+rollout with friction, dead band and delay against the paper-30m one), one
 exact gradient of rmse_deg (the optimiser's objective) and one exact Jacobian of (rmse, max
 angle, final angle) w.r.t. all gains, batch throughput on 1 and 2 threads, and the same model as
 per-sample loops with the controller held per sample: the straightforward NumPy loop of the
@@ -96,6 +98,13 @@ def main() -> None:
 
     t_roll, (summary, _) = best_of_with_result(lambda: m.rollout(g, i.p, i.cols, i.lim), args.repeat)
     t_sum = best_of(rollout, args.repeat)
+    # The notebook call (validation, compiled model lookup, trajectories, metrics, certificate)
+    # against the native rollout with trajectories it wraps.
+    t_traj = best_of(lambda: m.rollout_of(g, i), args.repeat)
+    t_public, r_public, _ = paired(lambda: tuner.simulate("paper-30m", gains), lambda: m.rollout_of(g, i), 7, 10, 10)
+    # The rig effects of spec section 12 (friction, dead band, 1-sample delay) against paper-30m.
+    rig = prepare(preset("rig-30m"), "absmc")
+    t_rig, r_rig, rig_summary = paired(lambda: rig.model.summary_of(g, rig.inputs), rollout, 7, 10, 10)
     t_grad, r_grad, _ = paired(lambda: m.gradient_of(g, i), rollout, 7, slow_repeat=5)
     t_jac, r_jac, _ = paired(lambda: m.jacobian_of(g, i), rollout, 5, slow_repeat=5)
     # 2 threads against 1 thread, paired the same way: throughput = 1 / median(t_2 / t_1).
@@ -117,6 +126,11 @@ def main() -> None:
     rows: list[tuple[str, float, str, float | None]] = [
         ("compiled rollout -> metrics (native call)", t_sum, "the base of the ratios", rmse_c),
         ("compiled rollout + trajectories (CasADi call)", t_roll, "", rmse_c),
+        ("compiled rollout + trajectories (native call)", t_traj, "", rmse_c),
+        ("tuner.simulate (public call, trajectories)", t_public,
+         f"{r_public:.2f}x the native trajectories row (target <= 1.5)", rmse_c),
+        ("rig-30m rollout -> metrics (native call)", t_rig, f"{r_rig:.2f}x the paper-30m one (target <= 1.3)",
+         float(rig_summary[SUMMARY.index("rmse_deg")])),
         ("exact gradient, d rmse / d 11 gains", t_grad, f"{r_grad:.2f}x one rollout (target <= 4)", None),
         ("exact Jacobian, 3 signals x 11 gains", t_jac, f"{r_jac:.2f}x one rollout", None),
         ("batch, 1 thread, per rollout", t_b1, "", None),
@@ -130,6 +144,9 @@ def main() -> None:
     print(f"paper-30m, experimental gains, {sc.n_samples + 1} samples, RK4 substeps {DEFAULT_SUBSTEPS}")
     print(f"{'what':<52} {'time':>12}  {'rmse_deg':>12} {'vs compiled':>11}  ratio")
     for name, t, note, rmse in rows:
+        if name.startswith("rig-30m"):  # another scenario: its own rmse, no comparison
+            print(f"{name:<52} {t * 1e3:>9.3f} ms  {rmse:>12.9f} {'':>11}  {note}")
+            continue
         err = f"{'':>24}" if rmse is None else f"{rmse:>12.9f} {rmse / rmse_c - 1:>+11.1e}"
         print(f"{name:<52} {t * 1e3:>9.3f} ms  {err}  {note}")
 

@@ -34,7 +34,7 @@ from models.reference import quintic_deg
 from models.scenario import Scenario
 from models.sensors import SensorStructure, pressure_noise_mpa, sensor_parameters
 from tuner.compile import NativeFunction, compile_library
-from tuner.steps import ModelKey, build_step, build_time_load
+from tuner.steps import ModelKey, build_step, build_time_load, evaluate_elementwise
 
 SIGNALS = ("rmse_deg", "max_deg", "final_deg")
 DEFAULT_SUBSTEPS = 2
@@ -61,8 +61,13 @@ def input_columns(sc: Scenario, key: ModelKey, p: NDArray[np.float64]) -> NDArra
     t: NDArray[np.float64] = np.arange(sc.n_samples + 1, dtype=float) * sc.sample_time_s
     ref = quintic_deg(sc.reference, t) * (np.pi / 180 * sc.kinematics.lever_arm_m)
     stages = np.vstack(stage_times(t, sc.sample_time_s, key.substeps))
-    f = np.array(build_time_load(key).map(stages.size)(stages.reshape(1, -1, order="F"), p))
-    return np.vstack([t, ref, pressure_noise_mpa(sc), f.reshape(stages.shape, order="F")])
+    time_load = build_time_load(key)
+    fast = evaluate_elementwise(time_load, [[stages], list(p)])
+    if fast is not None:
+        f = np.broadcast_to(np.asarray(fast[0], dtype=float), stages.shape)
+    else:  # an operation the NumPy interpreter lacks: CasADi's map (~0.1 s)
+        f = np.array(time_load.map(stages.size)(stages.reshape(1, -1, order="F"), p)).reshape(stages.shape, order="F")
+    return np.vstack([t, ref, pressure_noise_mpa(sc), f])
 
 
 @dataclass(frozen=True)
@@ -174,9 +179,11 @@ class CompiledModel:
         if lib is None:  # no compiler: the CasADi virtual machine
             self.rollout = rollout
             self._native: NativeFunction | None = None
+            self._native_rollout: NativeFunction | None = None
         else:
             self.rollout = ca.external("rollout", str(lib))
             self._native = NativeFunction(lib, summary_fn)
+            self._native_rollout = NativeFunction(lib, rollout)
         self._deriv_functions = (f"{name}_grad", [jacobian, gradient])
         self._derivs: Future[_Derivatives] | None = None
         self._maps: dict[int, ca.Function] = {}
@@ -233,6 +240,15 @@ class CompiledModel:
             if size not in self._maps:
                 self._maps[size] = self.summary.map("summaries", "serial", size, [1, 2, 3], [])
             return self._maps[size]
+
+    def rollout_of(self, g: NDArray[np.float64], inputs: Inputs) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(summary, Y [ny x (N+1)], rows `key.outputs`, C order) of one gain vector: the direct
+        native call when compiled (its output buffers are the arrays, no DM conversion)."""
+        if self._native_rollout is None:
+            summary, Y = self.rollout(g, inputs.p, inputs.cols, inputs.lim)
+            return summary.full().ravel(), Y.full()
+        out = self._native_rollout(g, *inputs.arrays)
+        return out[0].ravel(), np.ascontiguousarray(out[1])
 
     def summary_of(self, g: NDArray[np.float64], inputs: Inputs) -> NDArray[np.float64]:
         """`summary` of one gain vector (the direct native call when compiled)."""

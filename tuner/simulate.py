@@ -116,8 +116,8 @@ def simulate(
     """Simulate one gain set on one scenario (preset name, file, document or `Scenario`)."""
     prep = prepare(scenario, controller, substeps)
     g = parse_gains(controller, gains)
-    summary, Y = prep.model.rollout(*prep.args(gain_vector(controller, g)))
-    rows = dict(zip(prep.model.key.outputs, np.array(Y), strict=True))
+    summary, Y = prep.model.rollout_of(gain_vector(controller, g), prep.inputs)
+    rows = dict(zip(prep.model.key.outputs, Y, strict=True))
     signals = {"t_s": prep.inputs.t_s, "phi_d_deg": prep.inputs.phi_d_deg, **rows}
     return SimulationResult(prep.scenario, controller, g, prep.metrics(summary), _certificate(prep, g), signals)
 

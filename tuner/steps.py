@@ -16,6 +16,9 @@ parameters (plant, sensors, design model, loads).
 
 from __future__ import annotations
 
+import functools
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -185,9 +188,71 @@ def hoist_parameters(f: ca.Function, n_varying: int) -> tuple[ca.Function, ca.Fu
     return fast, pre
 
 
+@functools.lru_cache(maxsize=64)
 def build_time_load(key: ModelKey) -> ca.Function:
-    """`time_load(t, p) -> F`: the time-only load terms [N] at time t (map it over many)."""
+    """`time_load(t, p) -> F`: the time-only load terms [N] at time t (evaluate it over many
+    times with `evaluate_elementwise`)."""
     t = ca.SX.sym("t")
     p = ca.SX.sym("p", key.n_params)
     plant_p, _, _ = _split(key, p)
     return ca.Function("time_load", [t, p], [load_at(key.plant, plant_p, t, 0, 0, part="time")])
+
+
+def _libm(fn: Callable[[float], float]) -> Callable[[Any], Any]:
+    """`fn` from C's libm elementwise (the function CasADi's virtual machine calls, so results are
+    bit for bit its own; NumPy's vectorised transcendentals differ in the last bit)."""
+
+    def apply(x: Any) -> Any:
+        if isinstance(x, np.ndarray):
+            return np.fromiter(map(fn, x.ravel().tolist()), float, x.size).reshape(x.shape)
+        return fn(float(x))
+
+    return apply
+
+
+def _as_float(x: Any) -> Any:
+    return x.astype(float) if isinstance(x, np.ndarray) else float(x)
+
+
+_UNARY: dict[int, Callable[[Any], Any]] = {
+    ca.OP_ASSIGN: lambda x: x, ca.OP_NEG: np.negative, ca.OP_SQRT: np.sqrt, ca.OP_SQ: lambda x: x * x,
+    ca.OP_TWICE: lambda x: x + x, ca.OP_FLOOR: np.floor, ca.OP_CEIL: np.ceil, ca.OP_FABS: np.abs,
+    ca.OP_SIGN: np.sign, ca.OP_INV: lambda x: 1.0 / x, ca.OP_NOT: lambda x: _as_float(x == 0),
+    ca.OP_EXP: _libm(math.exp), ca.OP_LOG: _libm(math.log), ca.OP_SIN: _libm(math.sin),
+    ca.OP_COS: _libm(math.cos), ca.OP_TAN: _libm(math.tan), ca.OP_TANH: _libm(math.tanh),
+    ca.OP_LOG1P: _libm(math.log1p), ca.OP_EXPM1: _libm(math.expm1),
+}
+_BINARY: dict[int, Callable[[Any, Any], Any]] = {
+    ca.OP_ADD: np.add, ca.OP_SUB: np.subtract, ca.OP_MUL: np.multiply, ca.OP_DIV: np.divide,
+    ca.OP_FMIN: np.fmin, ca.OP_FMAX: np.fmax,
+    ca.OP_LT: lambda a, b: _as_float(a < b), ca.OP_LE: lambda a, b: _as_float(a <= b),
+    ca.OP_EQ: lambda a, b: _as_float(a == b), ca.OP_NE: lambda a, b: _as_float(a != b),
+    ca.OP_IF_ELSE_ZERO: lambda c, x: np.where(c != 0, x, 0.0),
+}
+
+
+def evaluate_elementwise(f: ca.Function, args: Sequence[Sequence[Any]]) -> list[Any] | None:
+    """Evaluate the SX function `f` once for many points at a time: `args[j][k]` is the k-th
+    nonzero of input j, a float or an array (every array of one shape: one value per point).
+    Returns the output nonzeros (floats or arrays), or None when `f` uses an operation this
+    interpreter lacks (call CasADi then). The same instructions and the same libm as CasADi's
+    virtual machine, so the same values bit for bit, without building a `Function.map`."""
+    work: dict[int, Any] = {}
+    out: list[Any] = [0.0] * f.nnz_out(0)
+    for k in range(f.n_instructions()):
+        op, i, o = f.instruction_id(k), f.instruction_input(k), f.instruction_output(k)
+        if op == ca.OP_INPUT:
+            work[o[0]] = args[i[0]][i[1]]
+        elif op == ca.OP_CONST:
+            work[o[0]] = f.instruction_constant(k)
+        elif op == ca.OP_OUTPUT:
+            if o[0] != 0:
+                return None
+            out[o[1]] = work[i[0]]
+        elif op in _UNARY:
+            work[o[0]] = _UNARY[op](work[i[0]])
+        elif op in _BINARY:
+            work[o[0]] = _BINARY[op](work[i[0]], work[i[1]])
+        else:
+            return None
+    return out

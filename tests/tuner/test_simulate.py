@@ -77,3 +77,35 @@ def test_metrics_folded_in_the_loop_match_the_trajectories():
     g = tuner.gradient("paper-30m", tuner.PAPER_EXPERIMENT_GAINS)
     assert g.signals["rmse_deg"] == pytest.approx(m["rmse_deg"], rel=1e-12)
     assert g.signals["max_deg"] == pytest.approx(m["max_deg"], rel=1e-12)
+
+
+def test_trajectories_are_the_casadi_calls_bit_for_bit():
+    from tuner.gains import gain_vector, parse_gains
+    from tuner.simulate import prepare
+
+    prep = prepare("paper-30m")
+    g = gain_vector("absmc", parse_gains("absmc", tuner.PAPER_EXPERIMENT_GAINS))
+    summary, Y = prep.model.rollout(g, prep.inputs.p, prep.inputs.cols, prep.inputs.lim)
+    r = tuner.simulate("paper-30m", tuner.PAPER_EXPERIMENT_GAINS)
+    for row, name in zip(np.array(Y), prep.model.key.outputs, strict=True):
+        assert np.array_equal(r.signals[name], row), name
+    assert r.metrics == prep.metrics(np.array(summary))
+
+
+@pytest.mark.parametrize("substeps", [2, 8])
+def test_load_columns_are_casadis_map_bit_for_bit(substeps):
+    """The time-only loads come from the same CasADi expression, evaluated on NumPy arrays."""
+    from models.plant import stage_times
+    from tuner.rollout import input_columns, model_key, parameter_vector
+    from tuner.steps import build_time_load
+
+    doc = preset("paper-50m").document()
+    doc["load"] += [{"kind": "step", "force_n": 500, "time_s": 4.0}, {"kind": "constant", "force_n": 300}]
+    doc["load"][3]["phase_rad"] = 0.3
+    sc = scenario_from_document(doc)
+    key = model_key(sc, "absmc", substeps)
+    p = parameter_vector(sc)
+    cols = input_columns(sc, key, p)
+    stages = np.vstack(stage_times(cols[0], sc.sample_time_s, substeps))
+    mapped = np.array(build_time_load(key).map(stages.size)(stages.reshape(1, -1, order="F"), p))
+    assert np.array_equal(cols[6:], mapped.reshape(stages.shape, order="F"))
