@@ -58,10 +58,12 @@ SCHEMA = "calibration/v1"
 DELAY_PATH = "control_delay_samples"
 CORRELATION_WARNING = 0.95
 Z95 = 1.959963984540054
+DIVERGED = 1e9  # weighted residual of a non-finite replayed sample
 SCREEN_NFEV = 12  # function evaluations of each screening fit
 SCREEN_S = 2.0  # the screening fits use the first seconds of every run (open-loop drift grows with time)
 MIN_SCREEN_SAMPLES = 500
-POLISH = 2  # screened (delay, start) pairs run to convergence
+POLISH = 3  # screened (delay, start) pairs run to convergence (at most)
+POLISH_RATIO = 10.0  # ... if their screened cost is within this factor of the best
 
 ProgressFn = Callable[..., None]
 StopFn = Callable[[], bool]
@@ -421,7 +423,10 @@ class Residuals:
             parts.append((Y[0] - r.angle_deg) / self.sig_a)
             if self.sig_p is not None and r.load_pressure_mpa is not None:
                 parts.append((Y[1] - r.load_pressure_mpa) / self.sig_p)
-        return np.concatenate(parts)
+        out = np.concatenate(parts)
+        # A replay that diverges (far from the data, e.g. at a random start) gets a huge finite
+        # residual: the step that led there is rejected by the trust region.
+        return np.nan_to_num(out, nan=DIVERGED, posinf=DIVERGED, neginf=-DIVERGED)
 
     def residual(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
         self.check()
@@ -442,7 +447,7 @@ class Residuals:
             rows.append(dY[0].T / self.sig_a)
             if self.sig_p is not None and run.load_pressure_mpa is not None:
                 rows.append(dY[1].T / self.sig_p)
-        return r, np.vstack(rows)
+        return r, np.nan_to_num(np.vstack(rows), nan=0.0, posinf=0.0, neginf=0.0)
 
     def jacobian(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
         theta = self._theta(z)
@@ -476,6 +481,16 @@ def fit(
 ) -> FitResult:
     """The multi-start, delay-searched least-squares fit (`jac="2-point"`: scipy's finite
     differences instead of the exact Jacobian, for comparison)."""
+    import scipy.optimize  # noqa: F401  (loads scipy's BLAS before its threads are limited)
+    from threadpoolctl import threadpool_limits
+
+    # One BLAS thread: the SVD of the tall J (m x n) is ms single-threaded, but OpenBLAS threads
+    # competing with the replay threads for the cores make it slower than the replays.
+    with threadpool_limits(1, user_api="blas"):
+        return _fit(prob, jac, progress, should_stop)
+
+
+def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: StopFn | None) -> FitResult:
     from scipy.optimize import least_squares
 
     t0 = time.monotonic()
@@ -496,14 +511,12 @@ def fit(
             progress(counter.replays + counter.jacobians, None if not math.isfinite(best[0]) else best[0], phase=phase[0])
 
     phase = ["screening"]
-    n_res = sum(len(r.t_s) * (1 + (spec.noise.load_pressure_mpa is not None and r.load_pressure_mpa is not None)) for r in prob.runs)
-    dof = max(n_res - len(prob.params), 1)
 
     def solve(res: Residuals, z0: NDArray[np.float64], max_nfev: int) -> Any:
         jac_arg: Any = res.jacobian if jac == "exact" else "2-point"
         sol = least_squares(res.residual, z0, jac=jac_arg, bounds=(0.0, 1.0), method="trf", x_scale=1.0,
-                            ftol=1e-12, xtol=1e-10, gtol=1e-10, max_nfev=max_nfev, diff_step=1e-6)
-        best[0] = min(best[0], math.sqrt(2 * sol.cost / dof))
+                            tr_solver="exact", ftol=1e-12, xtol=1e-10, gtol=1e-10, max_nfev=max_nfev, diff_step=1e-6)
+        best[0] = min(best[0], math.sqrt(2 * sol.cost / max(sol.fun.size - len(z0), 1)))
         return sol
 
     screened: list[tuple[float, int, int, NDArray[np.float64]]] = []
@@ -520,10 +533,18 @@ def fit(
     screened.sort(key=lambda s: (s[0], s[1], s[2]))
     final: tuple[float, int, NDArray[np.float64], int] | None = None
     polished: set[int] = set()
-    for _cost, d, k, z in screened[:POLISH]:
-        phase[0] = f"fitting delay {d} start {k + 1}"
-        res = Residuals(prob, prob.runs, d, counter, check)
-        sol = solve(res, z, spec.max_evaluations)
+    # Run to convergence the best screened fits, and others only if they came close.
+    finalists = [s for s in screened[:POLISH] if s[0] <= POLISH_RATIO * screened[0][0]]
+    longest = max(len(r.t_s) for r in prob.runs)
+    stages = [n for n in (2 * n_screen, 4 * n_screen) if n < longest] + [longest]
+    for _cost, d, k, z in finalists:
+        # Continuation over growing prefixes of the runs: the open-loop drift, and with it the
+        # number of local minima, grows with the replayed time.
+        for n in stages:
+            phase[0] = f"fitting delay {d} start {k + 1} on {n} samples"
+            res = Residuals(prob, [_prefix(r, n) for r in prob.runs], d, counter, check)
+            sol = solve(res, z, spec.max_evaluations)
+            z = sol.x
         delay_costs[d] = float(sol.cost) if d not in polished else min(delay_costs[d], float(sol.cost))
         polished.add(d)
         if final is None or sol.cost < final[0]:
@@ -683,3 +704,99 @@ def read_spec_file(path: str | Path) -> tuple[dict[str, Any], dict[str, str], Pa
             except UnicodeDecodeError:
                 raise InvalidInput(f"{where}.{i}", f"{n} is not a text (CSV) file") from None
     return doc, texts, p.parent
+
+
+# -- replay of a scenario, plots ---------------------------------------------------------------
+
+def load_any_scenario(source: str, field: str) -> Scenario:
+    """A preset, a scenario file, or a calibration result's fitted scenario."""
+    path = Path(source)
+    if source not in PRESET_NAMES and path.exists():
+        doc = read_document(path)
+        if isinstance(doc, dict) and doc.get("schema") == SCHEMA:
+            return scenario_from_document(doc.get("scenario"), prefix=f"{field}.scenario")
+        return scenario_from_document(doc, prefix="")
+    try:
+        return load_scenario(source)
+    except InvalidInput:
+        raise
+    except Exception as exc:  # NotFound
+        raise InvalidInput(field, str(exc)) from None
+
+
+@dataclass(frozen=True)
+class ReplayOutcome:
+    Y: NDArray[np.float64]  # (2, n): angle [deg], load pressure [MPa]
+    metrics: dict[str, Any]
+
+
+def replay_key(sc: Scenario, substeps: int = 2, n_dir: int = 0) -> ReplayKey:
+    """The replay structure of a scenario (its delay is a shift of the commands)."""
+    st = dataclasses.replace(PlantStructure.of(sc), delay_samples=0)
+    return ReplayKey(st, sc.sample_time_s, substeps, st.n_parameters, n_dir)
+
+
+def replay_recording(sc: Scenario, run: Recording, substeps: int = 2) -> ReplayOutcome:
+    """The scenario's truth plant driven by the run's commands (with the scenario's delay)."""
+    from tuner.replay import evaluate
+
+    task = ReplayTask(replay_key(sc, substeps), np.array(plant_parameters(sc)), None, run.command_m3_per_s,
+                      sc.control_delay_samples)
+    Y, _ = evaluate(task)
+    m = signal_rmse(run, Y)
+    m["angle_max_abs_deg"] = float(np.max(np.abs(Y[0] - run.angle_deg)))
+    m["load_pressure_max_abs_mpa"] = (None if run.load_pressure_mpa is None
+                                      else float(np.max(np.abs(Y[1] - run.load_pressure_mpa))))
+    return ReplayOutcome(Y, m)
+
+
+def fit_png(items: Sequence[tuple[str, Recording, NDArray[np.float64]]], title: str = "") -> bytes:
+    """PNG: per run a row of measured vs replayed angle, pressure, and the residuals."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(items)
+    fig, axes = plt.subplots(n, 3, figsize=(14, 3.2 * n), squeeze=False)
+    for row, (label, run, Y) in zip(axes, items, strict=True):
+        t = run.t_s
+        row[0].plot(t, run.angle_deg, "k", lw=1.2, label="measured")
+        row[0].plot(t, Y[0], "C1--", lw=1, label="replayed")
+        row[0].set_ylabel("angle [deg]")
+        row[0].set_title(label, fontsize=9, loc="left")
+        if run.load_pressure_mpa is not None:
+            row[1].plot(t, run.load_pressure_mpa, "k", lw=0.5, alpha=0.6, label="measured")
+        row[1].plot(t, Y[1], "C1", lw=1, label="replayed")
+        row[1].set_ylabel("load pressure [MPa]")
+        row[2].plot(t, Y[0] - run.angle_deg, "C0", lw=0.6, label="angle residual [deg]")
+        row[2].set_ylabel("replayed - measured angle [deg]")
+        if run.load_pressure_mpa is not None:
+            ax2 = row[2].twinx()
+            ax2.plot(t, Y[1] - run.load_pressure_mpa, "C2", lw=0.3, alpha=0.5)
+            ax2.set_ylabel("pressure residual [MPa]", color="C2")
+        for ax in row:
+            ax.grid(alpha=0.3)
+            ax.set_xlabel("time [s]")
+        row[0].legend(fontsize=8, loc="best")
+    fig.suptitle(title)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def fit_png_of_result(result: Mapping[str, Any], runs: Mapping[str, str]) -> bytes:
+    """The fit plot of a calibration result: every fitted and held-out run (CSV texts by name)
+    replayed on the fitted scenario."""
+    sc = scenario_from_document(result["scenario"], prefix="scenario")
+    substeps = int(result.get("provenance", {}).get("spec", {}).get("substeps", 2))
+    items = []
+    for label, part in (("fitted", result.get("fit", {})), ("held out", result.get("holdout", {}))):
+        for name in part:
+            run = parse_recording(runs[name], name, sc.sample_time_s)
+            items.append((f"{label}: {name}", run, replay_recording(sc, run, substeps).Y))
+    return fit_png(items, f"calibrated scenario {sc.name}")
