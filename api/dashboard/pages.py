@@ -501,8 +501,10 @@ def submit(
             _store(request), _settings(request), parse_spec(spec), None, principal=principal
         )
     except TunerError as exc:
+        # 200: the form again with the error beside it (a 4xx page is a console error in a
+        # browser); the API's POST /v1/jobs answers the same spec with a 422 problem
         ctx = _new_context(spec, None) | {"errors": [_error(exc)]}
-        return render(request, "new.html", ctx, status_code=422)
+        return render(request, "new.html", ctx)
     return RedirectResponse(f"/jobs/{job.id}", status_code=303)
 
 

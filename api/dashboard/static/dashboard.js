@@ -179,6 +179,7 @@
   function onProgress(status) {
     var job = document.getElementById("job");
     if (!job || job.dataset.jobId !== status.id) return;
+    window.tunerProgressEvents = (window.tunerProgressEvents || 0) + 1;  /* read by the e2e test */
     var p = status.progress || {};
     var budget = p.budget_simulations || (status.budget && status.budget.max_simulations) || null;
     var state = document.getElementById("state");
@@ -190,6 +191,10 @@
     setText("budget", budget ? String(budget) : "-");
     setText("best", fmt(p.best_objective));
     setText("phase", p.phase ? " · phase " + p.phase : "");
+    if (status.started_at && !status.finished_at) {
+      var s = (Date.now() - Date.parse(status.started_at)) / 1000;
+      if (isFinite(s) && s >= 0) setText("wall", s < 60 ? s.toFixed(1) + " s" : Math.floor(s / 60) + " min " + String(Math.round(s % 60)).padStart(2, "0") + " s");
+    }
     if (status.cancel_requested) {
       var btn = document.getElementById("cancel");
       if (btn) btn.disabled = true;
