@@ -32,6 +32,9 @@ class JobLinks(BaseModel):
 class JobStatus(BaseModel):
     id: str
     name: str | None = Field(default=None, description="the job spec's name")
+    owner: str | None = Field(
+        default=None, description="the tenant that submitted the job (null: auth was off)"
+    )
     state: JobState
     attempts: int
     max_attempts: int

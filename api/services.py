@@ -100,6 +100,7 @@ def job_status(job: Job) -> JobStatus:
     return JobStatus(
         id=str(job.id),
         name=name if isinstance(name, str) else None,
+        owner=job.owner,
         state=JobState(job.state),
         attempts=int(job.attempts),
         max_attempts=int(job.max_attempts),
