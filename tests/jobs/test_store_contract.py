@@ -14,6 +14,8 @@ from jobs.errors import (
     InvalidCursor,
     JobConflict,
     JobNotFound,
+    NoSuchPage,
+    QuotaExceeded,
     StoreUnavailable,
 )
 from jobs.sqlstore import SqlJobStore
@@ -156,7 +158,9 @@ def test_list_filters_by_state(store: SqlJobStore) -> None:
     assert store.list(state=JobState.CANCELLED) == ([], None)
 
 
-@pytest.mark.parametrize("cursor", ["", "garbage!", "bm9wZQ", "ajE6LTE", "ajE6MTJhYg"])
+@pytest.mark.parametrize(
+    "cursor", ["", "garbage!", "bm9wZQ", "ajE6LTE", "j1.", "j1.-1", "j1.1a", "j1.1234567890123456789"]
+)
 def test_list_rejects_bad_cursors(store: SqlJobStore, cursor: str) -> None:
     with pytest.raises(InvalidInput) as e:
         store.list(cursor=cursor)
@@ -505,3 +509,105 @@ def test_concurrent_claims_take_each_job_once(store: SqlJobStore) -> None:
         claimed = [i for got in pool.map(drain, range(4)) for i in got]
     assert sorted(claimed) == sorted(ids)
     assert store.counts()["succeeded"] == 40
+
+
+# -- owners, quotas, peek -----------------------------------------------------------------------
+
+
+def test_a_well_formed_cursor_never_issued_is_no_such_page(store: SqlJobStore) -> None:
+    for i in range(3):
+        store.submit({"n": i})
+    _, cursor = store.list(limit=1)
+    assert cursor is not None and cursor.startswith("j1.")
+    with pytest.raises(NoSuchPage) as e:
+        store.list(cursor="j1.999999")
+    assert isinstance(e.value, NotFound)
+
+
+def test_owner_is_recorded_and_filters_the_list(store: SqlJobStore) -> None:
+    a, _ = store.submit({"n": 1}, owner="alice")
+    b, _ = store.submit({"n": 2}, owner="bob")
+    none, _ = store.submit({"n": 3})
+    assert (store.get(a.id).owner, store.get(b.id).owner, store.get(none.id).owner) == (
+        "alice", "bob", None
+    )  # fmt: skip
+    assert [j.id for j in store.list(owner="alice")[0]] == [a.id]
+    assert [j.id for j in store.list()[0]] == [none.id, b.id, a.id]
+    # pages of one owner
+    more = [store.submit({"m": i}, owner="alice")[0].id for i in range(3)]
+    page, cursor = store.list(owner="alice", limit=2)
+    page2, cursor2 = store.list(owner="alice", limit=2, cursor=cursor)
+    assert [j.id for j in page + page2] == [*more[::-1], a.id] and cursor2 is None
+
+
+def test_quota_counts_queued_and_running_jobs_of_the_owner(store: SqlJobStore) -> None:
+    store.submit({"n": 0}, owner="alice", max_active=2)
+    store.submit({"n": 1}, owner="alice", max_active=2)
+    with pytest.raises(QuotaExceeded):
+        store.submit({"n": 2}, owner="alice", max_active=2)
+    assert store.submit({"n": 3}, owner="bob", max_active=2)[1]
+    assert store.active_count("alice") == 2
+    job = store.claim("w", 30)  # running still counts
+    assert job is not None and job.owner == "alice"
+    with pytest.raises(QuotaExceeded):
+        store.submit({"n": 2}, owner="alice", max_active=2)
+    assert store.complete(job.id, token(job), {"ok": True})
+    assert store.submit({"n": 2}, owner="alice", max_active=2)[1]
+
+
+def test_a_replay_is_not_refused_by_the_quota(store: SqlJobStore) -> None:
+    first, _ = store.submit({"n": 0}, owner="alice", max_active=1, idempotency_key="k")
+    again, created = store.submit({"n": 0}, owner="alice", max_active=1, idempotency_key="k")
+    assert again.id == first.id and not created
+
+
+def test_concurrent_submits_respect_the_quota(store: SqlJobStore) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    def submit(i: int) -> bool:
+        try:
+            store.submit({"n": i}, owner="alice", max_active=5)
+        except QuotaExceeded:
+            return False
+        return True
+
+    with ThreadPoolExecutor(8) as pool:
+        ok = list(pool.map(submit, range(16)))
+    assert sum(ok) == 5 and store.active_count("alice") == 5
+
+
+def test_peek_reads_version_and_owner(store: SqlJobStore) -> None:
+    job, _ = store.submit({"n": 0}, owner="alice")
+    assert store.peek(job.id) == (job.version, "alice")
+    assert store.peek("nope") is None
+    claimed = store.claim("w", 30)
+    assert claimed is not None
+    assert store.peek(job.id) == (claimed.version, "alice")
+
+
+def test_migration_0002_leaves_old_jobs_without_owner(tmp_path: Path) -> None:
+    """A database made at revision 0001 (before owners) keeps its jobs, owner NULL."""
+    import sqlalchemy as sa
+    from alembic import command
+    from alembic.config import Config
+
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    engine = sa.create_engine(url)
+    cfg = Config()
+    cfg.set_main_option("script_location", "jobs:migrations")
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "0001")
+        conn.exec_driver_sql(
+            "INSERT INTO jobs (id, state, spec, attempts, max_attempts, progress, cancel_requested,"
+            " created_at, updated_at, version) VALUES ('old1', 'queued', '{}', 0, 3, '{}', 0,"
+            " '2026-01-01 00:00:00', '2026-01-01 00:00:00', 1)"
+        )
+    engine.dispose()
+    store = open_store(url)
+    try:
+        job = store.get("old1")
+        assert job.owner is None and job.state is JobState.QUEUED
+        assert store.list(owner="alice") == ([], None)
+    finally:
+        store.close()
