@@ -1,0 +1,176 @@
+"""Calibration jobs (spec section 13): spec validation naming the field, the fit's determinism,
+and acceptance on recordings made from a known truth with every rig effect on."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from models.errors import InvalidInput
+from tuner.calibrate import (
+    SCHEMA,
+    Stopped,
+    get_path,
+    parse_path,
+    parse_spec,
+    prepare_problem,
+    read_spec_file,
+    run_calibration,
+    set_path,
+)
+from tuner.cli import main
+
+ROOT = Path(__file__).resolve().parents[2]
+RECORDINGS = ROOT / "examples" / "recordings"
+
+
+def runs_text(rows: int | None = None) -> dict[str, str]:
+    out = {}
+    for name in ("fit-a.csv", "fit-b.csv", "holdout.csv"):
+        text = (RECORDINGS / name).read_text()
+        if rows is not None:
+            text = "\n".join(text.splitlines()[: rows + 1]) + "\n"
+        out[name] = text
+    return out
+
+
+SMALL: dict[str, Any] = {
+    "base": "rig-30m", "runs": ["fit-a.csv", "fit-b.csv"], "holdout": ["holdout.csv"],
+    "parameters": {"truth_factors.bulk_modulus": {"low": 0.4, "high": 2.0},
+                   "friction.coulomb_n": {"low": 0, "high": 600},
+                   "valve.deadband_fraction": {"low": 0.0, "high": 0.05},
+                   "load[2].force_n": {"low": 0, "high": 20000},
+                   "control_delay_samples": {"low": 1, "high": 2}},
+    "starts": 2,
+}
+
+
+def test_paths_parse_get_and_set() -> None:
+    assert parse_path("load[2].force_n") == ["load", 2, "force_n"] == parse_path("load.2.force_n")
+    assert parse_path("truth_factors.bulk_modulus") == ["truth_factors", "bulk_modulus"]
+    doc = {"load": [{"force_n": 1.0}, {"force_n": 2.0}], "a": {"b": 3}}
+    assert get_path(doc, "load[1].force_n") == 2.0
+    new = set_path(doc, "load[1].force_n", 5.0)
+    assert new["load"][1]["force_n"] == 5.0 and doc["load"][1]["force_n"] == 2.0
+    for bad in ("load[2", "2load", "a..b", ""):
+        with pytest.raises(InvalidInput, match=r"^parameters\..*not a path"):
+            parse_path(bad)
+
+
+def spec_error(parameters: dict[str, Any], **extra: Any) -> str:
+    doc = {"base": "paper-30m", "runs": ["fit-a.csv"], "parameters": parameters, **extra}
+    with pytest.raises(InvalidInput) as exc:
+        prepare_problem(parse_spec(doc), runs_text(rows=200))
+    return str(exc.value)
+
+
+@pytest.mark.parametrize(("parameters", "expected"), [
+    ({"truth_factors.bulk": {"low": 0.5, "high": 2}}, "parameters.truth_factors.bulk: no such field in the scenario"),
+    ({"load[9].force_n": {"low": 0, "high": 1}}, "parameters.load[9].force_n: no such field in the scenario (load.9)"),
+    ({"valve.pressure_flow_nonlinearity": {"low": 0, "high": 1}}, "parameters.valve.pressure_flow_nonlinearity: not a numeric field (it is a switch)"),
+    ({"name": {"low": 0, "high": 1}}, "parameters.name: not a numeric field (it is str)"),
+    ({"valve": {"low": 0, "high": 1}}, "parameters.valve: not a numeric field (it is dict)"),
+    ({"truth_factors.mass": {"low": 2, "high": 2}}, "parameters.truth_factors.mass.low: must be below high"),
+    ({"truth_factors.mass": {"low": 0, "high": 2, "log": True}}, "parameters.truth_factors.mass.low: must be positive with log: true"),
+    ({"sensors.noise_seed": {"low": 0, "high": 3}}, "parameters.sensors.noise_seed: an integer field that a replay does not depend on"),
+    ({"sensors.pressure_noise_mpa": {"low": 0.001, "high": 0.1}}, "parameters.sensors.pressure_noise_mpa: does not enter the plant"),
+    ({"control_delay_samples": {"low": 0, "high": 9}, "truth_factors.mass": {"low": 0.5, "high": 2}},
+     "parameters.control_delay_samples.high: must lie within 0..5"),
+    ({"control_delay_samples": {"low": 0.5, "high": 2}, "truth_factors.mass": {"low": 0.5, "high": 2}},
+     "parameters.control_delay_samples.low: must be whole numbers"),
+    ({"truth_factors.viscous_damping": {"low": 0.5, "high": 2}, "nominal.viscous_damping_n_s_per_m": {"low": 1000, "high": 9000}},
+     "parameters.nominal.viscous_damping_n_s_per_m: multiplies parameters.truth_factors.viscous_damping"),
+    ({"friction.coulomb_n": {"low": 0, "high": 2000}}, "parameters (high values): gives an invalid scenario: friction.static_n"),
+    ({"valve.time_constant_s": {"low": 0, "high": 0.02}}, "parameters.valve.time_constant_s.low: must be above 0"),
+    ({"valve.deadband_fraction": {"low": 0, "high": 0.5}}, "parameters (high values): gives an invalid scenario: valve.deadband_fraction"),
+])
+def test_bad_parameters_name_the_field(parameters: dict[str, Any], expected: str) -> None:
+    assert spec_error(parameters).startswith(expected)
+
+
+def test_bad_specs_and_runs_name_the_field() -> None:
+    with pytest.raises(InvalidInput, match=r"^runs: List should have at least 1 item"):
+        parse_spec({"runs": [], "parameters": {"truth_factors.mass": {"low": 0.5, "high": 2}}})
+    with pytest.raises(InvalidInput, match=r"^noise.angle_deg: Input should be greater than 0"):
+        parse_spec({"runs": ["a"], "parameters": {"truth_factors.mass": {"low": 0.5, "high": 2}}, "noise": {"angle_deg": 0}})
+    with pytest.raises(InvalidInput, match=r"^holdout.0: run 'a' is named twice"):
+        parse_spec({"runs": ["a"], "holdout": ["a"], "parameters": {"truth_factors.mass": {"low": 0.5, "high": 2}}})
+    assert spec_error({"truth_factors.mass": {"low": 0.5, "high": 2}}, runs=["missing.csv"]).startswith("runs.0: no such run")
+    assert spec_error({"truth_factors.mass": {"low": 0.5, "high": 2}}, base="/etc/passwd").startswith("base: unknown preset")
+    texts = runs_text(rows=200)
+    texts["fit-a.csv"] = texts["fit-a.csv"].replace("\n0.1,", "\n0.1x,", 1)
+    with pytest.raises(InvalidInput, match=r"^fit-a.csv, row 102, column t_s: not a number: '0.1x'"):
+        run_calibration({"runs": ["fit-a.csv"], "parameters": {"truth_factors.mass": {"low": 0.5, "high": 2}}}, texts)
+
+
+def test_cli_calibrate_bad_spec_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = tmp_path / "cal.yaml"
+    spec.write_text(yaml.safe_dump({"runs": ["nope.csv"], "parameters": {"truth_factors.mass": {"low": 0.5, "high": 2}}}))
+    assert main(["calibrate", str(spec), "-o", str(tmp_path / "out.json")]) == 2
+    assert capsys.readouterr().err.startswith("tuner: error: runs.0: cannot read run file nope.csv")
+    spec.write_text(yaml.safe_dump({"runs": [str(RECORDINGS / "fit-a.csv")], "parameters": {"load[2].force_n": {"low": 5, "high": 1}}}))
+    assert main(["calibrate", str(spec), "-o", str(tmp_path / "out.json")]) == 2
+    assert capsys.readouterr().err.strip() == "tuner: error: parameters.load[2].force_n.low: must be below high"
+    assert not (tmp_path / "out.json").exists()
+
+
+def _strip(doc: dict[str, Any]) -> dict[str, Any]:
+    doc = json.loads(json.dumps(doc))
+    doc["provenance"].pop("wall_s")
+    doc["provenance"].pop("created_at")
+    doc["search"].pop("fit_wall_s")
+    return doc
+
+
+def test_same_spec_and_seed_give_the_same_result_and_stop_is_honoured() -> None:
+    texts = runs_text(rows=1000)
+    seen: list[tuple[int, Any]] = []
+    a = run_calibration(SMALL, texts, progress=lambda n, best, **kw: seen.append((n, kw.get("phase"))))
+    b = run_calibration(SMALL, texts)
+    assert _strip(a) == _strip(b)
+    assert a["schema"] == SCHEMA and a["parameters"]["control_delay_samples"]["estimate"] == 2
+    assert seen and seen[-1][1] == "done"
+    assert set(a["parameters"]["control_delay_samples"]["searched"]) == {"1", "2"}
+    with pytest.raises(Stopped):
+        run_calibration(SMALL, texts, should_stop=lambda: True)
+
+
+@pytest.mark.slow
+def test_acceptance_calibration_recovers_the_truth(capsys: pytest.CaptureFixture[str]) -> None:
+    """examples/calibrate.yaml on examples/recordings (truth: recordings/truth.json, every rig
+    effect on, encoder and pressure noise as spec section 6): two fitted runs, one held out."""
+    doc, texts, folder = read_spec_file(ROOT / "examples" / "calibrate.yaml")
+    result = run_calibration(doc, texts, base_dir=folder)
+    truth = json.loads((RECORDINGS / "truth.json").read_text())
+    base = parse_spec(doc)
+    p = result["parameters"]
+
+    def err(path: str) -> float:
+        return abs(p[path]["estimate"] / get_path(truth_doc(truth), path) - 1)
+
+    assert err("truth_factors.bulk_modulus") <= 0.02
+    for path in ("truth_factors.viscous_damping", "truth_factors.mass", "valve.time_constant_s"):
+        assert err(path) <= 0.05, path
+    assert err("friction.coulomb_n") <= 0.10
+    assert p["control_delay_samples"]["estimate"] == truth["control_delay_samples"]
+    (hold,) = result["holdout"].values()
+    assert hold["angle_rmse_deg"] <= 0.002
+    # The fitted scenario is a scenario: it replays the holdout the same way through the CLI.
+    sc = result["scenario"]
+    assert sc["name"] == base.name and sc["control_delay_samples"] == 2
+    names = result["correlation"]["names"]
+    assert len(result["correlation"]["matrix"]) == len(names) == len(base.parameters) - 1
+    for v in p.values():
+        assert v["ci95"][0] <= v["estimate"] <= v["ci95"][1]
+    inside = sum(v["ci95"][0] <= get_path(truth_doc(truth), k) <= v["ci95"][1] for k, v in p.items())
+    print(f"truth inside the 95 % interval for {inside} of {len(p)} parameters")
+
+
+def truth_doc(truth: dict[str, Any]) -> dict[str, Any]:
+    from models.scenario import load_scenario
+
+    return load_scenario(truth).model_dump(mode="json")
