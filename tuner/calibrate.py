@@ -223,7 +223,7 @@ class Problem:
     def p_of(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
         return self.p_ref + self.B @ (theta - self.theta_ref)
 
-    def document(self, theta: Sequence[float], delay: int) -> dict[str, Any]:
+    def document(self, theta: Sequence[float] | NDArray[np.float64], delay: int) -> dict[str, Any]:
         """The scenario document with the fitted values (validated)."""
         doc = self.base_doc
         for prm, v in zip(self.params, theta, strict=True):
@@ -315,7 +315,7 @@ def _recording(texts: Mapping[str, str], name: str, field: str, ts: float) -> Re
     return parse_recording(texts[name], name, ts)
 
 
-def _with(doc: dict[str, Any], params: Sequence[Param], theta: Sequence[float]) -> dict[str, Any]:
+def _with(doc: dict[str, Any], params: Sequence[Param], theta: Sequence[float] | NDArray[np.float64]) -> dict[str, Any]:
     for prm, v in zip(params, theta, strict=True):
         doc = set_path(doc, prm.path, float(v))
     return doc
@@ -653,7 +653,7 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
             "runs": {r.name: {"sha256": r.sha256, "rows": len(r.t_s), "fitted": r in prob.runs}
                      for r in (*prob.runs, *prob.holdout)},
             "seed": prob.spec.seed,
-            "software": {"casadi": casadi.__version__, "scipy": scipy.__version__, "numpy": np.__version__,
+            "software": {"casadi": casadi.CasadiMeta.version(), "scipy": scipy.__version__, "numpy": np.__version__,
                          "model_code": code_flavour()},
             "wall_s": round(wall_s, 3),
             "created_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),

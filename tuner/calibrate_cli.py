@@ -9,8 +9,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from models.errors import InvalidInput
-
 
 def _fmt(v: Any) -> str:
     if v is None:
@@ -151,4 +149,3 @@ def register(sub: Any) -> None:
     p.set_defaults(func=cmd_record)
 
 
-__all__ = ["register", "InvalidInput"]
