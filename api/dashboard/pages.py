@@ -294,6 +294,9 @@ def _job_context(request: Request, job: Job) -> dict[str, Any]:
     )
     ctx["phase"] = progress.get("phase")
     ctx["attempts"] = f"{job.attempts}/{job.max_attempts}"
+    ctx["spec_text"] = _memo(request).get(
+        ("spec", job.id), functools.partial(yaml.safe_dump, job.spec, sort_keys=False)
+    )
     if JobState(job.state) is JobState.SUCCEEDED and job.result is not None:
         memo = _memo(request)
         result = memo.get(("result", job.id, job.version), lambda: views.result_view(job))

@@ -190,6 +190,7 @@
     setText("sims", String(p.simulations || 0));
     setText("budget", budget ? String(budget) : "-");
     setText("best", fmt(p.best_objective));
+    setText("attempts", status.attempts + "/" + status.max_attempts);
     setText("phase", p.phase ? " · phase " + p.phase : "");
     if (status.started_at && !status.finished_at) {
       var s = (Date.now() - Date.parse(status.started_at)) / 1000;
