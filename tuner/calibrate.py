@@ -59,8 +59,8 @@ DELAY_PATH = "control_delay_samples"
 CORRELATION_WARNING = 0.95
 Z95 = 1.959963984540054
 DIVERGED = 1e9  # weighted residual of a non-finite replayed sample
-SCREEN_NFEV = 12  # function evaluations of each screening fit
-SCREEN_S = 2.0  # the screening fits use the first seconds of every run (open-loop drift grows with time)
+SCREEN_NFEV = 10  # function evaluations of each screening fit
+SCREEN_S = 0.5  # the screening fits use the first seconds of every run (open-loop drift grows with time)
 MIN_SCREEN_SAMPLES = 500
 POLISH = 3  # screened (delay, start) pairs run to convergence (at most)
 POLISH_RATIO = 10.0  # ... if their screened cost is within this factor of the best
@@ -536,7 +536,7 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
     # Run to convergence the best screened fits, and others only if they came close.
     finalists = [s for s in screened[:POLISH] if s[0] <= POLISH_RATIO * screened[0][0]]
     longest = max(len(r.t_s) for r in prob.runs)
-    stages = [n for n in (2 * n_screen, 4 * n_screen) if n < longest] + [longest]
+    stages = [n_screen * 2**i for i in range(1, 32) if n_screen * 2**i < longest] + [longest]
     for _cost, d, k, z in finalists:
         # Continuation over growing prefixes of the runs: the open-loop drift, and with it the
         # number of local minima, grows with the replayed time.
