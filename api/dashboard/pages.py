@@ -186,8 +186,7 @@ def login(
             request,
             "login.html",
             {"next": _safe_next(next), "error": "api_key: this key is not accepted"},
-            status_code=401,
-        )
+        )  # 200: the form again with the error (a 4xx page is a console error in a browser)
     response = RedirectResponse(_safe_next(next), status_code=303)
     response.set_cookie(
         SESSION_COOKIE, key, httponly=True, samesite="strict", secure=_secure(request), path="/"
