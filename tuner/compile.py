@@ -4,6 +4,8 @@ Falls back to CasADi's virtual machine when no C compiler is available (or `TUNE
 The compiler flags (`-march` by `arch_flags`) are part of the cache key, so machines with other CPUs
 sharing one cache directory never load each other's code.
 Cache directory: `$TUNER_CACHE_DIR`, else `$XDG_CACHE_HOME/barrel-tuner`, else `~/.cache/barrel-tuner`.
+Its `index/` maps a model structure (and `model_fingerprint`) to its library, so a model whose
+code is on disk is loaded without building its CasADi graphs again.
 """
 
 from __future__ import annotations
@@ -100,6 +102,52 @@ def compile_library(name: str, functions: list[ca.Function]) -> Path | None:
             src.unlink(missing_ok=True)
         os.replace(tmp_lib, lib)  # atomic: concurrent processes never load a half-written file
     return lib
+
+
+@functools.lru_cache(maxsize=1)
+def model_fingerprint() -> str:
+    """Hash of everything the generated code of a model depends on besides its `ModelKey`: the
+    Python sources that build the graphs (`models/`, `tuner/steps.py`, `tuner/rollout.py`,
+    this module), CasADi's version, the compiler and its flags."""
+    import models
+
+    h = hashlib.sha256()
+    here = Path(__file__).resolve().parent
+    files = sorted(Path(models.__file__).resolve().parent.rglob("*.py")) + [here / f for f in ("steps.py", "rollout.py", "compile.py")]
+    for f in files:
+        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    h.update(" ".join((str(compiler()), *CFLAGS, *arch_flags(), str(ca.CasadiMeta.version()))).encode())
+    return h.hexdigest()[:20]
+
+
+def _index_entry(name: str, key: str) -> Path:
+    digest = hashlib.sha256(f"{name}\0{key}\0{model_fingerprint()}".encode()).hexdigest()[:24]
+    return cache_dir() / "index" / f"{name}-{digest}"
+
+
+def cached_library(name: str, key: str) -> Path | None:
+    """The library compiled before for `name` and the model structure `key` (a `ModelKey` repr)
+    under the current `model_fingerprint`, if it is still on disk: a model then loads its code
+    without building its graphs (seconds) or generating C. None when not recorded or no compiler."""
+    if compiler() is None:
+        return None
+    try:
+        lib = cache_dir() / _index_entry(name, key).read_text().strip()
+    except OSError:
+        return None
+    return lib if lib.is_file() else None
+
+
+def record_library(name: str, key: str, lib: Path) -> None:
+    """Remember `lib` as the code of `name` for `key` (see `cached_library`); atomic."""
+    entry = _index_entry(name, key)
+    try:
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        tmp = entry.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
+        tmp.write_text(lib.name)
+        os.replace(tmp, entry)
+    except OSError as exc:  # a read-only cache: the model is rebuilt next time
+        log.warning("cannot record the compiled model in %s: %s", entry, exc)
 
 
 _INT = ctypes.c_longlong  # casadi_int

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import threading
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -33,7 +34,7 @@ from models.plant import PLANT_FIELDS, PlantStructure, plant_parameters, stage_t
 from models.reference import quintic_deg
 from models.scenario import Scenario
 from models.sensors import SensorStructure, pressure_noise_mpa, sensor_parameters
-from tuner.compile import NativeFunction, compile_library
+from tuner.compile import NativeFunction, cached_library, compile_library, record_library
 from tuner.steps import ModelKey, build_step, build_time_load, evaluate_elementwise
 
 SIGNALS = ("rmse_deg", "max_deg", "final_deg")
@@ -72,15 +73,26 @@ def input_columns(sc: Scenario, key: ModelKey, p: NDArray[np.float64]) -> NDArra
 
 @dataclass(frozen=True)
 class Inputs:
-    """The numeric inputs of one scenario, as CasADi matrices, and the reference on the grid."""
+    """The numeric inputs of one scenario (`arrays`: p, cols, lim as column-major NumPy arrays,
+    what the native calls take; `p`, `cols`, `lim`: the same as CasADi matrices, made on first
+    use for CasADi's own calls) and the reference on the grid."""
 
-    p: ca.DM
-    cols: ca.DM
-    lim: ca.DM
     t_s: NDArray[np.float64]
     phi_d_deg: NDArray[np.float64]
     t_ref_s: float | None
     arrays: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]  # p, cols, lim (column-major)
+
+    @functools.cached_property
+    def p(self) -> ca.DM:
+        return ca.DM(self.arrays[0])
+
+    @functools.cached_property
+    def cols(self) -> ca.DM:
+        return ca.DM(self.arrays[1])
+
+    @functools.cached_property
+    def lim(self) -> ca.DM:
+        return ca.DM(self.arrays[2])
 
     @classmethod
     def of(cls, sc: Scenario, key: ModelKey) -> Inputs:
@@ -90,7 +102,7 @@ class Inputs:
         lim = np.array([sc.limits.in_place_low_deg, sc.limits.in_place_high_deg])
         t_ref = reference_entry_s(sc, cols[0], phi_d)
         arrays = (p, np.asfortranarray(cols), lim)
-        return cls(ca.DM(p), ca.DM(cols), ca.DM(lim), cols[0], phi_d, t_ref, arrays)
+        return cls(cols[0], phi_d, t_ref, arrays)
 
 
 @dataclass(frozen=True)
@@ -126,6 +138,36 @@ class CompiledModel:
 
     def __init__(self, key: ModelKey) -> None:
         self.key = key
+        name = f"loop_{key.controller}"
+        # Simulation first (seconds to compile); the derivatives, whose code is several times
+        # larger, in a second library compiled on first use or in the background (`prefetch`).
+        # A structure compiled before is loaded from the cache index without building its graphs.
+        sim_name, self._structure = f"{name}_sim", repr(key)
+        lib = cached_library(sim_name, self._structure)
+        if lib is None:
+            rollout, summary_fn, _ = self._graph
+            lib = compile_library(sim_name, [rollout, summary_fn])
+            if lib is not None:
+                record_library(sim_name, self._structure, lib)
+        if lib is None:  # no compiler: the CasADi virtual machine
+            self.rollout, self.summary, _ = self._graph
+            self._native: NativeFunction | None = None
+            self._native_rollout: NativeFunction | None = None
+        else:
+            self.rollout = ca.external("rollout", str(lib))
+            self.summary = ca.external("summary", str(lib))  # `summary_of` calls `_native`
+            self._native = NativeFunction(lib, self.summary)
+            self._native_rollout = NativeFunction(lib, self.rollout)
+        self._deriv_name = f"{name}_grad"
+        self._derivs: Future[_Derivatives] | None = None
+        self._maps: dict[int, ca.Function] = {}
+        self._lock = threading.Lock()
+        self._pool = ThreadPoolExecutor(BATCH_THREADS, thread_name_prefix="rollout")
+
+    @functools.cached_property
+    def _graph(self) -> tuple[ca.Function, ca.Function, Callable[[], list[ca.Function]]]:
+        """The CasADi graphs: (rollout, summary, derivative_functions() -> [jacobian, gradient])."""
+        key = self.key
         st = build_step(key)
         n = key.n_samples + 1
         ncol, ng, np_ = st.step.size1_in(1), st.step.size1_in(2), st.step.size1_in(3)
@@ -152,57 +194,49 @@ class CompiledModel:
 
         # The derivatives: the signals from the accumulators, and the adjoint of the plain loop
         # from the states kept at every block start (their first nx rows), its cotangent seeds on
-        # the angle samples formed inside each block (see `_block_adjoint`).
-        nx = X0.numel()
-        acc = dict(zip(ACCUMULATORS, ca.vertsplit(Xa_end_only[nx:]), strict=True))
-        signals = summary_only[[SUMMARY.index(s) for s in SIGNALS]]
-        aux = ca.vertcat(1 / (n * signals[0]), acc["t_max_phi"], cols[0, n - 1], 180 / np.pi / r)
-        plan = _BlockPlan(st.fast, n)
-        dX0_dg, dd_dg = ca.jacobian(X0, g), ca.jacobian(d, g)  # X0 and d carry the gains
-        # Only the entries of d that depend on the gains need adjoints (15 of 44 for the ABSMC):
-        # the reverse sweep skips the accumulation into plant-parameter entries.
-        d_rows = sorted(set(dd_dg.sparsity().row()))
+        # the angle samples formed inside each block (see `_block_adjoint`). Built on first use
+        # (seconds of graph building, which a model used only to simulate never pays).
 
-        def gain_derivative(nsig: int) -> ca.MX:
-            """The derivative of the first `nsig` signals w.r.t. the gains (nsig x ng)."""
-            lam0, d_bar = plan.adjoint(starts[:nx, :], cols, d, aux, nsig, rows.index("phi_deg"), d_rows)
-            return d_bar.T @ dd_dg[d_rows, :] + lam0.T @ dX0_dg
+        def derivative_functions() -> list[ca.Function]:
+            nx = X0.numel()
+            acc = dict(zip(ACCUMULATORS, ca.vertsplit(Xa_end_only[nx:]), strict=True))
+            signals = summary_only[[SUMMARY.index(s) for s in SIGNALS]]
+            aux = ca.vertcat(1 / (n * signals[0]), acc["t_max_phi"], cols[0, n - 1], 180 / np.pi / r)
+            plan = _BlockPlan(st.fast, n)
+            dX0_dg, dd_dg = ca.jacobian(X0, g), ca.jacobian(d, g)  # X0 and d carry the gains
+            # Only the entries of d that depend on the gains need adjoints (15 of 44 for the ABSMC):
+            # the reverse sweep skips the accumulation into plant-parameter entries.
+            d_rows = sorted(set(dd_dg.sparsity().row()))
 
-        jacobian = ca.Function("jacobian", args, [signals, gain_derivative(3)], names, ["signals", "J"])
-        grad = gain_derivative(1).T
-        gradient = ca.Function("gradient", args, [signals[0], grad], names, ["rmse_deg", "grad"])
-        name = f"loop_{key.controller}"
-        # Simulation first (seconds to compile); the derivatives, whose code is several times
-        # larger, in a second library compiled on first use or in the background (`prefetch`).
-        lib = compile_library(f"{name}_sim", [rollout, summary_fn])
-        self.summary = summary_fn  # the virtual machine's; compiled, `summary_of` calls `_native`
-        if lib is None:  # no compiler: the CasADi virtual machine
-            self.rollout = rollout
-            self._native: NativeFunction | None = None
-            self._native_rollout: NativeFunction | None = None
-        else:
-            self.rollout = ca.external("rollout", str(lib))
-            self._native = NativeFunction(lib, summary_fn)
-            self._native_rollout = NativeFunction(lib, rollout)
-        self._deriv_functions = (f"{name}_grad", [jacobian, gradient])
-        self._derivs: Future[_Derivatives] | None = None
-        self._maps: dict[int, ca.Function] = {}
-        self._lock = threading.Lock()
-        self._pool = ThreadPoolExecutor(BATCH_THREADS, thread_name_prefix="rollout")
+            def gain_derivative(nsig: int) -> ca.MX:
+                """The derivative of the first `nsig` signals w.r.t. the gains (nsig x ng)."""
+                lam0, d_bar = plan.adjoint(starts[:nx, :], cols, d, aux, nsig, rows.index("phi_deg"), d_rows)
+                return d_bar.T @ dd_dg[d_rows, :] + lam0.T @ dX0_dg
+
+            jacobian = ca.Function("jacobian", args, [signals, gain_derivative(3)], names, ["signals", "J"])
+            grad = gain_derivative(1).T
+            gradient = ca.Function("gradient", args, [signals[0], grad], names, ["rmse_deg", "grad"])
+            return [jacobian, gradient]
+
+        return rollout, summary_fn, derivative_functions
 
     def prefetch_derivatives(self) -> None:
-        """Start compiling the gradient functions in the background (returns at once)."""
+        """Start building and compiling the gradient functions in the background (returns at once)."""
         with self._lock:
             if self._derivs is None:
                 self._derivs = ThreadPoolExecutor(1, thread_name_prefix="compile").submit(self._build_derivatives)
 
     def _build_derivatives(self) -> _Derivatives:
-        name, fns = self._deriv_functions
-        lib = compile_library(name, fns)
+        name = self._deriv_name
+        lib = cached_library(name, self._structure)
         if lib is None:
-            return _Derivatives(fns[0], fns[1], None, None)
-        jac, grad = (ca.external(f.name(), str(lib)) for f in fns)
-        return _Derivatives(jac, grad, NativeFunction(lib, fns[0]), NativeFunction(lib, fns[1]))
+            fns = self._graph[2]()
+            lib = compile_library(name, fns)
+            if lib is None:
+                return _Derivatives(fns[0], fns[1], None, None)
+            record_library(name, self._structure, lib)
+        jac, grad = (ca.external(f, str(lib)) for f in ("jacobian", "gradient"))
+        return _Derivatives(jac, grad, NativeFunction(lib, jac), NativeFunction(lib, grad))
 
     def _d(self) -> _Derivatives:
         self.prefetch_derivatives()
