@@ -800,3 +800,35 @@ def fit_png_of_result(result: Mapping[str, Any], runs: Mapping[str, str]) -> byt
             run = parse_recording(runs[name], name, sc.sample_time_s)
             items.append((f"{label}: {name}", run, replay_recording(sc, run, substeps).Y))
     return fit_png(items, f"calibrated scenario {sc.name}")
+
+
+# -- from measurement to gains -----------------------------------------------------------------
+
+def load_calibration(ref: str | dict[str, Any], field: str, allow_files: bool = True) -> dict[str, Any]:
+    """A calibration result (`calibration/v1`) from a file path or an inline document, checked:
+    its fitted scenario is valid and every parameter has an estimate and a 95 % interval."""
+    if isinstance(ref, str):
+        if not allow_files:
+            raise InvalidInput(field, f"the service does not read files: give the calibration result ({SCHEMA}) inline")
+        path = Path(ref)
+        if not path.exists():
+            raise InvalidInput(field, f"calibration result not found: {ref}")
+        doc = read_document(path)
+    else:
+        doc = ref
+    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
+        raise InvalidInput(field, f"not a calibration result (schema {SCHEMA!r})")
+    if not isinstance(doc.get("scenario"), dict) or not isinstance(doc.get("parameters"), dict):
+        raise InvalidInput(field, "a calibration result needs its scenario and parameters")
+    sc = scenario_from_document(doc["scenario"], prefix=f"{field}.scenario")
+    full = sc.model_dump(mode="json")
+    for path, p in doc["parameters"].items():
+        where = f"{field}.parameters.{path}"
+        ci = p.get("ci95") if isinstance(p, dict) else None
+        if not (isinstance(ci, list) and len(ci) == 2 and all(isinstance(v, int | float) for v in ci) and ci[0] <= ci[1]):
+            raise InvalidInput(where, "needs ci95: [low, high]")
+        try:
+            numeric_target(full, path)
+        except InvalidInput as exc:
+            raise InvalidInput(where, exc.message) from None
+    return doc

@@ -112,6 +112,9 @@ class MonteCarlo(Strict):
     friction_scale: Range | None = None
     deadband_fraction: Range | None = None
     control_delay_samples: Annotated[list[DelayChoice], Field(min_length=1)] | None = None
+    # A calibration result (file path, or the calibration/v1 document inline): the base is its
+    # fitted scenario and every fitted parameter is drawn uniformly from its 95 % interval.
+    from_calibration: str | dict[str, Any] | None = None
 
     @field_validator("control_delay_samples", mode="before")
     @classmethod
@@ -135,6 +138,15 @@ class MonteCarlo(Strict):
     def delays(self) -> list[int] | None:
         """The delays to draw from (None: keep the base's)."""
         return None if self.control_delay_samples is None else list(self.control_delay_samples)
+
+    @model_validator(mode="after")
+    def _calibration_alone(self) -> MonteCarlo:
+        """`from_calibration` sets the base and every range itself (its 95 % intervals)."""
+        if self.from_calibration is not None:
+            other = sorted(self.model_fields_set - {"from_calibration", "draws", "seed"})
+            if other:
+                raise ValueError(f"{other[0]}: not used with from_calibration (the draws span the calibration's 95 % intervals)")
+        return self
 
 
 class Validation(Strict):
@@ -229,15 +241,28 @@ def parse_job(doc: Any, *, allow_files: bool = True) -> JobSpec:
     for i, s in enumerate(spec.validation.scenarios):
         resolve_scenario(s, f"validation.scenarios.{i}", allow_files)
     for where, mc in (("variations", spec.variations), ("validation.monte_carlo", spec.validation.monte_carlo)):
-        if mc is not None:
+        if mc is not None and mc.from_calibration is not None:
+            resolve_calibration(mc.from_calibration, f"{where}.from_calibration", allow_files)
+        elif mc is not None:
             base = resolve_scenario(mc.base, f"{where}.base", allow_files)
             if mc.friction_scale is not None and not base.friction.active:
                 raise InvalidInput(f"{where}.friction_scale", "the base scenario has no friction to scale (give it a `friction`)")
     return spec
 
 
+def resolve_calibration(ref: str | dict[str, Any], field: str, allow_files: bool = True) -> dict[str, Any]:
+    """A calibration result (`calibration/v1`): a file path (if `allow_files`) or inline."""
+    from tuner.calibrate import load_calibration
+
+    return load_calibration(ref, field, allow_files)
+
+
 def resolve_scenario(s: str | dict[str, Any], field: str, allow_files: bool = True) -> Scenario:
-    """A scenario from a preset name, an inline document or (if `allow_files`) a file path."""
+    """A scenario from a preset name, an inline document, `{calibration: result}` (the fitted
+    scenario of a calibration result, a file or inline) or (if `allow_files`) a file path."""
+    if isinstance(s, dict) and set(s) == {"calibration"}:
+        doc = resolve_calibration(s["calibration"], f"{field}.calibration", allow_files)
+        return scenario_from_document(doc["scenario"], prefix=f"{field}.calibration.scenario")
     if isinstance(s, dict):
         return scenario_from_document(s, prefix=field)
     if not allow_files and s not in PRESET_NAMES:

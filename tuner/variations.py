@@ -7,12 +7,17 @@ from typing import Any
 
 import numpy as np
 
+from models.errors import InvalidInput
 from models.scenario import Scenario, scenario_from_document
-from tuner.jobspec import MonteCarlo, resolve_scenario
+from tuner.jobspec import MonteCarlo, resolve_calibration, resolve_scenario
+
+MAX_REDRAWS = 100
 
 
 def draw_scenarios(mc: MonteCarlo, label: str) -> list[Scenario]:
     """`mc.draws` scenarios around `mc.base`, named `{label}-{i}`; same spec and seed -> same draws."""
+    if mc.from_calibration is not None:
+        return draw_from_calibration(mc, label)
     base = resolve_scenario(mc.base, f"{label}.base").document()
     rng = np.random.default_rng(mc.seed)
     out = []
@@ -54,3 +59,34 @@ def _draw_rig_effects(mc: MonteCarlo, base: dict[str, Any], doc: dict[str, Any],
         doc["valve"]["deadband_fraction"] = float(rng.uniform(mc.deadband_fraction.low, mc.deadband_fraction.high))
     if (delays := mc.delays()) is not None:
         doc["control_delay_samples"] = int(delays[int(rng.integers(0, len(delays)))])
+
+
+def draw_from_calibration(mc: MonteCarlo, label: str) -> list[Scenario]:
+    """`mc.draws` scenarios around a calibration's fitted scenario: every fitted parameter drawn
+    uniformly (and independently) from its 95 % interval, clipped to its fit bounds; an integer
+    (the delay, whose interval is one value) kept; a fresh sensor noise seed per draw."""
+    from tuner.calibrate import set_path
+
+    assert mc.from_calibration is not None
+    cal = resolve_calibration(mc.from_calibration, f"{label}.from_calibration")
+    base = scenario_from_document(cal["scenario"], prefix=f"{label}.from_calibration.scenario").model_dump(mode="json")
+    rng = np.random.default_rng(mc.seed)
+    out = []
+    fitted = [(path, p) for path, p in sorted(cal["parameters"].items())
+              if not (isinstance(p.get("estimate"), int) and not isinstance(p.get("estimate"), bool))]
+    for i in range(mc.draws):
+        for _ in range(MAX_REDRAWS):  # a draw breaking a scenario rule (e.g. Fs >= Fc) is redrawn
+            doc = base
+            for path, p in fitted:  # searched integers (the delay) keep the fitted value
+                lo, hi = (float(v) for v in p["ci95"])
+                bounds = p.get("bounds") or [lo, hi]
+                doc = set_path(doc, path, float(np.clip(rng.uniform(lo, hi), bounds[0], bounds[1])))
+            doc = {**doc, "name": f"{label}-{i}", "sensors": {**doc["sensors"], "noise_seed": int(rng.integers(0, 2**31 - 1))}}
+            try:
+                out.append(scenario_from_document(doc, prefix=f"{label}.{i}"))
+                break
+            except InvalidInput:
+                continue
+        else:
+            raise InvalidInput(f"{label}.from_calibration", f"no valid scenario in {MAX_REDRAWS} draws from the intervals")
+    return out
