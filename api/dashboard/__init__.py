@@ -7,6 +7,7 @@ no CDN) are under `/static/`. See docs/dashboard.md.
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 from fastapi import FastAPI
@@ -20,6 +21,10 @@ def install_dashboard(app: FastAPI) -> None:
     from api.dashboard import pages, views
 
     app.state.dashboard_memo = views.Memo()
+    # trajectories simulated at once by the pages (like /v1/simulate's limit)
+    app.state.dashboard_sim_slots = threading.BoundedSemaphore(
+        app.state.settings.max_concurrent_simulations
+    )
     app.add_exception_handler(pages.LoginRequired, pages.login_redirect)
     app.add_exception_handler(pages.CsrfFailed, pages.csrf_failed)
     app.include_router(pages.router)

@@ -284,6 +284,18 @@ def _memo(request: Request) -> views.Memo:
     return memo
 
 
+def _trajectory(request: Request, job: Job, index: int) -> str:
+    """The result's trajectory JSON on tuning scenario `index`, simulated once per job (at most
+    `TUNER_MAX_CONCURRENT_SIMULATIONS` simulating at a time), then from the memo."""
+
+    def compute() -> str:
+        with request.app.state.dashboard_sim_slots:
+            return views.trajectory_json(job.result, index)
+
+    text: str = _memo(request).get(("trajectory", job.id, job.version, index), compute)
+    return text
+
+
 def _job_context(request: Request, job: Job) -> dict[str, Any]:
     row = views.job_row(job)
     progress = job.progress or {}
@@ -300,9 +312,7 @@ def _job_context(request: Request, job: Job) -> dict[str, Any]:
         memo = _memo(request)
         result = memo.get(("result", job.id, job.version), lambda: views.result_view(job))
         ctx["result"] = result
-        ctx["trajectory_json"] = memo.get(
-            ("trajectory", job.id, job.version, 0), lambda: views.trajectory_json(job.result, 0)
-        )
+        ctx["trajectory_json"] = _trajectory(request, job, 0)
         ctx["history_json"] = memo.get(
             ("history", job.id, job.version), lambda: views.script_json(result.history)
         )
@@ -339,10 +349,7 @@ def job_trajectory(request: Request, job_id: str, index: int) -> Response:
         n = len(views.scenario_entries(job.result or {}))
         if not 0 <= index < max(1, n):
             raise NotFound("scenario", f"job {job_id} has no tuning scenario {index}")
-        text = _memo(request).get(
-            ("trajectory", job.id, job.version, index),
-            lambda: views.trajectory_json(job.result, index),
-        )
+        text = _trajectory(request, job, index)
     except NotFound as exc:
         return JSONResponse({"detail": str(exc)}, status_code=404)
     except TunerError as exc:
@@ -541,12 +548,7 @@ def compare(request: Request, ids: Annotated[str, Query(max_length=1000)] = "") 
             entry["result"] = memo.get(
                 ("result", job.id, job.version), functools.partial(views.result_view, job)
             )
-            entry["trajectory"] = json.loads(
-                memo.get(
-                    ("trajectory", job.id, job.version, 0),
-                    functools.partial(views.trajectory_json, job.result, 0),
-                )
-            )
+            entry["trajectory"] = json.loads(_trajectory(request, job, 0))
         jobs.append(entry)
     with_result = [j for j in jobs if j["result"] is not None]
     gain_names: list[str] = []

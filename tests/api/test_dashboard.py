@@ -431,3 +431,19 @@ def test_login_once_then_only_your_jobs(keyed: TestClient, store: JobStore):
         follow_redirects=False,
     )
     assert r.headers["location"] == "/"
+
+
+def test_trajectory_of_each_tuning_scenario(client: TestClient, store: JobStore):
+    gainset = real_gainset()
+    m50 = dict(tuner.simulate("paper-50m", PAPER_EXPERIMENT_GAINS).metrics)
+    gainset["metrics"]["paper-50m"] = m50
+    doc50 = preset("paper-50m").document()
+    gainset["provenance"]["scenarios"].append({"name": "paper-50m", "document": doc50})
+    job = succeeded_job(store, gainset)
+    html = client.get(f"/jobs/{job.id}").text
+    assert '<select id="traj-scenario"' in html and '<option value="1">paper-50m</option>' in html
+    second = client.get(f"/jobs/{job.id}/trajectory/1").json()
+    assert second["scenario"] == "paper-50m"
+    assert second["rmse_deg"] == pytest.approx(m50["rmse_deg"], rel=1e-12)
+    assert html.count('class="mark pass" data-check="max_angle"') == 2
+    assert client.get(f"/jobs/{job.id}/trajectory/2").status_code == 404
