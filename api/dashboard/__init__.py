@@ -18,9 +18,12 @@ STATIC_DIR = Path(__file__).resolve().parent / "static"
 
 def install_dashboard(app: FastAPI) -> None:
     """Mount the dashboard's pages and its vendored static assets on `app`."""
-    from api.dashboard import pages, views
+    from api.dashboard import history, pages, views
 
     app.state.dashboard_memo = views.Memo()
+    app.state.dashboard_history = history.StudyHistory(
+        getattr(app.state.store, "optuna_storage_url", None)
+    )
     # trajectories simulated at once by the pages (like /v1/simulate's limit)
     app.state.dashboard_sim_slots = threading.BoundedSemaphore(
         app.state.settings.max_concurrent_simulations

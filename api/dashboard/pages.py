@@ -300,9 +300,14 @@ def _job_context(request: Request, job: Job) -> dict[str, Any]:
     row = views.job_row(job)
     progress = job.progress or {}
     ctx: dict[str, Any] = {"job": job, "row": row, "status": None, "result": None}
-    ctx["live_history"] = (
-        [[row.simulations, row.best_rmse_deg]] if row.best_rmse_deg is not None else []
-    )
+    # the run so far from its study of record, then the latest progress report
+    live: list[list[float]] = []
+    if job.attempts > 0 and JobState(job.state) is not JobState.SUCCEEDED:
+        live = request.app.state.dashboard_history.get(str(job.id))
+    best = row.best_rmse_deg
+    if best is not None and best > 0 and (not live or row.simulations > live[-1][0]):
+        live.append([row.simulations, best])
+    ctx["live_history"] = live
     ctx["phase"] = progress.get("phase")
     ctx["attempts"] = f"{job.attempts}/{job.max_attempts}"
     ctx["spec_text"] = _memo(request).get(

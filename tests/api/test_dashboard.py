@@ -447,3 +447,30 @@ def test_trajectory_of_each_tuning_scenario(client: TestClient, store: JobStore)
     assert second["rmse_deg"] == pytest.approx(m50["rmse_deg"], rel=1e-12)
     assert html.count('class="mark pass" data-check="max_angle"') == 2
     assert client.get(f"/jobs/{job.id}/trajectory/2").status_code == 404
+
+
+def test_running_page_starts_its_chart_from_the_study_of_record(
+    client: TestClient, store: JobStore
+):
+    import optuna
+
+    job = running_job(store)
+    url = getattr(store, "optuna_storage_url", None)
+    assert url, "the SQLite store names its Optuna storage"
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(study_name=f"job-{job.id}", storage=url)
+    dist = {"k1": optuna.distributions.FloatDistribution(1.0, 1e3)}
+    for sims, value, feasible in ((1, 0.03, True), (20, 0.5, False), (60, 0.008, True)):
+        study.add_trial(
+            optuna.trial.create_trial(
+                params={"k1": 240.0},
+                distributions=dist,
+                value=value,
+                user_attrs={"simulations": sims, "feasible": feasible},
+            )
+        )
+    html = client.get(f"/jobs/{job.id}").text
+    # the improvements so far (infeasible ones left out), then the latest progress report
+    assert script_json(html, "history-data") == [[1, 0.03], [60, 0.008], [120, 0.0042]]
+    other = running_job(store, "no study yet")
+    assert script_json(client.get(f"/jobs/{other.id}").text, "history-data") == [[120, 0.0042]]
