@@ -74,6 +74,12 @@ def register(subparsers: Any) -> None:
         metavar="S",
         help="wait between claims when the queue is empty (default 0.5)",
     )
+    p.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        help="run each leased job's simulations on this Dask scheduler (tcp://HOST:PORT; "
+        "default: $TUNER_DASK_ADDRESS, else on this machine)",
+    )
     p.add_argument("--once", action="store_true", help="run at most one job per process, then exit")
     p.add_argument(
         "--runner",
@@ -101,6 +107,7 @@ def run_worker_command(args: argparse.Namespace) -> int:
             heartbeat_s=args.heartbeat_seconds or settings.heartbeat_seconds,
             poll_s=args.poll_seconds or settings.poll_seconds,
             once=args.once,
+            dask_address=args.dask or settings.dask_address,
         )
         if args.child:  # one process of --concurrency N: the parent forwards SIGINT as SIGTERM
             signal.signal(signal.SIGINT, signal.SIG_IGN)

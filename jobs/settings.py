@@ -7,6 +7,8 @@
   ``postgresql+psycopg://`` (psycopg 3 is the driver we ship).
 - ``TUNER_LEASE_SECONDS`` (30), ``TUNER_HEARTBEAT_SECONDS`` (1), ``TUNER_POLL_SECONDS`` (0.5),
   ``TUNER_WORKER_CONCURRENCY`` (1): worker defaults, overridden by the CLI flags.
+- ``TUNER_DASK_ADDRESS``: a Dask scheduler (``tcp://HOST:PORT``) whose workers run the
+  simulations of every job a worker (or the service's embedded workers) leases; unset: local.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ class JobSettings(BaseSettings):
     heartbeat_seconds: float = Field(default=1.0, gt=0)
     poll_seconds: float = Field(default=0.5, gt=0)
     worker_concurrency: int = Field(default=1, ge=1)
+    dask_address: str | None = None
 
     def resolved_database_url(self) -> str:
         """The configured URL (normalised), or the default SQLite file's URL."""

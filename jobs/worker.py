@@ -9,7 +9,13 @@ The runner runs in its own thread while the calling thread supervises it:
   (cancel) or `drain_grace_s` (drain) is abandoned: the job is marked cancelled / requeued anyway
   and whatever the runner returns later is discarded (every write is fenced by the lease token);
 - the outcome is written fenced by the lease token: result -> succeeded; JobStopped -> cancelled
-  (cancel requested) or requeued (drain); any other exception -> failed with its message.
+  (cancel requested) or requeued (drain); an exception with ``retry_job = True`` (the Dask
+  scheduler lost mid-job, `tuner.executor.ExecutorLost`) -> requeued, so another attempt runs
+  it (one that cannot reach the scheduler at its start fails, naming the address); any other
+  exception -> failed with its message.
+
+With ``dask_address`` the runner gets it as ``ctx.dask_address`` and runs the job's simulations
+on that Dask cluster (the supervisor's heartbeats go on in this thread meanwhile).
 
 So a cancel shows in the store within ``heartbeat_s + cancel_grace_s`` (3 s by default), and
 progress in the store is at most ``heartbeat_s`` (+ a write) old.
@@ -97,8 +103,11 @@ def jsonable(obj: Any, *, strict: bool = False) -> Any:
 class RunContext:
     """The `tuner.service.JobContext` handed to a runner (plus job_id, attempt, worker_id)."""
 
-    def __init__(self, job: Job, worker_id: str, optuna_storage: str | None) -> None:
+    def __init__(
+        self, job: Job, worker_id: str, optuna_storage: str | None, dask_address: str | None = None
+    ) -> None:
         self.optuna_storage = optuna_storage
+        self.dask_address = dask_address
         self.study_name = f"job-{job.id}"
         self.job_id = job.id
         self.attempt = job.attempts
@@ -152,6 +161,7 @@ class Worker:
         optuna_storage: str | None = None,  # default: the store's database
         cancel_grace_s: float = 2.0,
         drain_grace_s: float = 5.0,
+        dask_address: str | None = None,
     ) -> None:
         for name, value in (("lease_s", lease_s), ("heartbeat_s", heartbeat_s), ("poll_s", poll_s)):
             if not (math.isfinite(value) and value > 0):
@@ -167,6 +177,7 @@ class Worker:
         if optuna_storage is None:  # the store's own database, if it tells us its URL
             optuna_storage = getattr(store, "optuna_storage_url", getattr(store, "url", None))
         self.optuna_storage = optuna_storage
+        self.dask_address = dask_address
         self.cancel_grace_s = cancel_grace_s
         self.drain_grace_s = drain_grace_s
         self._stopping = threading.Event()
@@ -251,7 +262,7 @@ class Worker:
 
     def _supervise(self, job: Job) -> None:
         token = _token(job)
-        ctx = RunContext(job, self.worker_id, self.optuna_storage)
+        ctx = RunContext(job, self.worker_id, self.optuna_storage, self.dask_address)
         outcome = _Outcome()
         done = threading.Event()
 
@@ -351,6 +362,9 @@ class Worker:
         elif reason == "cancel":
             log.info("job %s: runner raised %r while cancelling", job.id, err)
             self._write("mark_cancelled", self.store.mark_cancelled, job.id, token)
+        elif getattr(err, "retry_job", False):
+            log.warning("job %s: attempt %d failed (%s); requeued", job.id, job.attempts, err)
+            self._write("requeue", self.store.requeue, job.id, token)
         else:
             if not _is_job_stopped(err):
                 log.error("job %s failed", job.id, exc_info=err)
@@ -423,6 +437,7 @@ class WorkerOptions:
     heartbeat_s: float = 1.0
     poll_s: float = 0.5
     once: bool = False
+    dask_address: str | None = None
 
     def child_argv(self) -> list[str]:
         argv = [sys.executable, "-m", "jobs.cli", "worker", "--child", "--runner", self.runner]
@@ -433,6 +448,8 @@ class WorkerOptions:
             repr(self.heartbeat_s),
         ]
         argv += ["--poll-seconds", repr(self.poll_s)]
+        if self.dask_address:
+            argv += ["--dask", self.dask_address]
         return argv + (["--once"] if self.once else [])
 
 
@@ -455,6 +472,7 @@ def run_worker_process(
             lease_s=opts.lease_s,
             heartbeat_s=opts.heartbeat_s,
             poll_s=opts.poll_s,
+            dask_address=opts.dask_address,
         )
         if watch_parent:
 

@@ -46,6 +46,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import importlib
+import logging
 import math
 import os
 import threading
@@ -75,6 +76,11 @@ JACOBIAN_KERNEL = "tuner.executor:jacobian_kernel"
 DEFAULT_TILE_S = 0.3  # target work per Dask task [s]
 DEFAULT_MIN_REMOTE_S = 0.05  # calls with less work than this stay in-process [s]
 CONNECT_TIMEOUT_S = 10.0
+RESCATTER_ATTEMPTS = 3
+
+
+class _DataLost(Exception):
+    """Internal: a tile was cancelled while the scheduler is up (its scattered input was lost)."""
 
 
 class ExecutorLost(TunerError):
@@ -319,9 +325,11 @@ class DaskExecutor(Executor):
             self.client.close()
             raise InvalidInput(field, f"no Dask worker joined the scheduler at {address} within {timeout_s:g} s") from exc
         self.workers = len(self.client.scheduler_info(n_workers=-1)["workers"])
+        self.restrict: list[str] | None = None  # worker addresses the tiles may run on (None: any)
         self._scattered: dict[str, list[Any]] = {}
         self._unit_s: float | None = None  # measured seconds per unit of cost (one rollout)
         self.tasks = 0
+        self.rescatters = 0
         self.remote_calls = 0
         self.local_calls = 0
 
@@ -335,18 +343,28 @@ class DaskExecutor(Executor):
                 self._unit_s = (time.perf_counter() - t0) * min(self.local.threads, B * n) / units
             self.local_calls += 1
             return here
-        futures = self._scatter(block)
         plan = tile_plan(B, n, self._unit_s * cost, self.tile_s, self.workers)
-        tasks = [
-            self.client.submit(
-                run_tile, kernel, [futures[s] for s in sc], np.ascontiguousarray(G[:, cand.start : cand.stop]),
-                pure=False, retries=self.retries,
-            )
-            for cand, sc in plan
-        ]
-        self.tasks += len(tasks)
         self.remote_calls += 1
-        results = self._gather(tasks)
+        for attempt in range(RESCATTER_ATTEMPTS):
+            futures = self._scatter(block)
+            tasks = [
+                self.client.submit(
+                    run_tile, kernel, [futures[s] for s in sc], np.ascontiguousarray(G[:, cand.start : cand.stop]),
+                    pure=False, retries=self.retries, workers=self.restrict,
+                )
+                for cand, sc in plan
+            ]
+            self.tasks += len(tasks)
+            try:
+                results = self._gather(tasks)
+                break
+            except _DataLost:
+                # the only copy of some scattered data went with a worker (Dask's memory manager
+                # may drop broadcast replicas): scatter the block again and rerun the call
+                self._scattered.pop(block.id, None)
+                self.rescatters += 1
+                if attempt == RESCATTER_ATTEMPTS - 1:
+                    raise ExecutorLost(f"the Dask cluster at {self.address} keeps losing the scenario data") from None
         out: list[list[Any]] = [[None] * n for _ in range(B)]
         busy = 0.0
         for (cand, sc), (res, secs) in zip(plan, results, strict=True):
@@ -375,12 +393,17 @@ class DaskExecutor(Executor):
         try:
             return list(self.client.gather(tasks))
         except (OSError, CancelledError, DaskTimeout, TimeoutError) as exc:
+            if self.client.status == "running" and not isinstance(exc, OSError | DaskTimeout | TimeoutError):
+                for t in tasks:
+                    t.cancel()
+                raise _DataLost() from None
             raise ExecutorLost(f"lost the Dask scheduler at {self.address}: {_why(exc)}") from None
 
     def info(self) -> dict[str, Any]:
         doc: dict[str, Any] = {
             "kind": "dask", "address": self.address, "workers": self.workers, "tasks": self.tasks,
             "remote_calls": self.remote_calls, "local_calls": self.local_calls, "tile_s": self.tile_s,
+            "rescatters": self.rescatters,
         }
         if self.tasks == 0:
             doc["note"] = f"every call ran in-process: none had {self.min_remote_s:g} s of work to spread"
@@ -392,8 +415,14 @@ class DaskExecutor(Executor):
                 f.release()
         self._scattered.clear()
         self.local.close()
-        with contextlib.suppress(Exception):  # a lost scheduler: nothing left to close
-            self.client.close(timeout=5)
+        quiet = logging.getLogger("distributed.client")
+        level = quiet.level
+        quiet.setLevel(logging.CRITICAL)  # a lost scheduler: its reconnect attempts are no news
+        try:
+            with contextlib.suppress(Exception):
+                self.client.close(timeout=5)
+        finally:
+            quiet.setLevel(level)
 
 
 def _why(exc: BaseException) -> str:
@@ -402,7 +431,13 @@ def _why(exc: BaseException) -> str:
 
 @contextmanager
 def open_executor(address: str | None, *, field: str = "--dask", **options: Any) -> Iterator[Executor]:
-    """`DaskExecutor(address)` when an address is given, else a `LocalExecutor`; closed at the end."""
+    """`DaskExecutor(address)` when an address is given, else a `LocalExecutor`; closed at the end.
+    `$TUNER_DASK_CONNECT_TIMEOUT_S` (default 10) bounds the wait for the scheduler and a worker."""
+    if address and "timeout_s" not in options and (t := os.environ.get("TUNER_DASK_CONNECT_TIMEOUT_S")):
+        try:
+            options["timeout_s"] = float(t)
+        except ValueError:
+            raise InvalidInput("TUNER_DASK_CONNECT_TIMEOUT_S", f"not a number: {t!r}") from None
     ex: Executor = DaskExecutor(address, field=field, **options) if address else LocalExecutor()
     try:
         yield ex

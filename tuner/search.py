@@ -24,12 +24,33 @@ from models.certificate import q_minors
 from tuner.gains import DEFAULT_GAINS
 from tuner.jobspec import Bound, JobSpec
 from tuner.objective import GRADIENT_COST, INFEASIBLE, Evaluation, Objective
+from tuner.rollout import DEFAULT_SUBSTEPS
 
 log = logging.getLogger(__name__)
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
 ProgressFn = Callable[..., None]
 StopFn = Callable[[], bool]
+
+
+RACE_RUNS = 4  # CMA-ES runs raced in the global phase
+RACE_CUTS = (0.3, 0.6)  # fractions of the global phase at which the worse half of the runs stops
+INIT_SAMPLES = 128  # Sobol points that choose the race's starts (at most 4 % of the budget)
+START_SEPARATION = 0.5  # least distance of two starts in the unit box
+POLISH = 2  # basins (best points of the race's best runs) polished by the local phase
+FINE_PICK = 6  # finalists compared at FINE_FACTOR x the substeps (at most 2 % of the budget)
+FINE_FACTOR = 4
+FINE_SPREAD = 0.1  # finalists within this fraction of the best objective
+
+
+@dataclass
+class _Run:
+    """One CMA-ES run of the race: its optimiser, index and best penalised value so far."""
+
+    es: Any
+    index: int
+    best: float = math.inf
+    best_eval: Evaluation | None = None
 
 
 class BudgetExhausted(Exception):
@@ -114,6 +135,10 @@ class Search:
         self.best: Evaluation | None = None
         self.history: list[tuple[int, float]] = []
         self.phase = "global"
+        self.basins: list[Evaluation] = []
+        self.top: list[Evaluation] = []  # the best distinct feasible candidates seen  # best point of each global run, best run first
+        self.race: dict[str, Any] = {}
+        self.fine_pick: dict[str, Any] = {}
 
     # -- bookkeeping -------------------------------------------------------------------------
     def _better(self, e: Evaluation) -> bool:
@@ -127,6 +152,9 @@ class Search:
         for e in evals:
             if self._better(e):
                 self.best = e
+            better = len(self.top) < FINE_PICK or e.penalised < self.top[-1].penalised
+            if e.feasible and better and all(t.gains != e.gains for t in self.top):
+                self.top = sorted([*self.top, e], key=lambda t: t.penalised)[:FINE_PICK]
         if self.best is not None and self.best.feasible:
             val = float(self.best.objective)  # type: ignore[arg-type]
             if not self.history or val < self.history[-1][1]:
@@ -153,8 +181,7 @@ class Search:
         try:
             study = self._global(1.0 - local_frac)
             if self.spec.strategy.local == "slsqp" and not self._out_of_budget(1.0):
-                with contextlib.suppress(BudgetExhausted):
-                    self._local()
+                self._polish()
         finally:  # also when stopped (cancel, drain): the checkpoint lets a retry continue
             self._mirror([], [], final=True)
         assert self.best is not None
@@ -168,6 +195,8 @@ class Search:
             "rejected_by_certificate": self.obj.rejected,
             "trials": len(study.trials),
             "wall_s": round(self.obj.elapsed_s, 3),
+            "race": self.race,
+            "fine_pick": self.fine_pick,
         }
 
     def _warm_starts(self) -> list[dict[str, float]]:
@@ -254,8 +283,9 @@ class Search:
         self, study: optuna.Study, fraction: float, warm: list[dict[str, float]], resumed: dict[str, float] | None
     ) -> None:
         """CMA-ES (the `cmaes` package, ask/tell in process) in log-gain coordinates on the
-        feasibility-penalised objective, with IPOP restarts (population doubled from a random
-        start) when a run converges. Every candidate is recorded in the Optuna study."""
+        feasibility-penalised objective: a race of several runs from different starts, the
+        worse half dropped at fixed points of the budget, IPOP restarts (population doubled from
+        a random start) when a run converges. Every candidate is recorded in the Optuna study."""
         import cmaes
 
         dists = self.space.distributions()
@@ -286,28 +316,140 @@ class Search:
         unit = lambda z: (z - lo) / width  # noqa: E731
         if warm:
             run_batch(warm)  # the paper's gains and the user's starts: evaluated, not followed
-        mean, sigma = np.full(len(names), 0.5), 0.2
-        if resumed is not None:
-            mean, sigma = unit(to_z(resumed)), 0.1
+        dim = len(names)
         popsize = max(self.spec.strategy.batch_size, 8)
-        seed = self.spec.seed
-        box = np.c_[np.zeros(len(names)), np.ones(len(names))]
+        box = np.c_[np.zeros(dim), np.ones(dim)]
+        b = self.spec.budget
+        start_sims = self.obj.simulations
+        end_sims = b.max_simulations * fraction
+        # A race of RACE_RUNS CMA-ES runs from different starts, one generation of each per
+        # batch; at each of RACE_CUTS (fractions of the global phase's simulations) the worse half
+        # of the runs (by the best value each has found) stops: the budget goes to the best
+        # basins. A run that converges restarts with a doubled population (IPOP) from a random
+        # start. A resumed job continues one run from its recorded best.
+        n_runs = 1 if resumed is not None else RACE_RUNS
+        if resumed is not None:
+            means, sigma = [unit(to_z(resumed))], 0.1
+        else:
+            means, sigma = self._race_starts(run_batch, params_of, lo, width, dim), 0.2
+        runs: list[_Run] = []
+        for k, mean in enumerate(means):
+            runs.append(_Run(cmaes.CMA(mean=np.clip(mean, 0, 1), sigma=sigma, bounds=box,
+                                       seed=self.spec.seed * 1000 + k, population_size=popsize), k))
+        cuts = [start_sims + c * (end_sims - start_sims) for c in RACE_CUTS]
+        dropped: list[_Run] = []
+        restarts = 0
         while not self._out_of_budget(fraction):
-            es = cmaes.CMA(mean=np.clip(mean, 0, 1), sigma=sigma, bounds=box, seed=seed, population_size=popsize)
-            while not self._out_of_budget(fraction) and not es.should_stop():
-                us = [es.ask() for _ in range(es.population_size)]
-                evals = run_batch([params_of(lo + u * width) for u in us])
-                es.tell([(u, e.penalised) for u, e in zip(us, evals, strict=True)])
-            # IPOP restart: doubled population from a random start
-            popsize *= 2
-            seed += 1
-            mean, sigma = rng.uniform(0.2, 0.8, len(names)), 0.2
+            for r in runs:
+                if r.es.should_stop():  # IPOP restart of this run
+                    restarts += 1
+                    r.es = cmaes.CMA(mean=rng.uniform(0.2, 0.8, dim), sigma=0.2, bounds=box,
+                                     seed=self.spec.seed * 1000 + 100 * restarts + r.index,
+                                     population_size=2 * r.es.population_size)
+            asks = [[r.es.ask() for _ in range(r.es.population_size)] for r in runs]
+            flat = [u for us in asks for u in us]
+            evals = run_batch([params_of(lo + u * width) for u in flat])
+            i = 0
+            for r, us in zip(runs, asks, strict=True):
+                part = evals[i : i + len(us)]
+                i += len(us)
+                r.es.tell([(u, e.penalised) for u, e in zip(us, part, strict=True)])
+                top = min(part, key=lambda e: e.penalised)
+                if top.penalised < r.best:
+                    r.best, r.best_eval = top.penalised, top
+            while cuts and self.obj.simulations >= cuts[0] and len(runs) > 1:
+                cuts.pop(0)
+                ranked = sorted(runs, key=lambda r: (r.best, r.index))
+                runs, out = ranked[: max(1, len(runs) // 2)], ranked[max(1, len(runs) // 2) :]
+                dropped += out
+        self.race = {"runs": n_runs, "restarts": restarts, "survivors": [r.index for r in runs]}
+        ranked = sorted(runs, key=lambda r: (r.best, r.index)) + sorted(dropped, key=lambda r: (r.best, r.index))
+        self.basins = [r.best_eval for r in ranked if r.best_eval is not None]
 
-    def _local(self) -> None:
-        """SLSQP over log-gains of the best point, exact gradients, same hard constraints."""
-        self.phase = "local"
+    def _race_starts(
+        self, run_batch: Callable[[list[dict[str, float]]], list[Evaluation]],
+        params_of: Callable[[np.ndarray], dict[str, float]], lo: np.ndarray, width: np.ndarray, dim: int,
+    ) -> list[np.ndarray]:
+        """The race's start points: the best `RACE_RUNS` mutually distant points (in the unit
+        box) of a scrambled Sobol sample of `INIT_SAMPLES` points (so a basin at the edge of a
+        range, e.g. a large adaptation gain, is seen before any run commits)."""
+        from scipy.stats import qmc
+
+        n0 = min(INIT_SAMPLES, max(16, int(self.spec.budget.max_simulations * 0.04 / len(self.obj.scenarios))))
+        pts = qmc.Sobol(dim, scramble=True, seed=self.spec.seed).random(n0)
+        evals = run_batch([params_of(lo + u * width) for u in pts])
+        chosen: list[int] = []
+        for i in np.argsort([e.penalised for e in evals], kind="stable"):
+            if all(np.linalg.norm(pts[i] - pts[j]) > START_SEPARATION for j in chosen):
+                chosen.append(int(i))
+            if len(chosen) == RACE_RUNS:
+                break
+        means = [np.clip(pts[i], 0.1, 0.9) for i in chosen]
+        return means + [np.full(dim, 0.5)] * (RACE_RUNS - len(means))
+
+    def _polish(self) -> None:
+        """The local phase: SLSQP from the best point of each of the best `POLISH` basins (the
+        race's runs, best first), the local budget shared out; then the final pick among the
+        polished points and the global best (`_fine_pick`)."""
         assert self.best is not None
-        start = self.best.gains
+        starts = [e for e in self.basins if e.feasible][:POLISH] or [self.best]
+        n_sc = len(self.obj.scenarios)
+        reserve = self._fine_count() * n_sc * FINE_FACTOR
+        finalists = [self.best]
+        for k, start in enumerate(starts):
+            left = self.spec.budget.max_simulations - reserve - self.obj.simulations
+            limit = self.obj.simulations + left / (len(starts) - k)
+            self.best_local: Evaluation | None = None
+            with contextlib.suppress(BudgetExhausted):
+                self._local(start, limit)
+            if self.best_local is not None:
+                finalists.append(self.best_local)
+            if self._out_of_budget(1.0):
+                break
+        self._fine_pick(finalists + self.top)
+
+    def _fine_count(self) -> int:
+        """Finalists the fine pick compares: `FINE_PICK`, at most 2 % of the budget."""
+        per = len(self.obj.scenarios) * FINE_FACTOR
+        return min(FINE_PICK, int(0.02 * self.spec.budget.max_simulations / per))
+
+    def _fine_pick(self, finalists: list[Evaluation]) -> None:
+        """Of the feasible finalists within `FINE_SPREAD` of the best, keep the one whose
+        objective is best at the worse of this and `FINE_FACTOR` times the RK4 substeps: at
+        tuned optima (rmse below the encoder step) the quantiser turns integration differences
+        into a few % of rmse, so a point that is good at one resolution only is not kept.
+        Costs `FINE_FACTOR` simulations per fine run, within the budget."""
+        assert self.best is not None
+        best = self.best
+        if not best.feasible:
+            return
+        seen: set[tuple[tuple[str, float], ...]] = set()
+        pool = []
+        for e in sorted(finalists, key=lambda e: e.penalised):
+            key = tuple(sorted(e.gains.items()))
+            if e.feasible and key not in seen and e.penalised <= best.penalised * (1 + FINE_SPREAD):
+                seen.add(key)
+                pool.append(e)
+        n_sc = len(self.obj.scenarios)
+        pool = pool[: self._fine_count()]
+        if len(pool) < 2 or self.obj.simulations + len(pool) * n_sc * FINE_FACTOR > self.spec.budget.max_simulations:
+            return
+        base = self.spec.substeps or DEFAULT_SUBSTEPS
+        fine = Objective(self.obj.controller, self.obj.scenarios, self.obj.aggregation, self.obj.constraints,
+                         FINE_FACTOR * base, self.obj.executor)
+        fine_evals = fine.evaluate([e.gains for e in pool])
+        self.obj.simulations += FINE_FACTOR * fine.simulations
+        scores = [max(e.penalised, f.penalised) for e, f in zip(pool, fine_evals, strict=True)]
+        self.fine_pick = {"candidates": len(pool), "coarse": [e.objective for e in pool],
+                          "fine": [f.objective for f in fine_evals]}
+        self.best = pool[int(np.argmin(scores))]
+        self._report()
+
+    def _local(self, start_eval: Evaluation, limit: float) -> None:
+        """SLSQP over log-gains from `start_eval`, exact gradients, same hard constraints, until
+        `limit` simulations; sets `best_local` to the best point it re-checked."""
+        self.phase = "local"
+        start = start_eval.gains
         names = [n for n, b in self.space.bounds.items() if start.get(n, 0.0) > 0]
         if not names:
             return
@@ -332,7 +474,7 @@ class Search:
         def jac_at(x: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
             key = x.tobytes()
             if key not in cache:
-                left = self.spec.budget.max_simulations - self.obj.simulations
+                left = min(limit, self.spec.budget.max_simulations) - self.obj.simulations
                 if left < (GRADIENT_COST + recheck) * n_sc or self._out_of_budget(1.0):
                     raise BudgetExhausted()
                 cache[key] = self.obj.jacobians(gains_of(x))
@@ -414,7 +556,10 @@ class Search:
             tried.append(z_end[:n])
         candidates = [gains_of(x) for x in tried][:recheck]
         if candidates:
-            self._consider(self.obj.evaluate(candidates))
+            evals = self.obj.evaluate(candidates)
+            self._consider(evals)
+            ok = [e for e in evals if e.feasible]
+            self.best_local = min(ok, key=lambda e: e.penalised) if ok else None
 
 
 def _importances(study: optuna.Study) -> dict[str, float]:

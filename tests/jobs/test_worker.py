@@ -377,3 +377,83 @@ def test_run_forever_returns_promptly_on_stop(store: SqlJobStore) -> None:
     w.stop()
     t.join(5)
     assert not t.is_alive() and time.monotonic() - t0 < 1.0
+
+
+# -- the Dask executor (issue 10) ------------------------------------------------------------------
+
+
+def test_a_lost_cluster_requeues_the_job(store: SqlJobStore, workers: Workers) -> None:
+    """The scheduler lost mid-job (`ExecutorLost`): the attempt ends and the queue runs it again."""
+    from tuner.executor import ExecutorLost
+
+    calls: list[str | None] = []
+
+    def runner(spec: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
+        calls.append(getattr(ctx, "dask_address", None))
+        if len(calls) == 1:
+            raise ExecutorLost("lost the Dask scheduler at tcp://10.0.0.9:8786: connection closed")
+        return {"ok": True}
+
+    job, _ = store.submit({})
+    workers.start(runner, dask_address="tcp://10.0.0.9:8786")
+    done = wait_state(store, job.id, JobState.SUCCEEDED)
+    assert done.result == {"ok": True} and calls == ["tcp://10.0.0.9:8786"] * 2
+
+
+DASK_JOB = {
+    "name": "dask-service", "scenarios": ["paper-30m", "paper-50m"],
+    "variations": {"base": "paper-30m", "draws": 2, "seed": 3},
+    "aggregation": {"kind": "worst"}, "budget": {"max_simulations": 200, "max_wall_s": 600},
+    "strategy": {"local": "none", "batch_size": 16},
+}
+
+
+@pytest.fixture
+def sqlite_store(tmp_path: Any) -> Iterator[SqlJobStore]:
+    s = open_store(f"sqlite:///{tmp_path}/jobs.db")
+    assert isinstance(s, SqlJobStore)
+    yield s
+    s.close()
+
+
+def test_service_with_a_dask_address_runs_the_job_on_the_cluster(
+    sqlite_store: SqlJobStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
+    ) as cluster:
+        monkeypatch.setenv("TUNER_DASK_ADDRESS", cluster.scheduler_address)
+        job, _ = sqlite_store.submit(DASK_JOB)
+        ws = Workers(sqlite_store)
+        ws.start(load_runner("tuner.service:run_job"))  # the service's embedded worker
+        try:
+            done = wait_state(sqlite_store, job.id, JobState.SUCCEEDED, JobState.FAILED, timeout=240)
+        finally:
+            ws.stop_all()
+    assert done.state == JobState.SUCCEEDED, done.error
+    executor = done.result["search"]["executor"]
+    assert executor["kind"] == "dask" and executor["address"] == cluster.scheduler_address
+    assert executor["workers"] == 2 and executor["tasks"] > 0
+
+
+def test_service_with_a_dead_scheduler_fails_naming_it(
+    sqlite_store: SqlJobStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    monkeypatch.setenv("TUNER_DASK_ADDRESS", address)
+    monkeypatch.setenv("TUNER_DASK_CONNECT_TIMEOUT_S", "1")
+    job, _ = sqlite_store.submit(DASK_JOB)
+    ws = Workers(sqlite_store)
+    ws.start(load_runner("tuner.service:run_job"))
+    try:
+        failed = wait_state(sqlite_store, job.id, JobState.FAILED, JobState.SUCCEEDED, timeout=60)
+    finally:
+        ws.stop_all()
+    assert failed.state == JobState.FAILED
+    assert failed.error is not None and address in failed.error and "TUNER_DASK_ADDRESS" in failed.error
+    assert failed.attempts == 1
