@@ -15,7 +15,7 @@ import shlex
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
@@ -179,6 +179,7 @@ class Validation:
     rmse_worst: float | None
     failing: list[str]
     histogram: list[Bar]
+    rmse_range: tuple[float, float] | None  # [deg], the histogram's span
 
 
 @dataclass
@@ -200,8 +201,6 @@ class ResultView:
     integration: dict[str, Any]
     scenario_names: list[str]
     simulate_commands: list[str]
-    wall_s: float | None
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 CHECK_LABELS = {
@@ -297,7 +296,7 @@ def histogram(values: Sequence[float], bins: int = 10) -> list[Bar]:
         counts[min(bins - 1, int((v - lo) / width))] += 1
     top = max(counts)
     return [
-        Bar(f"{fmt(lo + i * width, 3)}-{fmt(lo + (i + 1) * width, 3)}", float(c), c / top)
+        Bar(f"{fmt(lo + i * width, 3)} to {fmt(lo + (i + 1) * width, 3)}", float(c), c / top)
         for i, c in enumerate(counts)
     ]
 
@@ -324,6 +323,7 @@ def validation_view(gainset: Mapping[str, Any]) -> Validation | None:
         rmse_worst=v.get("rmse_deg_worst"),
         failing=failing,
         histogram=histogram(rmse),
+        rmse_range=(min(rmse), max(rmse)) if rmse else None,
     )
 
 
@@ -428,7 +428,6 @@ def result_view(job: Job) -> ResultView:
         integration=dict(g.get("integration") or {}),
         scenario_names=[e["name"] for e in scenario_entries(g)],
         simulate_commands=simulate_commands(g, gainset_filename(job)),
-        wall_s=(g.get("provenance") or {}).get("wall_s"),
     )
 
 
