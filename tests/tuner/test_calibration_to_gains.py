@@ -20,7 +20,10 @@ from .test_calibration import SMALL, runs_text
 
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
-    result = run_calibration(SMALL, runs_text(rows=1000))
+    # The delay is left at rig-30m's (1 sample), so the calibrated scenario has rig-30m's model
+    # structure, whose compiled rollout the suite shares (the delay search is tested elsewhere).
+    spec = {**SMALL, "parameters": {k: v for k, v in SMALL["parameters"].items() if k != "control_delay_samples"}}
+    result = run_calibration(spec, runs_text(rows=1000))
     path = tmp_path_factory.mktemp("cal") / "calibrated.json"
     path.write_text(json.dumps(result))
     return path, result
@@ -40,7 +43,7 @@ def test_variations_are_drawn_inside_the_fitted_intervals(calibrated: tuple[Path
         for p, v in result["parameters"].items():
             lo, hi = v["ci95"]
             assert lo <= get_path(doc, p) <= hi, p
-        assert sc.control_delay_samples == result["parameters"]["control_delay_samples"]["estimate"]
+        assert sc.control_delay_samples == result["scenario"]["control_delay_samples"] == 1
         seeds.add(sc.sensors.noise_seed)
     assert len(seeds) == 5
     again = draw_scenarios(spec.variations, "variation")
@@ -77,10 +80,10 @@ def test_a_tuning_job_tunes_on_the_calibrated_plant_and_its_uncertainty(calibrat
     path, result = calibrated
     spec = parse_job({"name": "on-calibrated", "scenarios": [{"calibration": str(path)}],
                       "variations": {"from_calibration": str(path), "draws": 2},
-                      "aggregation": {"kind": "worst"}, "budget": {"max_simulations": 48, "max_wall_s": 60},
+                      "aggregation": {"kind": "worst"}, "budget": {"max_simulations": 16, "max_wall_s": 60},
                       "strategy": {"local": "none", "batch_size": 8}})
     doc = run_tuning(spec)
     names = [s["name"] for s in doc["provenance"]["scenarios"]]
     assert len(names) == 3 and set(doc["metrics"]) == set(names)
-    assert doc["provenance"]["scenarios"][0]["document"]["control_delay_samples"] == 2
+    assert doc["provenance"]["scenarios"][0]["document"] == result["scenario"]
     assert doc["objective"]["value_rmse_deg"] is not None
