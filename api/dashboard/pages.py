@@ -23,6 +23,7 @@ import yaml
 from fastapi import APIRouter, Form, Query, Request
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
+from markupsafe import escape
 
 from api import services
 from api.auth import CSRF_COOKIE, SESSION_COOKIE, Principal
@@ -268,7 +269,10 @@ def job_rows(
     try:
         ctx = _list_context(request, state, cursor, limit)
     except (InvalidInput, NotFound) as exc:
-        return HTMLResponse(f"<tbody id='rows'><tr><td>{exc}</td></tr></tbody>", status_code=422)
+        return HTMLResponse(
+            f"<tbody id='rows'><tr><td colspan='7' class='error'>{escape(str(exc))}</td></tr></tbody>",
+            status_code=422,
+        )
     return render(request, "_rows.html", ctx)
 
 
@@ -412,7 +416,7 @@ def cancel(
         return not_found(request, f"job {job_id} not found")
     except TunerError as exc:  # already finished
         if htmx:
-            return HTMLResponse(f"<span class='error'>{exc}</span>", status_code=409)
+            return HTMLResponse(f"<span class='error'>{escape(str(exc))}</span>", status_code=409)
         return render(request, "error.html", {"title": "Cannot cancel", "message": str(exc)}, 409)
     if htmx:  # the page follows the job's event stream: its next event shows the cancel
         return HTMLResponse("<span class='note'>cancel requested</span>")

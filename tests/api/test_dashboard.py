@@ -474,3 +474,10 @@ def test_running_page_starts_its_chart_from_the_study_of_record(
     assert script_json(html, "history-data") == [[1, 0.03], [60, 0.008], [120, 0.0042]]
     other = running_job(store, "no study yet")
     assert script_json(client.get(f"/jobs/{other.id}").text, "history-data") == [[120, 0.0042]]
+
+
+def test_fragment_errors_are_escaped(client: TestClient):
+    r = client.get("/fragments/jobs", params={"cursor": "<script>x</script>"})
+    assert r.status_code in (404, 422)
+    assert "<script>" not in r.text
+    assert "j1.&lt;digits&gt;" in r.text  # the message's own brackets are escaped too
