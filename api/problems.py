@@ -215,18 +215,33 @@ async def _request_validation(request: Request, exc: Exception) -> ProblemRespon
     )
 
 
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route fully matches at the request's path (a 405's `Allow`)."""
+    from starlette.routing import Match
+
+    allowed = []
+    for method in _METHODS:
+        scope = {**request.scope, "method": method}
+        if any(route.matches(scope)[0] is Match.FULL for route in request.app.router.routes):
+            allowed.append(method)
+    return allowed
+
+
 async def _http_exception(request: Request, exc: Exception) -> ProblemResponse:
     assert isinstance(exc, StarletteHTTPException)
     slug = "content-too-large" if exc.status_code == 413 else None
+    headers = dict(exc.headers or {})
+    if exc.status_code == 405:
+        slug = "method-not-allowed"
+        headers["Allow"] = ", ".join(allowed_methods(request))
     detail = exc.detail if isinstance(exc.detail, str) else _title(exc.status_code)
     if exc.status_code == 400 and detail == "There was an error parsing the body":
         slug, detail = "malformed-body", "the request body could not be read (not UTF-8 JSON?)"
     return problem_response(
-        exc.status_code,
-        detail,
-        slug=slug,
-        headers=dict(exc.headers or {}),
-        instance=request.url.path,
+        exc.status_code, detail, slug=slug, headers=headers, instance=request.url.path
     )
 
 

@@ -30,6 +30,7 @@ from api.schemas import (
     SimulateResponse,
 )
 from api.settings import Settings
+from jobs.sqlstore import CURSOR_PATTERN
 from jobs.store import Job, JobState, JobStore
 from models.errors import InvalidInput
 from models.scenario import PRESET_NAMES, Scenario, preset
@@ -128,8 +129,8 @@ async def submit_job(
 @jobs.get(
     "",
     response_model=JobPage,
-    summary="List jobs, newest first",
-    responses=problem_responses(401, 422, 500, 503),
+    summary="List jobs, newest first (a tenant sees its own; admins every job)",
+    responses=problem_responses(401, 404, 422, 500, 503),
 )
 def list_jobs(
     store: StoreDep,
@@ -137,7 +138,12 @@ def list_jobs(
     state: Annotated[JobState | None, Query(description="only jobs in this state")] = None,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     cursor: Annotated[
-        str | None, Query(max_length=500, description="next_cursor of the previous page")
+        str | None,
+        Query(
+            pattern=CURSOR_PATTERN,
+            description="next_cursor of the previous page; a well-formed cursor that no page "
+            "returned is a 404 (no such page)",
+        ),
     ] = None,
 ) -> JobPage:
     with located("query"):
@@ -282,8 +288,10 @@ sim = APIRouter(prefix="/v1", tags=["simulation"])
 async def simulate(request: Request, body: SimulateRequest) -> SimulateResponse:
     metrics: Metrics = request.app.state.metrics
     try:
+        # validation first, outside the queue of simulations: a bad request answers at once
+        checked = await to_thread.run_sync(services.check_simulation, body)
         result = await to_thread.run_sync(
-            services.simulate, body, limiter=request.app.state.sim_limiter
+            services.simulate, body, checked, limiter=request.app.state.sim_limiter
         )
     except Exception as exc:
         metrics.simulations.labels("invalid" if isinstance(exc, InvalidInput) else "error").inc()

@@ -140,7 +140,11 @@ class SimulateRequest(BaseModel):
     )
     trajectories: bool = Field(default=False, description="also return t, phi_deg, phi_d_deg, u")
     max_points: int = Field(
-        default=2000, ge=2, le=200_001, description="decimate trajectories to at most this many"
+        default=2000,
+        ge=2,
+        le=200_001,
+        strict=False,  # JSON Schema's integer includes 2000.0
+        description="decimate trajectories to at most this many",
     )
 
 

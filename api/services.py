@@ -392,11 +392,26 @@ def _decimate(values: Any, step: int) -> list[Any]:
     return list(json_safe(list(values[::step])))
 
 
-def simulate(req: SimulateRequest) -> SimulateResponse:
-    from tuner import simulate as run_simulation
+SimulationInput = tuple[str, str | dict[str, Any], str, dict[str, float]]
+"""(scenario name, preset name or validated document, controller, gains)."""
+
+
+def check_simulation(req: SimulateRequest) -> SimulationInput:
+    """Validate a simulation request (cheap: no model is built); field errors are `body.*`."""
+    from tuner.gains import parse_gains
 
     name, scenario = resolve_scenario(req.scenario)
     controller, gains = resolve_gains(req.gains, req.controller)
+    with located("body"):
+        parse_gains(controller, gains)
+    return name, scenario, controller, gains
+
+
+def simulate(req: SimulateRequest, checked: SimulationInput | None = None) -> SimulateResponse:
+    """Run the simulation of `req` (validated by `check_simulation` unless `checked` is given)."""
+    from tuner import simulate as run_simulation
+
+    name, scenario, controller, gains = checked or check_simulation(req)
     with located("body"):
         result = run_simulation(scenario, gains, controller)
     trajectories = None
