@@ -268,13 +268,8 @@ def parse_spec(doc: Any) -> CalibrationSpec:
     try:
         return CalibrationSpec.model_validate(doc)
     except ValidationError as exc:
-        raise _spec_error(exc) from None
-
-
-def _spec_error(exc: ValidationError) -> InvalidInput:
-    err = first_error(exc)
-    # parameters keys are paths with dots: keep them whole ("parameters.load[2].force_n.low").
-    return err
+        # `parameters` keys are paths with dots; they stay whole ("parameters.load[2].force_n.low").
+        raise first_error(exc) from None
 
 
 def prepare_problem(
@@ -304,8 +299,7 @@ def prepare_problem(
     key, p_ref, theta_ref, B = _affine_map(spec, doc, params, base)
     runs = tuple(_recording(run_texts, n, f"runs.{i}", base.sample_time_s) for i, n in enumerate(spec.runs))
     holdout = tuple(_recording(run_texts, n, f"holdout.{i}", base.sample_time_s) for i, n in enumerate(spec.holdout))
-    if spec.noise.load_pressure_mpa is not None and any(r.load_pressure_mpa is None for r in runs):
-        pass  # runs without the pressure column fit the angle alone
+    # Runs without the pressure column are fitted on the angle alone.
     return Problem(spec, doc, base, tuple(params), delays, key, p_ref, theta_ref, B, runs, holdout)
 
 
