@@ -479,5 +479,6 @@ def test_running_page_starts_its_chart_from_the_study_of_record(
 def test_fragment_errors_are_escaped(client: TestClient):
     r = client.get("/fragments/jobs", params={"cursor": "<script>x</script>"})
     assert r.status_code in (404, 422)
-    assert "<script>" not in r.text
-    assert "j1.&lt;digits&gt;" in r.text  # the message's own brackets are escaped too
+    message = re.search(r"<td[^>]*>(.*)</td>", r.text, re.S)
+    assert message and "cursor" in message.group(1)
+    assert "<" not in message.group(1) and ">" not in message.group(1)
