@@ -6,6 +6,12 @@
 # The job database (and the compiled-model cache) default to the /data volume; set
 # TUNER_DATABASE_URL for PostgreSQL, TUNER_API_KEYS to require API keys, TUNER_WORKERS for the
 # number of embedded workers. The health check probes port 8000 (the default of `serve`).
+#
+# The same image is a Dask worker for `tuner tune --dask` / `TUNER_DASK_ADDRESS` (docs/scale-out.md):
+#   docker run --network host -v tuner-cache:/data barrel-tuner \
+#     dask worker tcp://SCHEDULER:8786 --nthreads 1 --nworkers 4 --no-dashboard
+# (it compiles each model once into /data/cache; the driver and every worker must run the same
+# image, or at least the same barrel-tuner, casadi, dask/distributed and Python versions).
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 

@@ -55,7 +55,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Self
 from uuid import uuid4
 
 import casadi as ca
@@ -156,7 +156,7 @@ class Executor:
     def close(self) -> None:
         pass
 
-    def __enter__(self) -> Executor:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -275,9 +275,11 @@ def run_tile(kernel: str, payloads: list[_Payload], G: Array) -> tuple[list[list
 
 def tile_plan(B: int, n: int, unit_s: float, tile_s: float, workers: int) -> list[tuple[range, range]]:
     """Tiles (candidates, scenarios) covering B x n pairs of `unit_s` each: about `tile_s` of work
-    per tile and at least one tile per worker (while there are pairs)."""
+    per tile, a multiple of the worker count (while there are pairs: no worker idles in the last
+    round)."""
     work = B * n * unit_s
-    n_tiles = min(B * n, max(math.ceil(work / tile_s), workers, 1))
+    rounds = max(1, math.ceil(math.ceil(work / tile_s) / max(workers, 1)))  # whole rounds: no idle tail
+    n_tiles = min(B * n, rounds * max(workers, 1))
     n_sc = min(n, n_tiles)
     n_cand = min(B, math.ceil(n_tiles / n_sc))
     cands = [r for r in _chunks(B, n_cand)]
@@ -329,6 +331,8 @@ class DaskExecutor(Executor):
         self._scattered: dict[str, list[Any]] = {}
         self._unit_s: float | None = None  # measured seconds per unit of cost (one rollout)
         self.tasks = 0
+        self.busy_s = 0.0  # kernel seconds the tiles reported
+        self.remote_wall_s = 0.0  # wall seconds of the remote calls (scatter, tiles, gather)
         self.rescatters = 0
         self.remote_calls = 0
         self.local_calls = 0
@@ -345,6 +349,7 @@ class DaskExecutor(Executor):
             return here
         plan = tile_plan(B, n, self._unit_s * cost, self.tile_s, self.workers)
         self.remote_calls += 1
+        t_call = time.perf_counter()
         for attempt in range(RESCATTER_ATTEMPTS):
             futures = self._scatter(block)
             tasks = [
@@ -373,6 +378,8 @@ class DaskExecutor(Executor):
                 for ci, b in enumerate(cand):
                     out[b][s] = res[si][ci]
         self._unit_s = 0.5 * self._unit_s + 0.5 * busy / units
+        self.busy_s += busy
+        self.remote_wall_s += time.perf_counter() - t_call
         return out
 
     def _scatter(self, block: ScenarioBlock) -> list[Any]:

@@ -34,6 +34,7 @@ StopFn = Callable[[], bool]
 
 
 RACE_RUNS = 4  # CMA-ES runs raced in the global phase
+RACE_MIN_GENERATIONS = 15  # a run needs at least this many generations to be worth racing
 RACE_CUTS = (0.3, 0.6)  # fractions of the global phase at which the worse half of the runs stops
 INIT_SAMPLES = 128  # Sobol points that choose the race's starts (at most 4 % of the budget)
 START_SEPARATION = 0.5  # least distance of two starts in the unit box
@@ -327,11 +328,16 @@ class Search:
         # of the runs (by the best value each has found) stops: the budget goes to the best
         # basins. A run that converges restarts with a doubled population (IPOP) from a random
         # start. A resumed job continues one run from its recorded best.
-        n_runs = 1 if resumed is not None else RACE_RUNS
+        # as many runs as the budget affords RACE_MIN_GENERATIONS generations each (at most
+        # RACE_RUNS); one run (a job with many scenarios and few candidates) starts at the centre
+        affordable = (end_sims - start_sims) / (len(self.obj.scenarios) * popsize * RACE_MIN_GENERATIONS)
+        n_runs = 1 if resumed is not None else int(min(RACE_RUNS, max(1, affordable)))
         if resumed is not None:
             means, sigma = [unit(to_z(resumed))], 0.1
+        elif n_runs == 1:
+            means, sigma = [np.full(dim, 0.5)], 0.2
         else:
-            means, sigma = self._race_starts(run_batch, params_of, lo, width, dim), 0.2
+            means, sigma = self._race_starts(run_batch, params_of, lo, width, dim, n_runs), 0.2
         runs: list[_Run] = []
         for k, mean in enumerate(means):
             runs.append(_Run(cmaes.CMA(mean=np.clip(mean, 0, 1), sigma=sigma, bounds=box,
@@ -340,17 +346,26 @@ class Search:
         dropped: list[_Run] = []
         restarts = 0
         while not self._out_of_budget(fraction):
+            runs.sort(key=lambda r: (r.best, r.index))  # the best runs first (budget order)
             for r in runs:
                 if r.es.should_stop():  # IPOP restart of this run
                     restarts += 1
                     r.es = cmaes.CMA(mean=rng.uniform(0.2, 0.8, dim), sigma=0.2, bounds=box,
                                      seed=self.spec.seed * 1000 + 100 * restarts + r.index,
                                      population_size=2 * r.es.population_size)
-            asks = [[r.es.ask() for _ in range(r.es.population_size)] for r in runs]
+            # the runs whose generations fit in the global phase's budget (the first always: at
+            # most one generation past it, as a single run would)
+            n_sc, left = len(self.obj.scenarios), end_sims - self.obj.simulations
+            going: list[_Run] = []
+            for r in runs:
+                if going and sum(x.es.population_size for x in going + [r]) * n_sc > left:
+                    break
+                going.append(r)
+            asks = [[r.es.ask() for _ in range(r.es.population_size)] for r in going]
             flat = [u for us in asks for u in us]
             evals = run_batch([params_of(lo + u * width) for u in flat])
             i = 0
-            for r, us in zip(runs, asks, strict=True):
+            for r, us in zip(going, asks, strict=True):
                 part = evals[i : i + len(us)]
                 i += len(us)
                 r.es.tell([(u, e.penalised) for u, e in zip(us, part, strict=True)])
@@ -369,6 +384,7 @@ class Search:
     def _race_starts(
         self, run_batch: Callable[[list[dict[str, float]]], list[Evaluation]],
         params_of: Callable[[np.ndarray], dict[str, float]], lo: np.ndarray, width: np.ndarray, dim: int,
+        n_runs: int,
     ) -> list[np.ndarray]:
         """The race's start points: the best `RACE_RUNS` mutually distant points (in the unit
         box) of a scrambled Sobol sample of `INIT_SAMPLES` points (so a basin at the edge of a
@@ -382,10 +398,10 @@ class Search:
         for i in np.argsort([e.penalised for e in evals], kind="stable"):
             if all(np.linalg.norm(pts[i] - pts[j]) > START_SEPARATION for j in chosen):
                 chosen.append(int(i))
-            if len(chosen) == RACE_RUNS:
+            if len(chosen) == n_runs:
                 break
         means = [np.clip(pts[i], 0.1, 0.9) for i in chosen]
-        return means + [np.full(dim, 0.5)] * (RACE_RUNS - len(means))
+        return means + [np.full(dim, 0.5)] * (n_runs - len(means))
 
     def _polish(self) -> None:
         """The local phase: SLSQP from the best point of each of the best `POLISH` basins (the
