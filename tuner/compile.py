@@ -72,13 +72,15 @@ def code_flavour() -> str:
     return "casadi-vm" if cc is None else " ".join((Path(cc).name, CFLAGS[0], *arch_flags(), *CFLAGS[1:3]))
 
 
-def compile_library(name: str, functions: list[ca.Function]) -> Path | None:
+def compile_library(name: str, functions: list[ca.Function], extra_flags: tuple[str, ...] = ()) -> Path | None:
     """Generate C for `functions`, compile it once per machine (cached by a hash of the source
-    and flags) and return the shared library's path; None when no compiler is available."""
+    and flags) and return the shared library's path; None when no compiler is available.
+    `extra_flags` (e.g. `-ffp-contract=off`: no fused multiply-adds, the virtual machine's
+    rounding) are added to the flags and to the cache key."""
     cc = compiler()
     if cc is None:
         return None
-    flags = (CFLAGS[0], *arch_flags(), *CFLAGS[1:])
+    flags = (CFLAGS[0], *arch_flags(), *extra_flags, *CFLAGS[1:])
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for f in functions:

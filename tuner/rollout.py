@@ -62,13 +62,34 @@ def input_columns(sc: Scenario, key: ModelKey, p: NDArray[np.float64]) -> NDArra
     t: NDArray[np.float64] = np.arange(sc.n_samples + 1, dtype=float) * sc.sample_time_s
     ref = quintic_deg(sc.reference, t) * (np.pi / 180 * sc.kinematics.lever_arm_m)
     stages = np.vstack(stage_times(t, sc.sample_time_s, key.substeps))
+    return np.vstack([t, ref, pressure_noise_mpa(sc), time_loads(key, stages, p)])
+
+
+def time_loads(key: ModelKey, stages: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The time-only load [N] at every stage time of `stages` (the `build_time_load` expression):
+    compiled without fused multiply-adds (the virtual machine's values bit for bit), else the
+    NumPy interpreter of the same instructions, else CasADi's map (~0.1 s)."""
+    native = _time_load_native(key, stages.size)
+    if native is not None:
+        return native(stages.reshape(1, -1, order="F"), p)[0].reshape(stages.shape, order="F")
     time_load = build_time_load(key)
     fast = evaluate_elementwise(time_load, [[stages], list(p)])
     if fast is not None:
-        f = np.broadcast_to(np.asarray(fast[0], dtype=float), stages.shape)
-    else:  # an operation the NumPy interpreter lacks: CasADi's map (~0.1 s)
-        f = np.array(time_load.map(stages.size)(stages.reshape(1, -1, order="F"), p)).reshape(stages.shape, order="F")
-    return np.vstack([t, ref, pressure_noise_mpa(sc), f])
+        return np.broadcast_to(np.asarray(fast[0], dtype=float), stages.shape)
+    return np.array(time_load.map(stages.size)(stages.reshape(1, -1, order="F"), p)).reshape(stages.shape, order="F")
+
+
+@functools.lru_cache(maxsize=64)
+def _time_load_native(key: ModelKey, size: int) -> NativeFunction | None:
+    """The time load mapped over `size` times, compiled (cached on disk and in the index)."""
+    name, structure = "time_loads", f"{key.plant!r} {key.n_params} {size}"
+    lib = cached_library(name, structure)
+    if lib is None:
+        lib = compile_library(name, [build_time_load(key).map("time_loads", "serial", size, [1], [])], ("-ffp-contract=off",))
+        if lib is None:
+            return None
+        record_library(name, structure, lib)
+    return NativeFunction(lib, ca.external("time_loads", str(lib)))
 
 
 @dataclass(frozen=True)
