@@ -392,6 +392,7 @@ class Search:
         from scipy.stats import qmc
 
         n0 = min(INIT_SAMPLES, max(16, int(self.spec.budget.max_simulations * 0.04 / len(self.obj.scenarios))))
+        n0 = 2 ** int(math.log2(n0))  # Sobol's balance needs a power of 2
         pts = qmc.Sobol(dim, scramble=True, seed=self.spec.seed).random(n0)
         evals = run_batch([params_of(lo + u * width) for u in pts])
         chosen: list[int] = []
