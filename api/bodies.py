@@ -40,6 +40,18 @@ def media_type(request: Request) -> str:
     return request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
 
 
+def json_numbers(value: Any) -> Any:
+    """A copy with integral floats as ints: JSON has one number type and JSON Schema counts
+    `2.0` as an integer, so an integer field takes it (the models parse ints strictly)."""
+    if isinstance(value, dict):
+        return {k: json_numbers(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [json_numbers(v) for v in value]
+    if isinstance(value, float) and value.is_integer() and abs(value) < 2**63:
+        return int(value)
+    return value
+
+
 def _plain(value: Any, path: str) -> Any:
     """Check that a parsed document holds JSON types only (YAML also has dates, bytes, ...)."""
     if isinstance(value, dict):
@@ -87,7 +99,8 @@ def parse_document(raw: bytes, kind: str) -> dict[str, Any]:
     if not isinstance(doc, dict):
         raise InvalidInput("body", "must be a mapping (a JSON object)")
     _plain(doc, "body")
-    return doc
+    result: dict[str, Any] = json_numbers(doc)
+    return result
 
 
 def _no_constant(name: str) -> Any:

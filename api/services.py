@@ -384,7 +384,9 @@ def resolve_scenario(scenario: str | dict[str, Any]) -> tuple[str, str | dict[st
                 f"unknown preset {scenario!r} (presets: {', '.join(PRESET_NAMES)})",
             )
         return scenario, scenario
-    doc = scenario_from_document(scenario, prefix="body.scenario")
+    from api.bodies import json_numbers
+
+    doc = scenario_from_document(json_numbers(scenario), prefix="body.scenario")
     return doc.name, doc.document()
 
 
