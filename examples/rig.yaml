@@ -14,10 +14,10 @@ variations:                    # tuned on, beside rig-30m
   base: rig-30m
   draws: 9
   seed: 2026
-  truth_factors: {low: 0.8, high: 1.2}
+  truth_factors: {low: 0.7, high: 1.3}
   valve_time_constant_s: {low: 0.003, high: 0.008}
-  load_scale: {low: 0.8, high: 1.7}
-  encoder_resolution_deg: {low: 0.0027, high: 0.005}
+  load_scale: {low: 0.7, high: 1.7}
+  encoder_resolution_deg: {low: 0.0027, high: 0.01}
   pressure_noise_mpa: {low: 0.005, high: 0.02}
   friction_scale: {low: 0.0, high: 2.0}
   deadband_fraction: {low: 0.0, high: 0.03}
@@ -51,6 +51,6 @@ validation:
     control_delay_samples: [0, 1, 2]
 budget:
   max_simulations: 60000       # 10 scenarios per candidate: ~6000 candidates
-  max_wall_s: 360              # the search; with compiling and validation the command stays within 10 min here
+  max_wall_s: 420              # the search; with compiling and validation the command stays within 10 min here
 strategy: {global: cmaes, local: slsqp, local_fraction: 0.05, batch_size: 16}
 seed: 0
