@@ -386,9 +386,11 @@ class DaskExecutor(Executor):
         futures = self._scattered.get(block.id)
         if futures is None:
             payloads = [_Payload(m.key, c, i) for m, c, i in zip(block.models, block.codes, block.inputs, strict=True)]
+            from distributed import CancelledError
+
             try:
                 futures = self.client.scatter(payloads, broadcast=True, hash=False)
-            except (OSError, TimeoutError) as exc:
+            except (OSError, TimeoutError, CancelledError) as exc:
                 raise ExecutorLost(f"lost the Dask scheduler at {self.address}: {_why(exc)}") from None
             self._scattered[block.id] = futures
         return futures

@@ -457,3 +457,11 @@ def test_service_with_a_dead_scheduler_fails_naming_it(
     assert failed.state == JobState.FAILED
     assert failed.error is not None and address in failed.error and "TUNER_DASK_ADDRESS" in failed.error
     assert failed.attempts == 1
+
+
+def test_worker_processes_get_the_dask_address() -> None:
+    from jobs.worker import WorkerOptions
+
+    argv = WorkerOptions(database_url="sqlite://", dask_address="tcp://10.0.0.9:8786").child_argv()
+    assert argv[argv.index("--dask") + 1] == "tcp://10.0.0.9:8786"
+    assert "--dask" not in WorkerOptions(database_url="sqlite://").child_argv()
