@@ -104,8 +104,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     try:
         settings = Settings()
+        settings.keyring  # noqa: B018 - the keys are checked before anything starts
     except ValueError as exc:
         _err(f"bad TUNER_* setting: {exc}")
+        return EXIT_USAGE
+    except InvalidInput as exc:
+        _err(str(exc))
         return EXIT_USAGE
     workers = settings.workers if args.workers is None else args.workers
     if workers < 0:
