@@ -104,38 +104,40 @@ def build_parser(registrars: Sequence[Registrar] = ()) -> argparse.ArgumentParse
     return parser
 
 
-def _registrars() -> list[Registrar]:
-    """The other layers' subcommands (tuning, worker, service)."""
+# Which module registers each subcommand of the other layers: only the one a command needs is
+# imported (the service's FastAPI app alone costs ~0.8 s of start-up), all of them for --help.
+REGISTRAR_MODULES: dict[str, tuple[str, ...]] = {
+    "tuner.tune_cli": ("tune", "batch", "compare"),
+    "tuner.calibrate_cli": ("replay", "calibrate", "record"),
+    "jobs.cli": ("worker",),
+    "api.cli": ("serve", "submit", "status", "result", "demo"),
+}
+
+
+def _registrars(command: str | None = None) -> list[Registrar]:
+    """The other layers' subcommands (tuning, calibration, worker, service): those of the module
+    that registers `command`, or every module's when `command` is None or not one of theirs."""
+    import importlib
+
+    wanted = [m for m, commands in REGISTRAR_MODULES.items() if command in commands]
     out: list[Registrar] = []
-    try:
-        from tuner import tune_cli
-
-        out.append(tune_cli.register)
-    except ImportError:
-        pass
-    try:
-        from tuner import calibrate_cli  # type: ignore[attr-defined,unused-ignore]
-
-        out.append(calibrate_cli.register)
-    except ImportError:
-        pass
-    try:
-        from jobs import cli as jobs_cli
-
-        out.append(jobs_cli.register)
-    except ImportError:
-        pass
-    try:
-        from api import cli as api_cli
-
-        out.append(api_cli.register)
-    except ImportError:
-        pass
+    for name in wanted or list(REGISTRAR_MODULES):
+        try:
+            module = importlib.import_module(name)
+        except ImportError:
+            continue
+        out.append(module.register)
     return out
 
 
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The subcommand named by `argv` (its first argument that is not an option), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser(_registrars())
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_registrars(_command_of(argv)))
     args = parser.parse_args(argv)
     try:
         code = args.func(args)
