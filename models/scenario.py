@@ -317,12 +317,24 @@ def read_document(path: Path) -> Any:
         raise InvalidInput(str(path), f"not valid JSON/YAML: {str(exc).splitlines()[0]}") from None
 
 
+CALIBRATION_SCHEMA = "calibration/v1"
+
+
+def _document_of(doc: Any, prefix: str) -> tuple[Any, str]:
+    """A scenario document and its field prefix; a calibration result (`calibration/v1`, spec
+    section 13) stands for its fitted scenario."""
+    if isinstance(doc, dict) and doc.get("schema") == CALIBRATION_SCHEMA:
+        return doc.get("scenario"), f"{prefix}scenario" if prefix else "scenario"
+    return doc, prefix
+
+
 def load_scenario(source: str | Path | dict[str, Any] | Scenario) -> Scenario:
-    """A scenario from a preset name, a JSON/YAML file path, or a document."""
+    """A scenario from a preset name, a JSON/YAML file path, or a document (a calibration
+    result counts as its fitted scenario)."""
     if isinstance(source, Scenario):
         return source
     if isinstance(source, dict):
-        return scenario_from_document(source)
+        return scenario_from_document(*_document_of(source, ""))
     if str(source) in _PRESETS:
         return preset(str(source))
     path = Path(source)
@@ -331,4 +343,4 @@ def load_scenario(source: str | Path | dict[str, Any] | Scenario) -> Scenario:
             f"scenario {str(source)!r}",
             f"scenario {str(source)!r} is neither a preset ({', '.join(PRESET_NAMES)}) nor a file",
         )
-    return scenario_from_document(read_document(path), prefix="")
+    return scenario_from_document(*_document_of(read_document(path), ""))

@@ -704,12 +704,6 @@ def read_spec_file(path: str | Path) -> tuple[dict[str, Any], dict[str, str], Pa
 
 def load_any_scenario(source: str, field: str) -> Scenario:
     """A preset, a scenario file, or a calibration result's fitted scenario."""
-    path = Path(source)
-    if source not in PRESET_NAMES and path.exists():
-        doc = read_document(path)
-        if isinstance(doc, dict) and doc.get("schema") == SCHEMA:
-            return scenario_from_document(doc.get("scenario"), prefix=f"{field}.scenario")
-        return scenario_from_document(doc, prefix="")
     try:
         return load_scenario(source)
     except InvalidInput:

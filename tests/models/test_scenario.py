@@ -76,3 +76,17 @@ def test_rig_preset_and_absent_rig_effects():
     rdoc = rig.document()
     assert rdoc["control_delay_samples"] == 1 and rdoc["valve"]["deadband_fraction"] == 0.02
     assert scenario_from_document(json.loads(json.dumps(rdoc))) == rig
+
+
+def test_a_calibration_result_stands_for_its_fitted_scenario(tmp_path) -> None:
+    fitted = load_scenario("rig-30m").document() | {"name": "fitted"}
+    fitted["truth_factors"] = fitted["truth_factors"] | {"bulk_modulus": 0.7}
+    result = {"schema": "calibration/v1", "scenario": fitted, "parameters": {}}
+    path = tmp_path / "calibrated.json"
+    path.write_text(json.dumps(result))
+    for source in (result, str(path)):
+        sc = load_scenario(source)
+        assert sc.name == "fitted" and sc.truth_factors.bulk_modulus == 0.7
+    broken = {"schema": "calibration/v1", "scenario": fitted | {"duration_s": -1}}
+    with pytest.raises(InvalidInput, match=r"scenario\.duration_s"):
+        load_scenario(broken)
