@@ -353,14 +353,18 @@ class Search:
                     r.es = cmaes.CMA(mean=rng.uniform(0.2, 0.8, dim), sigma=0.2, bounds=box,
                                      seed=self.spec.seed * 1000 + 100 * restarts + r.index,
                                      population_size=2 * r.es.population_size)
-            # the runs whose generations fit in the global phase's budget (the first always: at
-            # most one generation past it, as a single run would)
+            # the runs whose generations fit in the global phase's budget (the first: in the
+            # whole budget, so the global phase may run one generation into the local phase's
+            # share, as a single run would, but never past `max_simulations`)
             n_sc, left = len(self.obj.scenarios), end_sims - self.obj.simulations
             going: list[_Run] = []
             for r in runs:
-                if going and sum(x.es.population_size for x in going + [r]) * n_sc > left:
+                room = left if going else b.max_simulations - self.obj.simulations
+                if sum(x.es.population_size for x in going + [r]) * n_sc > room:
                     break
                 going.append(r)
+            if not going:
+                break
             asks = [[r.es.ask() for _ in range(r.es.population_size)] for r in going]
             flat = [u for us in asks for u in us]
             evals = run_batch([params_of(lo + u * width) for u in flat])
