@@ -13,6 +13,7 @@ import math
 from typing import Any
 
 import yaml
+from anyio import to_thread
 from starlette.requests import Request
 
 from api.problems import ApiProblem
@@ -121,7 +122,10 @@ async def read_document(request: Request) -> dict[str, Any]:
             slug="unsupported-media-type",
             headers={"Accept-Post": ", ".join(ACCEPTED_TYPES)},
         )
-    return parse_document(await request.body(), parser)
+    raw = await request.body()
+    if len(raw) < 4096:  # small documents parse faster than a hop to the thread pool
+        return parse_document(raw, parser)
+    return await to_thread.run_sync(parse_document, raw, parser)  # keep the event loop free
 
 
 def document_request_body(schema: dict[str, Any], description: str) -> dict[str, Any]:
