@@ -29,6 +29,8 @@ CROSS_FIELD_RULES: tuple[tuple[str, str], ...] = (
     ("must not be below coulomb_n", "friction: static_n >= coulomb_n"),
     ("must be a whole number of sample_time_s", "duration_s = N * sample_time_s"),
     ("must not exceed 200000 samples", "duration_s / sample_time_s <= 200000"),
+    ("out of range:", "numbers whose products overflow a float (duration_s / sample_time_s, "
+     "gains so large the stability certificate overflows)"),
 )
 
 

@@ -153,7 +153,10 @@ def submit_job(
     from tuner.service import validate_job
 
     with located("body"):
-        spec = validate_job(raw_spec)  # also refuses scenario strings that are not presets
+        try:
+            spec = validate_job(raw_spec)  # also refuses scenario strings that are not presets
+        except OverflowError as exc:  # e.g. duration_s / sample_time_s beyond float range
+            raise InvalidInput("", f"a number is out of range: {exc}") from None
         spec = apply_caps(raw_spec, spec, settings)
     spec = json_safe(spec)
     owner = None if principal is None else principal.name
@@ -415,7 +418,10 @@ def simulate(req: SimulateRequest, checked: SimulationInput | None = None) -> Si
 
     name, scenario, controller, gains = checked or check_simulation(req)
     with located("body"):
-        result = run_simulation(scenario, gains, controller)
+        try:
+            result = run_simulation(scenario, gains, controller)
+        except OverflowError as exc:  # gains so large their certificate overflows a float
+            raise InvalidInput("gains", f"out of range: {exc}") from None
     trajectories = None
     if req.trajectories:
         n = len(result.t)
