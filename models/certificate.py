@@ -6,10 +6,13 @@ Q is positive definite (its three leading principal minors are > 0).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+
+from models.errors import InvalidInput
 
 
 def q_matrix(k1: float, k2: float, k3: float, c1: float, c2: float, th1: float) -> np.ndarray:
@@ -65,7 +68,8 @@ NON_NEGATIVE: dict[str, tuple[str, ...]] = {
 
 
 def certify(controller: str, gains: Mapping[str, float], th1: float) -> Certificate:
-    """Admissibility of a gain set; for the ABSMC also the Q minors and smallest eigenvalue."""
+    """Admissibility of a gain set; for the ABSMC also the Q minors and smallest eigenvalue.
+    Raises `InvalidInput` ("gains") when Q's entries or minors overflow a float."""
     bad = [n for n in POSITIVE.get(controller, ()) if not gains.get(n, 0.0) > 0]
     bad += [n for n in NON_NEGATIVE.get(controller, ()) if gains.get(n, 0.0) < 0]
     positive = not bad
@@ -73,8 +77,18 @@ def certify(controller: str, gains: Mapping[str, float], th1: float) -> Certific
     if controller != "absmc":
         return Certificate(None, None, positive, positive, reason)
     k1, k2, k3, c1, c2 = (float(gains[n]) for n in ("k1", "k2", "k3", "c1", "c2"))
-    minors = q_minors(k1, k2, k3, c1, c2, th1)
-    eig = float(np.linalg.eigvalsh(q_matrix(k1, k2, k3, c1, c2, th1)).min())
+    try:
+        minors = q_minors(k1, k2, k3, c1, c2, th1)
+        q = q_matrix(k1, k2, k3, c1, c2, th1)
+    except OverflowError:  # float ** raises where * gives inf
+        minors, q = (math.inf, math.inf, math.inf), np.full((3, 3), math.inf)
+    if not (all(math.isfinite(m) for m in minors) and np.isfinite(q).all()):
+        raise InvalidInput(
+            "gains",
+            "out of range: Q of the stability certificate overflows a float "
+            f"(k1={k1:g}, k2={k2:g}, k3={k3:g}, c1={c1:g}, c2={c2:g})",
+        )
+    eig = float(np.linalg.eigvalsh(q).min())
     pd = all(m > 0 for m in minors)
     if positive and not pd:
         reason = "Q is not positive definite (minors " + ", ".join(f"{m:.4g}" for m in minors) + ")"

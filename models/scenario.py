@@ -7,17 +7,39 @@ with `models.errors.InvalidInput` naming the field as a dotted path (``load.2.fo
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    ValidationError,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from models.errors import InvalidInput, NotFound
 
-PositiveFloat = Annotated[float, Field(gt=0)]
-NonNegFloat = Annotated[float, Field(ge=0)]
+
+def _no_bool(value: Any) -> Any:
+    """JSON's `true`/`false` are not numbers (pydantic's lax mode would read them as 1/0)."""
+    if isinstance(value, bool):
+        raise PydanticCustomError("number_type", "Input should be a number, not a boolean")
+    return value
+
+
+Float = Annotated[float, BeforeValidator(_no_bool)]
+"""A float field that refuses booleans (ints and numeric values otherwise as pydantic's lax mode)."""
+Int = Annotated[int, BeforeValidator(_no_bool)]
+"""An int field that refuses booleans."""
+PositiveFloat = Annotated[Float, Field(gt=0)]
+NonNegFloat = Annotated[Float, Field(ge=0)]
 
 
 class StrictModel(BaseModel):
@@ -30,15 +52,15 @@ class QuinticReference(StrictModel):
     """Minimum-jerk rise of the angle from `start_deg` to `target_deg` in `move_time_s`, then hold."""
 
     kind: Literal["quintic"] = "quintic"
-    start_deg: float = 0.0
-    target_deg: float = 95.0
+    start_deg: Float = 0.0
+    target_deg: Float = 95.0
     move_time_s: PositiveFloat = 6.0
 
 
 class Limits(StrictModel):
-    max_angle_deg: float = 95.2
-    in_place_low_deg: float = 94.8
-    in_place_high_deg: float = 95.2
+    max_angle_deg: Float = 95.2
+    in_place_low_deg: Float = 94.8
+    in_place_high_deg: Float = 95.2
 
     @model_validator(mode="after")
     def _ordered(self) -> Limits:
@@ -75,9 +97,9 @@ class Valve(StrictModel):
 
     rated_flow_m3_per_s: PositiveFloat = 6.667e-4
     time_constant_s: NonNegFloat = 0.005
-    pressure_flow_nonlinearity: bool = True
-    deadband_fraction: Annotated[float, Field(ge=0, le=0.2)] = 0.0
-    deadband_smoothing_fraction: Annotated[float, Field(gt=0, le=0.2)] = 0.002
+    pressure_flow_nonlinearity: StrictBool = True
+    deadband_fraction: Annotated[Float, Field(ge=0, le=0.2)] = 0.0
+    deadband_smoothing_fraction: Annotated[Float, Field(gt=0, le=0.2)] = 0.002
 
 
 class Friction(StrictModel):
@@ -108,7 +130,7 @@ class GravityLoad(StrictModel):
     """`M g l cos(phi) / r` [N], net of buoyancy."""
 
     kind: Literal["gravity"]
-    net_mass_kg: float = 304.3
+    net_mass_kg: Float = 304.3
     cg_distance_m: NonNegFloat = 0.5
     gravity_m_per_s2: PositiveFloat = 9.81
 
@@ -124,7 +146,7 @@ class DecayingLoad(StrictModel):
     """`F0 exp(-t/T)` [N] (seal break-out impact at the start)."""
 
     kind: Literal["decaying"]
-    force_n: float = 8000.0
+    force_n: Float = 8000.0
     time_constant_s: PositiveFloat = 0.3
 
 
@@ -132,21 +154,21 @@ class SineLoad(StrictModel):
     """`A sin(2 pi f t + p)` [N] (current, boat motion)."""
 
     kind: Literal["sine"]
-    amplitude_n: float = 1500.0
+    amplitude_n: Float = 1500.0
     frequency_hz: NonNegFloat = 0.5
-    phase_rad: float = 0.0
+    phase_rad: Float = 0.0
 
 
 class ConstantLoad(StrictModel):
     kind: Literal["constant"]
-    force_n: float
+    force_n: Float
 
 
 class StepLoad(StrictModel):
     """`F` for `t >= time_s`, else 0 [N]."""
 
     kind: Literal["step"]
-    force_n: float
+    force_n: Float
     time_s: NonNegFloat
 
 
@@ -171,7 +193,7 @@ class Sensors(StrictModel):
     encoder_resolution_deg: NonNegFloat = 0.0027
     pressure_noise_mpa: NonNegFloat = 0.01
     velocity_filter_hz: NonNegFloat = 100.0
-    noise_seed: Annotated[int, Field(ge=0)] = 0
+    noise_seed: Annotated[Int, Field(ge=0)] = 0
 
 
 MAX_DELAY_SAMPLES = 5
@@ -186,7 +208,7 @@ class Scenario(StrictModel):
 
     name: str = "custom"
     duration_s: PositiveFloat = 8.0
-    sample_time_s: Annotated[float, Field(gt=0, le=0.1)] = 0.001
+    sample_time_s: Annotated[Float, Field(gt=0, le=0.1)] = 0.001
     reference: QuinticReference = QuinticReference()
     limits: Limits = Limits()
     nominal: Nominal = Nominal()
@@ -201,6 +223,8 @@ class Scenario(StrictModel):
     @model_validator(mode="after")
     def _grid(self) -> Scenario:
         n = self.duration_s / self.sample_time_s
+        if not math.isfinite(n):  # e.g. 1e308 / 1e-5: round() would raise OverflowError
+            raise ValueError("duration_s: duration_s / sample_time_s must not exceed 200000 samples")
         if abs(n - round(n)) > 1e-6 * max(1.0, n):
             raise ValueError("duration_s: must be a whole number of sample_time_s")
         if round(n) > 200_000:

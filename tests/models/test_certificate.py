@@ -3,6 +3,7 @@ import pytest
 
 from models.certificate import certify, q_matrix, q_minors
 from models.design import DesignModel
+from models.errors import InvalidInput
 from models.scenario import Nominal
 from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
 
@@ -47,3 +48,10 @@ def test_not_positive_definite_or_non_positive_gain_is_rejected():
     zero_b = dict(PAPER_EXPERIMENT_GAINS, b=0.0)
     assert not certify("absmc", zero_b, TH1).admissible
     assert certify("absmc", dict(PAPER_EXPERIMENT_GAINS, tau3=0.0), TH1).admissible
+
+
+@pytest.mark.parametrize("gain, value", [("c1", 1e200), ("k3", 1e307), ("c2", 1e160)])
+def test_gains_whose_q_overflows_are_out_of_range(gain, value):
+    with pytest.raises(InvalidInput) as exc:
+        certify("absmc", dict(PAPER_EXPERIMENT_GAINS, **{gain: value}), TH1)
+    assert exc.value.field == "gains" and "out of range" in str(exc.value)

@@ -45,6 +45,15 @@ def test_spec_example_document_round_trips():
         ({"control_delay_samples": -1}, "control_delay_samples"),
         ({"control_delay_samples": 1.5}, "control_delay_samples"),
         ({"control_delay_samples": "1"}, "control_delay_samples"),
+        # JSON booleans are not numbers (pydantic's lax mode would read false as 0.0)
+        ({"friction": {"static_n": False}}, "friction.static_n"),
+        ({"duration_s": True}, "duration_s"),
+        ({"load": [{"kind": "constant", "force_n": True}]}, "load.0.force_n"),
+        ({"sensors": {"noise_seed": True}}, "sensors.noise_seed"),
+        ({"valve": {"pressure_flow_nonlinearity": 0}}, "valve.pressure_flow_nonlinearity"),
+        ({"control_delay_samples": True}, "control_delay_samples"),
+        # a grid that overflows a float is out of range, not an OverflowError
+        ({"duration_s": 1e308, "sample_time_s": 1e-5}, "duration_s"),
     ],
 )
 def test_bad_fields_are_named(doc, field):
