@@ -104,30 +104,45 @@ def build_parser(registrars: Sequence[Registrar] = ()) -> argparse.ArgumentParse
     return parser
 
 
-# Which module registers each subcommand of the other layers: only the one a command needs is
-# imported (the service's FastAPI app alone costs ~0.8 s of start-up), all of them for --help.
-REGISTRAR_MODULES: dict[str, tuple[str, ...]] = {
-    "tuner.tune_cli": ("tune", "batch", "compare"),
-    "tuner.calibrate_cli": ("replay", "calibrate", "record"),
-    "jobs.cli": ("worker",),
-    "api.cli": ("serve", "submit", "status", "result", "demo"),
-}
+def _tune_cli() -> Registrar:
+    from tuner import tune_cli
+
+    return tune_cli.register
+
+
+def _calibrate_cli() -> Registrar:
+    from tuner import calibrate_cli
+
+    return calibrate_cli.register
+
+
+def _jobs_cli() -> Registrar:
+    from jobs import cli as jobs_cli
+
+    return jobs_cli.register
+
+
+def _api_cli() -> Registrar:
+    from api import cli as api_cli
+
+    return api_cli.register
+
+
+# The other layers' subcommands and the module that registers them: only the one a command needs
+# is imported (the service's FastAPI app alone costs ~0.8 s of start-up), all of them for --help.
+REGISTRARS: tuple[tuple[tuple[str, ...], Callable[[], Registrar]], ...] = (
+    (("tune", "batch", "compare"), _tune_cli),
+    (("replay", "calibrate", "record"), _calibrate_cli),
+    (("worker",), _jobs_cli),
+    (("serve", "submit", "status", "result", "demo"), _api_cli),
+)
 
 
 def _registrars(command: str | None = None) -> list[Registrar]:
-    """The other layers' subcommands (tuning, calibration, worker, service): those of the module
-    that registers `command`, or every module's when `command` is None or not one of theirs."""
-    import importlib
-
-    wanted = [m for m, commands in REGISTRAR_MODULES.items() if command in commands]
-    out: list[Registrar] = []
-    for name in wanted or list(REGISTRAR_MODULES):
-        try:
-            module = importlib.import_module(name)
-        except ImportError:
-            continue
-        out.append(module.register)
-    return out
+    """The registrars of the module that registers `command`, or of every module when `command`
+    is None or not one of theirs (tuning, calibration, worker, service)."""
+    wanted = [load for commands, load in REGISTRARS if command in commands]
+    return [load() for load in wanted or [load for _, load in REGISTRARS]]
 
 
 def _command_of(argv: Sequence[str]) -> str | None:
