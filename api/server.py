@@ -136,7 +136,14 @@ def serve(
     try:
         app = create_app(settings, store=store)
         server = uvicorn.Server(
-            uvicorn.Config(app, host=host, port=port, log_level=log_level, lifespan="on")
+            # asyncio's loop by default, not uvloop: a saturated uvloop serves some keep-alive
+            # connections over and over while others wait for seconds (at 100 connections p99
+            # ~50x p50, even for a bare ASGI app burning 0.5 ms a request); asyncio's loop serves
+            # them in turn (p99 ~1.2x p50) at ~25 % less peak throughput. See docs/service.md.
+            uvicorn.Config(
+                app, host=host, port=port, log_level=log_level, lifespan="on",
+                loop=settings.http_loop,
+            )  # fmt: skip
         )
         pool.start()
         try:

@@ -16,6 +16,7 @@
 | `TUNER_SSE_MAX_S` | 600 | an event stream closes after this long (clients reconnect with `Last-Event-ID`) |
 | `TUNER_MAX_CONCURRENT_SIMULATIONS` | 2 | `/v1/simulate` requests simulating at once (others wait) |
 | `TUNER_DRAIN_TIMEOUT_S` | 60 | how long `serve` waits for workers to drain on shutdown |
+| `TUNER_HTTP_LOOP` | `asyncio` | uvicorn's event loop: `asyncio` serves saturated keep-alive connections in turn; `uvloop` has ~25 % more peak throughput but lets some connections wait seconds under load (`bench.service --status` compares them) |
 
 Auth is on when any key is configured (the three key settings together); with none, every request
 is served and sees every job. See `api.auth`.
@@ -55,6 +56,7 @@ class Settings(BaseSettings):
     sse_max_s: Annotated[float, Field(gt=0)] = 600.0
     max_concurrent_simulations: Annotated[int, Field(ge=1)] = 2
     drain_timeout_s: Annotated[float, Field(ge=0)] = 60.0
+    http_loop: Literal["asyncio", "uvloop"] = "asyncio"
 
     @field_validator("api_keys", "admin_keys", mode="before")
     @classmethod

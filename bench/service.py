@@ -4,10 +4,11 @@
    1 and 4 claiming processes.
 2. Status-poll latency: `tuner serve` on a free loopback port (SQLite, no workers), 100
    concurrent clients polling `GET /v1/jobs/{id}`, 20 requests each; p50 / p99.
-4. Status under load (`--status`, also run by default): `wrk` (Debian's package) at 100
-   connections against `/healthz` and `GET /v1/jobs/{id}` of one `tuner serve` (SQLite, one
-   embedded worker), idle and while that worker runs a tuning job; throughputs, p99 and the
-   ratio status/healthz, the two endpoints measured alternately in the same run.
+4. Status under load (`--status`, also run by default): `wrk -t1 -c100` (Debian's package)
+   against `/healthz` and `GET /v1/jobs/{id}` of one `tuner serve` (SQLite, one embedded
+   worker), idle and while that worker runs a tuning job; throughputs, p50/p99 and the ratio
+   status/healthz, the two endpoints measured alternately in the same run; once per HTTP event
+   loop (`TUNER_HTTP_LOOP`: asyncio, the default, and uvloop, the default before).
 3. Queue overhead: the default tuning job (`{}`) run directly, and the same job through the
    service (submit over HTTP, a worker, Optuna trials in the RDB storage, result fetched):
    (service wall - direct wall) / direct wall.
@@ -53,7 +54,7 @@ def pg_database() -> Iterator[str]:
         admin.close()
 
 
-def _claimer(url: str, out: multiprocessing.Queue) -> None:  # type: ignore[type-arg]
+def _claimer(url: str, out: multiprocessing.Queue) -> None:
     from jobs.store import open_store
 
     store = open_store(url, migrate=False)
@@ -138,59 +139,70 @@ async def poll_latency(url: str, job_id: str, clients: int, per_client: int) -> 
 _UNITS = {"us": 1e-3, "ms": 1.0, "s": 1e3, "m": 60e3}
 
 
-def wrk(url: str, seconds: float, connections: int = 100) -> tuple[float, float]:
-    """(requests/s, p99 latency in ms) of `wrk -c<connections>` on `url`; fails on errors."""
+def wrk(url: str, seconds: float, connections: int = 100, threads: int = 1) -> tuple[float, float, float]:
+    """(requests/s, p50, p99 latency in ms) of `wrk -t<threads> -c<connections>`; fails on errors.
+    One wrk thread by default: it drives >10k req/s here, and leaves the server the other core."""
     exe = shutil.which("wrk") or "/usr/bin/wrk"
     out = subprocess.run(
-        [exe, "-t2", f"-c{connections}", f"-d{seconds:g}s", "--latency", "--timeout", "10s", url],
+        [exe, f"-t{threads}", f"-c{connections}", f"-d{seconds:g}s", "--latency", "--timeout", "10s", url],
         capture_output=True, text=True, check=True, timeout=seconds + 60,
     ).stdout
     rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
-    m = re.search(r"^\s+99%\s+([\d.]+)(us|ms|s|m)\s*$", out, re.M)
-    assert m is not None, out
     if "Non-2xx or 3xx responses" in out or "Socket errors" in out:
         raise RuntimeError(f"wrk saw errors on {url}:\n{out}")
-    return rps, float(m.group(1)) * _UNITS[m.group(2)]
+    ms = []
+    for q in ("50", "99"):
+        m = re.search(rf"^\s+{q}%\s+([\d.]+)(us|ms|s|m)\s*$", out, re.M)
+        assert m is not None, out
+        ms.append(float(m.group(1)) * _UNITS[m.group(2)])
+    return rps, ms[0], ms[1]
 
 
-def status_under_load(seconds: float, rounds: int) -> None:
-    """Part 4: /healthz vs GET /v1/jobs/{id}, idle and with a job running."""
-    print(f"4. status under load: wrk -c100, {rounds} x {seconds:g} s per endpoint, alternating")
-    print("   condition    | /healthz req/s | p99 ms | status req/s | p99 ms | ratio")
-    with tempfile.TemporaryDirectory() as tmp, server(Path(tmp) / "load.db", workers=1) as url:
-        long_job = {"name": "bench-load", "budget": {"max_simulations": 100000, "max_wall_s": 600}}
-        for condition in ("idle", "job running"):
-            if condition == "idle":
-                spec = {"budget": {"max_simulations": 10}}
-                job = httpx.post(f"{url}/v1/jobs", json=spec, timeout=30).json()
-                deadline = time.monotonic() + 120
-                while httpx.get(f"{url}/v1/jobs/{job['id']}", timeout=30).json()["state"] not in (
-                    "succeeded", "failed"
-                ) and time.monotonic() < deadline:
-                    time.sleep(0.2)
-            else:
-                job = httpx.post(f"{url}/v1/jobs", json=long_job, timeout=30).json()
-                deadline = time.monotonic() + 120
-                while (st := httpx.get(f"{url}/v1/jobs/{job['id']}", timeout=30).json())[
-                    "progress"
-                ]["simulations"] == 0 and time.monotonic() < deadline:
-                    time.sleep(0.2)
-                assert st["state"] == "running", st
-            health, status = [], []
-            for _ in range(rounds):
-                health.append(wrk(f"{url}/healthz", seconds))
-                status.append(wrk(f"{url}/v1/jobs/{job['id']}", seconds))
-            h_rps = sum(r for r, _ in health) / rounds
-            s_rps = sum(r for r, _ in status) / rounds
-            h_p99 = max(p for _, p in health)
-            s_p99 = max(p for _, p in status)
-            print(f"   {condition:<12} | {h_rps:14.0f} | {h_p99:6.1f} | {s_rps:12.0f} | "
-                  f"{s_p99:6.1f} | {s_rps / h_rps:5.2f}")
-            if condition == "job running":
-                st = httpx.get(f"{url}/v1/jobs/{job['id']}", timeout=30).json()
-                assert st["state"] == "running", f"the job ended during the measurement: {st}"
-                httpx.post(f"{url}/v1/jobs/{job['id']}/cancel", timeout=30)
-    print("   (targets: ratio >= 0.6, status p99 <= 150 ms; p99 is the worst round's)")
+def status_under_load(seconds: float, rounds: int, loops: tuple[str, ...]) -> None:
+    """Part 4: /healthz vs GET /v1/jobs/{id}, idle and with a job running, per event loop."""
+    print(f"4. status under load: wrk -t1 -c100, {rounds} x {seconds:g} s per endpoint, alternating")
+    print("   loop    | condition    | /healthz req/s | p50 ms | p99 ms | status req/s | p50 ms | p99 ms | ratio")
+    for loop in loops:
+        with tempfile.TemporaryDirectory() as tmp, server(
+            Path(tmp) / "load.db", workers=1, TUNER_HTTP_LOOP=loop
+        ) as url:
+            _status_rows(url, loop, seconds, rounds)
+    print("   (targets: ratio >= 0.6, status p99 <= 150 ms; p50 is the rounds' mean, p99 the worst round's;")
+    print("    the server's own log level stays at its default, info, access log included)")
+
+
+def _status_rows(url: str, loop: str, seconds: float, rounds: int) -> None:
+    long_job = {"name": "bench-load", "budget": {"max_simulations": 100000, "max_wall_s": 600}}
+    for condition in ("idle", "job running"):
+        if condition == "idle":
+            spec = {"budget": {"max_simulations": 10}}
+            job = httpx.post(f"{url}/v1/jobs", json=spec, timeout=30).json()
+            deadline = time.monotonic() + 120
+            while httpx.get(f"{url}/v1/jobs/{job['id']}", timeout=30).json()["state"] not in (
+                "succeeded", "failed"
+            ) and time.monotonic() < deadline:
+                time.sleep(0.2)
+        else:
+            job = httpx.post(f"{url}/v1/jobs", json=long_job, timeout=30).json()
+            deadline = time.monotonic() + 120
+            while (st := httpx.get(f"{url}/v1/jobs/{job['id']}", timeout=30).json())[
+                "progress"
+            ]["simulations"] == 0 and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert st["state"] == "running", st
+        health, status = [], []
+        for _ in range(rounds):
+            health.append(wrk(f"{url}/healthz", seconds))
+            status.append(wrk(f"{url}/v1/jobs/{job['id']}", seconds))
+        h_rps, s_rps = (sum(r[0] for r in runs) / rounds for runs in (health, status))
+        h_p50, s_p50 = (sum(r[1] for r in runs) / rounds for runs in (health, status))
+        h_p99, s_p99 = (max(r[2] for r in runs) for runs in (health, status))
+        print(f"   {loop:<7} | {condition:<12} | {h_rps:14.0f} | {h_p50:6.1f} | {h_p99:6.1f} | "
+              f"{s_rps:12.0f} | {s_p50:6.1f} | {s_p99:6.1f} | {s_rps / h_rps:5.2f}")
+        if condition == "job running":
+            st = httpx.get(f"{url}/v1/jobs/{job['id']}", timeout=30).json()
+            assert st["state"] == "running", f"the job ended during the measurement: {st}"
+            httpx.post(f"{url}/v1/jobs/{job['id']}/cancel", timeout=30)
 
 
 def pct(xs: list[float], q: float) -> float:
@@ -205,9 +217,13 @@ def main() -> None:
     ap.add_argument("--status", action="store_true", help="only part 4 (status under load)")
     ap.add_argument("--seconds", type=float, default=5.0, help="part 4: seconds per wrk run")
     ap.add_argument("--rounds", type=int, default=2, help="part 4: wrk runs per endpoint")
+    ap.add_argument(
+        "--loops", default="asyncio,uvloop",
+        help="part 4: TUNER_HTTP_LOOP values to compare (asyncio is the default; uvloop was, before)",
+    )  # fmt: skip
     args = ap.parse_args()
     if args.status:
-        status_under_load(args.seconds, args.rounds)
+        status_under_load(args.seconds, args.rounds, tuple(args.loops.split(",")))
         return
 
     print("1. job claim throughput (claim + complete), jobs/s")
@@ -252,7 +268,7 @@ def main() -> None:
             print(f"3. default tuning job, {label}: direct {t_direct:.1f} s, through the service {t:.1f} s "
                   f"-> queue overhead {(t - t_direct) / t_direct * 100:.1f} % of the job's compute")
         print(f"   same gains as the direct run: {same}")
-    status_under_load(args.seconds, args.rounds)
+    status_under_load(args.seconds, args.rounds, tuple(args.loops.split(",")))
 
 
 if __name__ == "__main__":
