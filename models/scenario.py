@@ -34,12 +34,15 @@ def _no_bool(value: Any) -> Any:
     return value
 
 
-Float = Annotated[float, BeforeValidator(_no_bool)]
+NO_BOOL = BeforeValidator(_no_bool)
+"""Last in an `Annotated[float | int, Field(...), NO_BOOL]`: after the constraints, so that they
+stay JSON Schema keywords (`exclusiveMinimum`, ...) in the OpenAPI document."""
+Float = Annotated[float, NO_BOOL]
 """A float field that refuses booleans (ints and numeric values otherwise as pydantic's lax mode)."""
-Int = Annotated[int, BeforeValidator(_no_bool)]
+Int = Annotated[int, NO_BOOL]
 """An int field that refuses booleans."""
-PositiveFloat = Annotated[Float, Field(gt=0)]
-NonNegFloat = Annotated[Float, Field(ge=0)]
+PositiveFloat = Annotated[float, Field(gt=0), NO_BOOL]
+NonNegFloat = Annotated[float, Field(ge=0), NO_BOOL]
 
 
 class StrictModel(BaseModel):
@@ -98,8 +101,8 @@ class Valve(StrictModel):
     rated_flow_m3_per_s: PositiveFloat = 6.667e-4
     time_constant_s: NonNegFloat = 0.005
     pressure_flow_nonlinearity: StrictBool = True
-    deadband_fraction: Annotated[Float, Field(ge=0, le=0.2)] = 0.0
-    deadband_smoothing_fraction: Annotated[Float, Field(gt=0, le=0.2)] = 0.002
+    deadband_fraction: Annotated[float, Field(ge=0, le=0.2), NO_BOOL] = 0.0
+    deadband_smoothing_fraction: Annotated[float, Field(gt=0, le=0.2), NO_BOOL] = 0.002
 
 
 class Friction(StrictModel):
@@ -193,7 +196,7 @@ class Sensors(StrictModel):
     encoder_resolution_deg: NonNegFloat = 0.0027
     pressure_noise_mpa: NonNegFloat = 0.01
     velocity_filter_hz: NonNegFloat = 100.0
-    noise_seed: Annotated[Int, Field(ge=0)] = 0
+    noise_seed: Annotated[int, Field(ge=0), NO_BOOL] = 0
 
 
 MAX_DELAY_SAMPLES = 5
@@ -208,7 +211,7 @@ class Scenario(StrictModel):
 
     name: str = "custom"
     duration_s: PositiveFloat = 8.0
-    sample_time_s: Annotated[Float, Field(gt=0, le=0.1)] = 0.001
+    sample_time_s: Annotated[float, Field(gt=0, le=0.1), NO_BOOL] = 0.001
     reference: QuinticReference = QuinticReference()
     limits: Limits = Limits()
     nominal: Nominal = Nominal()

@@ -115,7 +115,8 @@ def test_every_check_every_phase(seeded: tuple[JobStore, list[str]]) -> None:
                             failures.append(
                                 f"{event.phase.value} {event.label}: {check.name}: "
                                 f"{check.failure_info.failure.title} "
-                                f"({check.failure_info.failure.message[:300]})"
+                                f"({check.failure_info.failure.message[:300]})\n"
+                                f"{check.failure_info.code_sample[:1500]}"
                             )
                 if event.status is Status.ERROR:
                     errors.append(f"{event.phase.value} {event.label}: error")

@@ -4,7 +4,7 @@ import pytest
 import yaml
 
 from models.errors import InvalidInput, NotFound
-from models.scenario import PRESET_NAMES, load_scenario, preset, scenario_from_document
+from models.scenario import PRESET_NAMES, Scenario, load_scenario, preset, scenario_from_document
 
 
 def test_presets_follow_the_spec():
@@ -99,3 +99,11 @@ def test_a_calibration_result_stands_for_its_fitted_scenario(tmp_path) -> None:
     broken = {"schema": "calibration/v1", "scenario": fitted | {"duration_s": -1}}
     with pytest.raises(InvalidInput, match=r"scenario\.duration_s"):
         load_scenario(broken)
+
+
+def test_bool_refusing_numbers_keep_their_json_schema_constraints():
+    # the booleans check must not turn `gt`/`ge` into unknown keys of the OpenAPI document
+    text = json.dumps(Scenario.model_json_schema())
+    assert not any(f'"{k}":' in text for k in ("gt", "ge", "lt", "le"))
+    lever = Scenario.model_json_schema()["$defs"]["Kinematics"]["properties"]["lever_arm_m"]
+    assert lever["exclusiveMinimum"] == 0 and lever["type"] == "number"
