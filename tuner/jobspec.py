@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from models.errors import InvalidInput
 from models.scenario import (
     MAX_DELAY_SAMPLES,
+    NO_BOOL,
     PRESET_NAMES,
     Scenario,
     first_error,
@@ -21,8 +22,8 @@ from models.scenario import (
     scenario_from_document,
 )
 
-PositiveFloat = Annotated[float, Field(gt=0)]
-Fraction = Annotated[float, Field(gt=0, le=1)]
+PositiveFloat = Annotated[float, Field(gt=0), NO_BOOL]
+Fraction = Annotated[float, Field(gt=0, le=1), NO_BOOL]
 
 
 class Strict(BaseModel):
@@ -79,14 +80,28 @@ class Aggregation(Strict):
 
 
 class Range(Strict):
-    low: float
-    high: float
+    low: Annotated[float, NO_BOOL]
+    high: Annotated[float, NO_BOOL]
 
     @model_validator(mode="after")
     def _ordered(self) -> Range:
         if self.low > self.high:
             raise ValueError("low: must not exceed high")
         return self
+
+
+class ScaleRange(Range):
+    """A range of non-negative scale factors."""
+
+    low: Annotated[float, Field(ge=0), NO_BOOL]
+    high: Annotated[float, Field(ge=0), NO_BOOL]
+
+
+class DeadbandRange(Range):
+    """A range of valve dead bands, fractions of the command range (spec section 12)."""
+
+    low: Annotated[float, Field(ge=0, le=0.2), NO_BOOL]
+    high: Annotated[float, Field(ge=0, le=0.2), NO_BOOL]
 
 
 DelayChoice = Annotated[int, Field(strict=True, ge=0, le=MAX_DELAY_SAMPLES)]
@@ -109,8 +124,8 @@ class MonteCarlo(Strict):
     load_scale: Range = Range(low=0.7, high=1.3)
     encoder_resolution_deg: Range = Range(low=0.0027, high=0.01)
     pressure_noise_mpa: Range = Range(low=0.005, high=0.02)
-    friction_scale: Range | None = None
-    deadband_fraction: Range | None = None
+    friction_scale: ScaleRange | None = None
+    deadband_fraction: DeadbandRange | None = None
     control_delay_samples: Annotated[list[DelayChoice], Field(min_length=1)] | None = None
     # A calibration result (file path, or the calibration/v1 document inline): the base is its
     # fitted scenario and every fitted parameter is drawn uniformly from its 95 % interval.
@@ -126,14 +141,6 @@ class MonteCarlo(Strict):
         if set(v) != {"low", "high"} or not isinstance(low, int) or not isinstance(high, int) or not 0 <= low <= high:
             raise ValueError("low: give a list of delays or {low, high}, integers with 0 <= low <= high")
         return list(range(low, high + 1))
-
-    @model_validator(mode="after")
-    def _rig_ranges(self) -> MonteCarlo:
-        if self.friction_scale is not None and self.friction_scale.low < 0:
-            raise ValueError("friction_scale.low: must be >= 0")
-        if self.deadband_fraction is not None and not 0 <= self.deadband_fraction.low <= self.deadband_fraction.high <= 0.2:
-            raise ValueError("deadband_fraction: must lie in [0, 0.2]")
-        return self
 
     def delays(self) -> list[int] | None:
         """The delays to draw from (None: keep the base's)."""
