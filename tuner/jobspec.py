@@ -117,8 +117,8 @@ class MonteCarlo(Strict):
     equally likely."""
 
     base: str | dict[str, Any] = "paper-30m"
-    draws: Annotated[int, Field(ge=1, le=1000)] = 50
-    seed: Annotated[int, Field(ge=0)] = 12345
+    draws: Annotated[int, Field(ge=1, le=1000), NO_BOOL] = 50
+    seed: Annotated[int, Field(ge=0), NO_BOOL] = 12345
     truth_factors: Range = Range(low=0.7, high=1.3)
     valve_time_constant_s: Range = Range(low=0.003, high=0.008)
     load_scale: Range = Range(low=0.7, high=1.3)
@@ -164,8 +164,8 @@ class Validation(Strict):
 class Budget(Strict):
     """Both limits are enforced: the search stops at whichever comes first."""
 
-    max_simulations: Annotated[int, Field(ge=1, le=10_000_000)] = 4000
-    max_wall_s: Annotated[float, Field(gt=0, le=7 * 24 * 3600)] = 120.0
+    max_simulations: Annotated[int, Field(ge=1, le=10_000_000), NO_BOOL] = 4000
+    max_wall_s: Annotated[float, Field(gt=0, le=7 * 24 * 3600), NO_BOOL] = 120.0
 
 
 class Strategy(Strict):
@@ -177,8 +177,8 @@ class Strategy(Strict):
 
     global_: Literal["cmaes", "tpe", "random"] = Field("cmaes", alias="global")
     local: Literal["slsqp", "none"] = "slsqp"
-    local_fraction: Annotated[float, Field(ge=0, lt=1)] = 0.1
-    batch_size: Annotated[int, Field(ge=1, le=256)] = 16
+    local_fraction: Annotated[float, Field(ge=0, lt=1), NO_BOOL] = 0.1
+    batch_size: Annotated[int, Field(ge=1, le=256), NO_BOOL] = 16
 
 
 class Constraints(Strict):
@@ -186,9 +186,9 @@ class Constraints(Strict):
     to the structural angle limit."""
 
     u_tv_max: PositiveFloat | None = None
-    sat_frac_max: Annotated[float, Field(ge=0, le=1)] | None = None
+    sat_frac_max: Annotated[float, Field(ge=0, le=1), NO_BOOL] | None = None
     t_in_place_max_s: PositiveFloat | None = None
-    angle_margin_deg: Annotated[float, Field(ge=0, le=5)] = 0.0
+    angle_margin_deg: Annotated[float, Field(ge=0, le=5), NO_BOOL] = 0.0
 
 
 def _default_scenarios() -> list[str | dict[str, Any]]:
@@ -205,11 +205,11 @@ class JobSpec(Strict):
     bounds: dict[str, Bound] = Field(default_factory=dict)
     fixed: dict[str, float] = Field(default_factory=dict)
     budget: Budget = Budget()
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Field(ge=0), NO_BOOL] = 0
     strategy: Strategy = Strategy.model_validate({})
     warm_start: list[dict[str, float]] = Field(default_factory=list)
     constraints: Constraints = Constraints()
-    substeps: Annotated[int, Field(ge=1, le=16)] | None = None
+    substeps: Annotated[int, Field(ge=1, le=16), NO_BOOL] | None = None
 
     def search_bounds(self) -> dict[str, Bound]:
         """Default bounds of the controller, overridden by `bounds`, minus the `fixed` gains."""
