@@ -29,9 +29,36 @@ CROSS_FIELD_RULES: tuple[tuple[str, str], ...] = (
     ("must not be below coulomb_n", "friction: static_n >= coulomb_n"),
     ("must be a whole number of sample_time_s", "duration_s = N * sample_time_s"),
     ("must not exceed 200000 samples", "duration_s / sample_time_s <= 200000"),
+    ("not a path into the scenario", "a calibration result's parameter names a number of its scenario"),
+    ("no such field in the scenario", "a calibration result's parameter names a number of its scenario"),
+    ("not a numeric field", "a calibration result's parameter names a number of its scenario"),
+    ("needs ci95", "a calibration result's ci95: [low, high] with low <= high"),
     ("out of range:", "numbers whose products overflow a float (duration_s / sample_time_s, "
      "gains so large the stability certificate overflows)"),
 )
+
+
+CALIBRATION_RESULT_SCHEMA: dict[str, Any] = {
+    "title": "CalibrationResult",
+    "description": "What a tuning job reads of a `tuner calibrate` result (calibration/v1): the "
+    "fitted scenario, and per fitted parameter (its path in the scenario) the 95 % interval.",
+    "type": "object",
+    "required": ["schema", "scenario", "parameters"],
+    "properties": {
+        "schema": {"type": "string", "const": "calibration/v1"},
+        "scenario": {"$ref": REF.format(model="Scenario")},
+        "parameters": {
+            "type": "object",
+            "additionalProperties": {
+                "type": "object",
+                "required": ["ci95"],
+                "properties": {
+                    "ci95": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2}
+                },
+            },
+        },
+    },
+}
 
 
 def _add_schemas(target: dict[str, Any], schemas: dict[str, Any]) -> None:
@@ -117,6 +144,12 @@ def job_spec_schemas(settings: Settings) -> dict[str, Any]:
     defs["Validation"]["properties"]["scenarios"]["items"] = scenario
     mc = defs["MonteCarlo"]["properties"]
     mc["base"] = {**scenario, "default": mc["base"].get("default")}
+    mc["from_calibration"] = {
+        "anyOf": [_ref("CalibrationResult"), {"type": "null"}],
+        "default": None,
+        "description": "a calibration result (calibration/v1) given inline: the service reads no files",
+    }
+    defs["CalibrationResult"] = CALIBRATION_RESULT_SCHEMA
     if settings.budget_policy == "reject":
         budget = defs["Budget"]["properties"]
         budget["max_simulations"]["maximum"] = min(
