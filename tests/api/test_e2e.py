@@ -39,7 +39,7 @@ def tuner_command() -> list[str]:
     return [found] if found else [sys.executable, "-m", "tuner.cli"]
 
 
-KEEP = {"TUNER_CACHE_DIR", "TUNER_NO_COMPILE"}  # the session's compile cache (tests/conftest.py)
+KEEP = {"TUNER_CACHE_DIR", "TUNER_NO_COMPILE", "TUNER_MARCH"}  # the session's compiled models (tests/conftest.py)
 
 
 def clean_env(tmp_path: Path) -> dict[str, str]:
@@ -50,20 +50,28 @@ def clean_env(tmp_path: Path) -> dict[str, str]:
 
 
 class Served:
-    def __init__(self, tmp_path: Path, workers: int = 1) -> None:
+    """`tuner serve` on a free loopback port with SQLite in `tmp_path`: `url`, `http` (an httpx
+    client), `logs()`; `env` adds settings to the server's clean environment."""
+
+    def __init__(
+        self, tmp_path: Path, workers: int = 1, env: dict[str, str] | None = None,
+        log_level: str = "info",
+    ) -> None:  # fmt: skip
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.db_url = f"sqlite:///{tmp_path / 'e2e.db'}"
         self.log = (tmp_path / "serve.log").open("wb")
         cmd = tuner_command() + [
             "serve", "--host", "127.0.0.1", "--port", str(self.port), "--workers", str(workers),
-            "--database-url", self.db_url, "--log-level", "info",
+            "--database-url", self.db_url, "--log-level", log_level,
         ]  # fmt: skip
-        self.proc = subprocess.Popen(cmd, env=clean_env(tmp_path), stdout=self.log, stderr=self.log)
+        self.proc = subprocess.Popen(
+            cmd, env=clean_env(tmp_path) | (env or {}), stdout=self.log, stderr=self.log
+        )
         self.http = httpx.Client(base_url=self.url, timeout=30.0)
         self.log_path = tmp_path / "serve.log"
 
-    def wait_ready(self, timeout: float = 90.0) -> None:
+    def wait_ready(self, timeout: float = 120.0) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             assert self.proc.poll() is None, self.logs()

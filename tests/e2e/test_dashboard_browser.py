@@ -10,20 +10,19 @@ docs/screenshots/.
 
 from __future__ import annotations
 
-import os
+import contextlib
 import re
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
 
-from tests.api.conftest import EXAMPLES, REPO, free_port
+from tests.api.conftest import EXAMPLES, REPO
+from tests.api.test_e2e import Served
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -33,7 +32,6 @@ CHROMIUM_ARGS = [
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
 ]  # fmt: skip
 SCREENSHOTS = REPO / "docs" / "screenshots"
-KEEP_ENV = {"TUNER_CACHE_DIR", "TUNER_NO_COMPILE", "TUNER_MARCH"}
 
 # a small job with a validation set (the finished page's histogram, the compare page)
 VALIDATED_JOB = {
@@ -50,42 +48,11 @@ LONG_JOB = {
 }
 
 
-class Server:
-    """`tuner serve` on a free port; `url`, `http` (httpx client), `logs()`."""
+class Server(Served):
+    """`tuner serve` with one embedded worker and a fast SSE poll, plus job helpers."""
 
     def __init__(self, tmp: Path) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        env = {k: v for k, v in os.environ.items() if not k.startswith("TUNER_") or k in KEEP_ENV}
-        env["XDG_DATA_HOME"] = str(tmp / "xdg")
-        env["MPLCONFIGDIR"] = str(tmp / "mpl")
-        env["TUNER_SSE_POLL_S"] = "0.2"
-        self.log_path = tmp / "serve.log"
-        self.log = self.log_path.open("wb")
-        tuner = Path(sys.executable).with_name("tuner")
-        cmd = [str(tuner)] if tuner.exists() else [sys.executable, "-m", "tuner.cli"]
-        cmd += [
-            "serve", "--host", "127.0.0.1", "--port", str(self.port), "--workers", "1",
-            "--database-url", f"sqlite:///{tmp / 'dash.db'}", "--log-level", "warning",
-        ]  # fmt: skip
-        self.proc = subprocess.Popen(cmd, env=env, stdout=self.log, stderr=self.log)
-        self.http = httpx.Client(base_url=self.url, timeout=30.0)
-
-    def logs(self) -> str:
-        self.log.flush()
-        return self.log_path.read_text(errors="replace")[-4000:]
-
-    def wait_ready(self, timeout: float = 120.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            assert self.proc.poll() is None, self.logs()
-            try:
-                if self.http.get("/readyz").status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        raise AssertionError(f"server not ready\n{self.logs()}")
+        super().__init__(tmp, env={"TUNER_SSE_POLL_S": "0.2"}, log_level="warning")
 
     def submit(self, spec: dict[str, Any]) -> str:
         r = self.http.post("/v1/jobs", json=spec)
@@ -103,15 +70,12 @@ class Server:
             time.sleep(0.2)
 
     def close(self) -> None:
+        """SIGTERM (the worker drains), then the base class kills what is left."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 self.proc.wait(60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self.http.close()
-        self.log.close()
+        super().close()
 
 
 @pytest.fixture(scope="module")
