@@ -17,7 +17,13 @@ from typing import Any
 
 from jobs.errors import StoreUnavailable
 from jobs.settings import load_settings, normalize_url
-from jobs.worker import DEFAULT_RUNNER, WorkerOptions, prepare_optuna_storage, run_worker_process
+from jobs.worker import (
+    CALIBRATION_RUNNER,
+    DEFAULT_RUNNER,
+    WorkerOptions,
+    prepare_optuna_storage,
+    run_worker_process,
+)
 from jobs.worker import run_workers as _run_workers
 from models.errors import InvalidInput
 
@@ -87,6 +93,12 @@ def register(subparsers: Any) -> None:
         metavar="MODULE:FUNCTION",
         help=f"job runner (default {DEFAULT_RUNNER})",
     )
+    p.add_argument(
+        "--calibration-runner",
+        default=CALIBRATION_RUNNER,
+        metavar="MODULE:FUNCTION",
+        help=f"runner of calibration jobs (default {CALIBRATION_RUNNER})",
+    )
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(func=run_worker_command)
 
@@ -103,6 +115,7 @@ def run_worker_command(args: argparse.Namespace) -> int:
         opts = WorkerOptions(
             database_url=url or settings.resolved_database_url(),
             runner=args.runner,
+            calibration_runner=args.calibration_runner,
             lease_s=args.lease_seconds or settings.lease_seconds,
             heartbeat_s=args.heartbeat_seconds or settings.heartbeat_seconds,
             poll_s=args.poll_seconds or settings.poll_seconds,

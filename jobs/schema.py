@@ -13,6 +13,8 @@ VERSION_TABLE = "jobs_alembic_version"
 same database, so ours must not use the default name."""
 
 STATES = ("queued", "running", "succeeded", "failed", "cancelled")
+KINDS = ("tuning", "calibration")
+"""Job kinds: a tuning job (`tuner.service.run_job`) and a calibration job (`jobs.calibration`)."""
 
 
 class UTCDateTime(sa.TypeDecorator[datetime]):
@@ -66,10 +68,17 @@ jobs = sa.Table(
     sa.Column("version", sa.Integer, nullable=False),
     # the submitting tenant (migration 0002); NULL: no auth at submission, or older than owners
     sa.Column("owner", sa.String(255), nullable=True),
+    # what the job is (migration 0003): "tuning" (a tuning job spec) or "calibration"; the
+    # workers dispatch on it, and each API lists and serves only its own kind
+    sa.Column("kind", sa.String(32), nullable=False, server_default="tuning"),
+    # large inputs of a job that its status never needs (a calibration's CSV texts by run
+    # name); read only by `JobStore.inputs` (migration 0003)
+    sa.Column("inputs", JSONDoc, nullable=True),
     sa.UniqueConstraint("id", name="uq_jobs_id"),
     sa.UniqueConstraint("idempotency_key", name="uq_jobs_idempotency_key"),
     sa.CheckConstraint(f"state IN {STATES!r}", name="ck_jobs_state"),
     sa.Index("ix_jobs_state_seq", "state", "seq"),
     sa.Index("ix_jobs_state_lease_expires_at", "state", "lease_expires_at"),
     sa.Index("ix_jobs_owner_seq", "owner", "seq"),
+    sa.Index("ix_jobs_kind_seq", "kind", "seq"),
 )

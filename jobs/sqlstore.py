@@ -39,8 +39,8 @@ from jobs.errors import (
     QuotaExceeded,
     StoreUnavailable,
 )
-from jobs.schema import UTCDateTime, jobs
-from jobs.store import Heartbeat, Job, JobPage, JobState
+from jobs.schema import KINDS, UTCDateTime, jobs
+from jobs.store import DEFAULT_KIND, Heartbeat, Job, JobPage, JobState
 from models.errors import InvalidInput
 
 log = logging.getLogger(__name__)
@@ -97,6 +97,8 @@ def _at(value: datetime) -> sa.BindParameter[datetime]:
 
 
 _CLEAR_LEASE: dict[str, Any] = {"lease_owner": None, "lease_token": None, "lease_expires_at": None}
+_COLS = [c for c in jobs.c if c.name != "inputs"]
+"""Every column but `inputs` (large; read by `SqlJobStore.inputs` only)."""
 
 
 class SqlJobStore:
@@ -203,6 +205,7 @@ class SqlJobStore:
             updated_at=m["updated_at"],
             version=m["version"],
             owner=m["owner"],
+            kind=m["kind"],
         )
 
     def _insert(self) -> Any:
@@ -231,10 +234,17 @@ class SqlJobStore:
         max_attempts: int = 3,
         owner: str | None = None,
         max_active: int | None = None,
+        kind: str = DEFAULT_KIND,
+        inputs: dict[str, Any] | None = None,
     ) -> tuple[Job, bool]:
         if not isinstance(spec, dict):
             raise InvalidInput("spec", "must be a JSON object")
         doc = json_doc(spec, "spec")
+        if kind not in KINDS:
+            raise InvalidInput("kind", f"must be one of {list(KINDS)}")
+        if inputs is not None and not isinstance(inputs, dict):
+            raise InvalidInput("inputs", "must be a JSON object")
+        inputs_doc = None if inputs is None else json_doc(inputs, "inputs")
         if isinstance(max_attempts, bool) or not isinstance(max_attempts, int) or max_attempts < 1:
             raise InvalidInput("max_attempts", "must be an integer >= 1")
         if idempotency_key is not None and not (
@@ -258,8 +268,10 @@ class SqlJobStore:
             "updated_at": now,
             "version": 1,
             "owner": owner,
+            "kind": kind,
+            "inputs": inputs_doc,
         }
-        by_key = sa.select(jobs).where(jobs.c.idempotency_key == idempotency_key)
+        by_key = sa.select(*_COLS).where(jobs.c.idempotency_key == idempotency_key)
         with self._tx(write=True) as conn:
             if max_active is not None:
                 replay = None
@@ -272,7 +284,7 @@ class SqlJobStore:
                         )
                     if self._active(conn, owner) >= max_active:
                         raise QuotaExceeded(owner, max_active)
-            stmt = self._insert().values(values).returning(*jobs.c)
+            stmt = self._insert().values(values).returning(*_COLS)
             if idempotency_key is not None:
                 stmt = stmt.on_conflict_do_nothing(index_elements=["idempotency_key"])
             row = conn.execute(stmt).one_or_none()
@@ -280,14 +292,14 @@ class SqlJobStore:
                 return self._job(row), True
             existing = conn.execute(by_key).one()
         job = self._job(existing)
-        if job.spec != doc:
+        if job.spec != doc or job.kind != kind:
             assert idempotency_key is not None
             raise IdempotencyConflict(idempotency_key, job.id)
         return job, False
 
     def get(self, job_id: str) -> Job:
         with self._tx(write=False) as conn:
-            row = conn.execute(sa.select(jobs).where(jobs.c.id == job_id)).one_or_none()
+            row = conn.execute(sa.select(*_COLS).where(jobs.c.id == job_id)).one_or_none()
         if row is None:
             raise JobNotFound(job_id)
         return self._job(row)
@@ -309,10 +321,11 @@ class SqlJobStore:
         limit: int = 50,
         cursor: str | None = None,
         owner: str | None = None,
+        kind: str | None = None,
     ) -> JobPage:
         if isinstance(limit, bool) or not isinstance(limit, int) or not 1 <= limit <= MAX_PAGE:
             raise InvalidInput("limit", f"must be an integer from 1 to {MAX_PAGE}")
-        q = sa.select(jobs).order_by(jobs.c.seq.desc()).limit(limit + 1)
+        q = sa.select(*_COLS).order_by(jobs.c.seq.desc()).limit(limit + 1)
         if state is not None:
             try:
                 q = q.where(jobs.c.state == JobState(state).value)
@@ -325,6 +338,8 @@ class SqlJobStore:
             q = q.where(jobs.c.seq < after)
         if owner is not None:
             q = q.where(jobs.c.owner == owner)
+        if kind is not None:
+            q = q.where(jobs.c.kind == kind)
         with self._tx(write=False) as conn:
             if after is not None:
                 issued = sa.select(jobs.c.seq).where(jobs.c.seq == after)
@@ -339,7 +354,7 @@ class SqlJobStore:
         now = self._now()
         with self._tx(write=True) as conn:
             row = conn.execute(
-                sa.select(jobs).where(jobs.c.id == job_id).with_for_update()
+                sa.select(*_COLS).where(jobs.c.id == job_id).with_for_update()
             ).one_or_none()
             if row is None:
                 raise JobNotFound(job_id)
@@ -353,7 +368,7 @@ class SqlJobStore:
                 raise JobConflict(job_id, row.state, f"job {job_id} is already {row.state}")
             values.update(cancel_requested=True, updated_at=now, version=jobs.c.version + 1)
             row = conn.execute(
-                sa.update(jobs).where(jobs.c.seq == row.seq).values(values).returning(*jobs.c)
+                sa.update(jobs).where(jobs.c.seq == row.seq).values(values).returning(*_COLS)
             ).one()
         return self._job(row)
 
@@ -363,10 +378,21 @@ class SqlJobStore:
             found = {state: n for state, n in conn.execute(q).all()}
         return {s.value: int(found.get(s.value, 0)) for s in JobState}
 
-    def peek(self, job_id: str) -> tuple[int, str | None] | None:
+    def inputs(self, job_id: str) -> dict[str, Any]:
+        with self._tx(write=False) as conn:
+            row = conn.execute(sa.select(jobs.c.inputs).where(jobs.c.id == job_id)).one_or_none()
+        if row is None:
+            raise JobNotFound(job_id)
+        return dict(row.inputs or {})
+
+    def peek(self, job_id: str, kind: str | None = None) -> tuple[int, str | None] | None:
         # The status path's cheap read: one indexed SELECT on a pooled DBAPI connection, no
         # ORM/Core compile, no JSON decoding (a full `get` costs ~10x as much).
         sql = f"SELECT version, owner FROM jobs WHERE id = {self._param}"
+        params: tuple[str, ...] = (job_id,)
+        if kind is not None:
+            sql += f" AND kind = {self._param}"
+            params = (job_id, kind)
         dbapi = self._engine.dialect.loaded_dbapi
         try:
             with self._lock:
@@ -374,7 +400,7 @@ class SqlJobStore:
                 try:
                     cur = raw.cursor()
                     try:
-                        cur.execute(sql, (job_id,))
+                        cur.execute(sql, params)
                         row = cur.fetchone()
                     finally:
                         cur.close()
@@ -460,7 +486,7 @@ class SqlJobStore:
                 updated_at=now,
                 version=jobs.c.version + 1,
             )
-            .returning(*jobs.c)
+            .returning(*_COLS)
         )
         with self._tx(write=True) as conn:
             self._rescue(conn, now)

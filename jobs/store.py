@@ -41,6 +41,11 @@ class JobState(StrEnum):
 
 TERMINAL_STATES = frozenset({JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED})
 
+DEFAULT_KIND = "tuning"
+CALIBRATION_KIND = "calibration"
+"""Job kinds (`Job.kind`): what the spec is and which runner a worker gives it. One queue holds
+both: same leases, retries, fencing, cancel and quota; each API lists only its own kind."""
+
 
 @dataclass(frozen=True)
 class Job:
@@ -74,6 +79,9 @@ class Job:
     owner: str | None = None
     """The tenant that submitted the job; None: submitted without auth, or before owners were
     recorded (such jobs are visible to admins only once auth is on)."""
+    kind: str = DEFAULT_KIND
+    """``tuning`` or ``calibration`` (see `DEFAULT_KIND`); its large inputs (a calibration's
+    recorded runs) are not part of the snapshot: `JobStore.inputs` reads them."""
 
     @property
     def finished(self) -> bool:
@@ -115,9 +123,13 @@ class JobStore(Protocol):
         max_attempts: int = 3,
         owner: str | None = None,
         max_active: int | None = None,
+        kind: str = DEFAULT_KIND,
+        inputs: dict[str, Any] | None = None,
     ) -> tuple[Job, bool]:
-        """Enqueue a job owned by `owner`; returns (job, created). A known idempotency key
-        returns the existing job with created=False (`IdempotencyConflict` if the spec differs).
+        """Enqueue a job of `kind` owned by `owner`, with its `inputs` (JSON, stored in the same
+        insert: nothing is stored half); returns (job, created). A known idempotency key
+        returns the existing job with created=False (`IdempotencyConflict` if the spec or the
+        kind differs; put a digest of the inputs into the spec so that they count).
         With `max_active`, `QuotaExceeded` if `owner` already has that many queued + running
         jobs (checked atomically with the insert; a replay is never refused)."""
         ...
@@ -126,8 +138,13 @@ class JobStore(Protocol):
         """The job; raises `JobNotFound`."""
         ...
 
-    def peek(self, job_id: str) -> tuple[int, str | None] | None:
-        """(version, owner) of the job, or None if there is none: a cheap read for caches."""
+    def peek(self, job_id: str, kind: str | None = None) -> tuple[int, str | None] | None:
+        """(version, owner) of the job (of that `kind`, when given), or None if there is none:
+        a cheap read for caches."""
+        ...
+
+    def inputs(self, job_id: str) -> dict[str, Any]:
+        """The job's inputs as submitted ({} if none); raises `JobNotFound`."""
         ...
 
     def list(
@@ -137,18 +154,20 @@ class JobStore(Protocol):
         limit: int = 50,
         cursor: str | None = None,
         owner: str | None = None,
+        kind: str | None = None,
     ) -> JobPage:
-        """Jobs newest first (only `owner`'s when given), `limit` (1..1000) at a time; pass the
-        returned cursor for the next page. A malformed cursor raises `InvalidCursor` (an
+        """Jobs newest first (only `owner`'s, only of `kind`, when given), `limit` (1..1000) at
+        a time; pass the returned cursor for the next page. A malformed cursor raises `InvalidCursor` (an
         `InvalidInput` on field ``cursor``)."""
         ...
 
     def active_count(self, owner: str | None) -> int:
-        """Queued + running jobs of `owner` (None: of no owner)."""
+        """Queued + running jobs of `owner` (None: of no owner), of every kind."""
         ...
 
     def claim(self, worker_id: str, lease_s: float) -> Job | None:
-        """Atomically lease the oldest queued job (after rescuing expired leases), or None."""
+        """Atomically lease the oldest queued job of any kind (after rescuing expired leases),
+        or None."""
         ...
 
     def heartbeat(

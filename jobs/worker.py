@@ -1,6 +1,10 @@
 """The worker: leases jobs from a `JobStore` and runs them with a runner.
 
 A runner is ``runner(spec, ctx) -> result`` where `ctx` implements `tuner.service.JobContext`.
+Jobs of one queue have kinds (`Job.kind`): a tuning job goes to `runner` (default
+`tuner.service:run_job`), a calibration job to ``runners["calibration"]`` (default
+`jobs.calibration:run_calibration_job`), which finds the job's inputs (its recorded runs) in
+``ctx.inputs``. A job of a kind with no runner fails, naming the kind.
 The runner runs in its own thread while the calling thread supervises it:
 
 - every `heartbeat_s` it renews the lease and pushes the latest ``ctx.progress(...)``;
@@ -38,14 +42,14 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 from uuid import uuid4
 
 from jobs.errors import StoreUnavailable
-from jobs.store import Job, JobStore
+from jobs.store import CALIBRATION_KIND, DEFAULT_KIND, Job, JobStore
 from models.errors import InvalidInput
 
 if TYPE_CHECKING:
@@ -55,6 +59,7 @@ log = logging.getLogger(__name__)
 
 Runner = Callable[[dict[str, Any], "JobContext"], dict[str, Any]]
 DEFAULT_RUNNER = "tuner.service:run_job"
+CALIBRATION_RUNNER = "jobs.calibration:run_calibration_job"
 _TICK_S = 0.05  # how often the supervisor looks at its flags
 
 
@@ -104,8 +109,16 @@ class RunContext:
     """The `tuner.service.JobContext` handed to a runner (plus job_id, attempt, worker_id)."""
 
     def __init__(
-        self, job: Job, worker_id: str, optuna_storage: str | None, dask_address: str | None = None
+        self,
+        job: Job,
+        worker_id: str,
+        optuna_storage: str | None,
+        dask_address: str | None = None,
+        inputs: dict[str, Any] | None = None,
     ) -> None:
+        self.kind = job.kind
+        self.inputs: dict[str, Any] = inputs or {}
+        """The job's inputs (`JobStore.inputs`: a calibration's CSV texts by run name)."""
         self.optuna_storage = optuna_storage
         self.dask_address = dask_address
         self.study_name = f"job-{job.id}"
@@ -162,6 +175,7 @@ class Worker:
         cancel_grace_s: float = 2.0,
         drain_grace_s: float = 5.0,
         dask_address: str | None = None,
+        runners: Mapping[str, Runner | str] | None = None,
     ) -> None:
         for name, value in (("lease_s", lease_s), ("heartbeat_s", heartbeat_s), ("poll_s", poll_s)):
             if not (math.isfinite(value) and value > 0):
@@ -170,6 +184,8 @@ class Worker:
             raise InvalidInput("heartbeat_s", f"must be shorter than the lease ({lease_s} s)")
         self.store = store
         self.runner: Runner = runner if runner is not None else load_runner(DEFAULT_RUNNER)
+        self._runners: dict[str, Runner | str] = {CALIBRATION_KIND: CALIBRATION_RUNNER}
+        self._runners.update(runners or {})
         self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{uuid4().hex[:6]}"
         self.lease_s = float(lease_s)
         self.heartbeat_s = float(heartbeat_s)
@@ -260,15 +276,32 @@ class Worker:
 
     # -- one job --------------------------------------------------------------------------------
 
+    def runner_for(self, kind: str) -> Runner | None:
+        """The runner of jobs of `kind` (imported on first use), or None if there is none."""
+        if kind == DEFAULT_KIND:
+            return self.runner
+        found = self._runners.get(kind)
+        if isinstance(found, str):
+            found = self._runners[kind] = load_runner(found)
+        return found
+
     def _supervise(self, job: Job) -> None:
         token = _token(job)
-        ctx = RunContext(job, self.worker_id, self.optuna_storage, self.dask_address)
+        runner = self.runner_for(job.kind)
+        if runner is None:
+            log.error("job %s: no runner for jobs of kind %r", job.id, job.kind)
+            self._write(
+                "fail", self.store.fail, job.id, token, f"no runner for jobs of kind {job.kind!r}"
+            )
+            return
+        inputs = self.store.inputs(job.id) if job.kind != DEFAULT_KIND else None
+        ctx = RunContext(job, self.worker_id, self.optuna_storage, self.dask_address, inputs)
         outcome = _Outcome()
         done = threading.Event()
 
         def target() -> None:
             try:
-                outcome.result = self.runner(dict(job.spec), ctx)
+                outcome.result = runner(dict(job.spec), ctx)
             except BaseException as e:  # noqa: BLE001 - reported as the job's outcome
                 outcome.error = e
             finally:
@@ -438,9 +471,11 @@ class WorkerOptions:
     poll_s: float = 0.5
     once: bool = False
     dask_address: str | None = None
+    calibration_runner: str = CALIBRATION_RUNNER
 
     def child_argv(self) -> list[str]:
         argv = [sys.executable, "-m", "jobs.cli", "worker", "--child", "--runner", self.runner]
+        argv += ["--calibration-runner", self.calibration_runner]
         argv += [
             "--lease-seconds",
             repr(self.lease_s),
@@ -473,6 +508,7 @@ def run_worker_process(
             heartbeat_s=opts.heartbeat_s,
             poll_s=opts.poll_s,
             dask_address=opts.dask_address,
+            runners={CALIBRATION_KIND: opts.calibration_runner},
         )
         if watch_parent:
 
