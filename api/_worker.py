@@ -6,7 +6,11 @@ worker settings) with two differences that suit a child of `serve`:
 - SIGINT is ignored: a terminal's Ctrl-C reaches the whole process group, but only `serve`
   acts on it; it then sends SIGTERM, which the worker turns into a drain (stop claiming, stop
   the running job and requeue it unless it finishes first);
-- the worker drains itself when its parent is gone (`serve` killed without a chance to stop it).
+- the worker drains itself when its parent is gone (`serve` killed without a chance to stop it);
+- it lowers its own CPU priority by `TUNER_WORKER_NICE` (default 10, 0 = as the server): a
+  tuning job is batch work, and on a machine it shares with the HTTP server it must not take the
+  cores that keep status and event requests fast. On an otherwise idle machine the niceness costs
+  the job nothing; only when the two compete does the server go first.
 
 The database URL comes in `TUNER_DATABASE_URL` (not argv, so a password never shows in `ps`).
 """
@@ -19,6 +23,18 @@ import signal
 import sys
 import threading
 import time
+from typing import Annotated
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class WorkerProcessSettings(BaseSettings):
+    """What only an embedded worker process reads (`TUNER_WORKER_NICE`)."""
+
+    model_config = SettingsConfigDict(env_prefix="TUNER_", extra="ignore")
+
+    worker_nice: Annotated[int, Field(ge=0, le=19)] = 10  # niceness added to the worker process
 
 
 def _watch_parent(parent: int) -> None:
@@ -36,6 +52,9 @@ def main() -> int:
         level=os.environ.get("TUNER_LOG_LEVEL", "info").upper(),
         format="%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s",
     )
+    nice = WorkerProcessSettings().worker_nice
+    if nice:
+        os.nice(nice)
     from jobs.settings import load_settings
     from jobs.worker import WorkerOptions, run_worker_process
 

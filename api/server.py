@@ -111,6 +111,18 @@ def serve(
     logging.basicConfig(
         level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    if workers:
+        from pydantic import ValidationError
+
+        from api._worker import WorkerProcessSettings
+
+        try:  # checked here, once: a worker refusing it would be restarted over and over
+            WorkerProcessSettings()
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            name = "TUNER_" + "_".join(str(p) for p in err["loc"]).upper()
+            print(f"tuner: error: {name}: {err['msg']} (got {err.get('input')!r})", file=sys.stderr)
+            return 2
     url = resolve_database_url(database_url, settings)
     settings = settings.model_copy(update={"database_url": url})
     store = open_store(url)  # migrations run here, once, before any worker starts
@@ -141,7 +153,11 @@ def serve(
             # ~50x p50, even for a bare ASGI app burning 0.5 ms a request); asyncio's loop serves
             # them in turn (p99 ~1.2x p50) at ~25 % less peak throughput. See docs/service.md.
             uvicorn.Config(
-                app, host=host, port=port, log_level=log_level, lifespan="on",
+                app,
+                host=host,
+                port=port,
+                log_level=log_level,
+                lifespan="on",
                 loop=settings.http_loop,
             )  # fmt: skip
         )
