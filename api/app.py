@@ -9,8 +9,11 @@ from typing import Any
 
 import anyio
 from fastapi import FastAPI
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from api.auth import AuthMiddleware
+from api.calibration_routes import calibrations
+from api.calibration_services import FitPlotCache
 from api.dashboard import install_dashboard
 from api.metrics import Metrics
 from api.middleware import BodySizeLimitMiddleware, MetricsMiddleware
@@ -35,6 +38,23 @@ def _version() -> str:
         return metadata.version("barrel-tuner")
     except metadata.PackageNotFoundError:  # pragma: no cover - not installed
         return "0.0.0"
+
+
+UPLOAD_PATHS = frozenset({"/v1/calibrations"})
+"""POST bodies that carry recorded runs: limited by TUNER_MAX_CALIBRATION_BYTES instead."""
+
+
+class PerPathBodyLimit:
+    """`BodySizeLimitMiddleware` with the upload limit on `UPLOAD_PATHS`, the request limit
+    everywhere else."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int, upload_bytes: int) -> None:
+        self.default = BodySizeLimitMiddleware(app, max_bytes=max_bytes)
+        self.upload = BodySizeLimitMiddleware(app, max_bytes=upload_bytes)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        upload = scope["type"] == "http" and scope.get("path") in UPLOAD_PATHS
+        await (self.upload if upload else self.default)(scope, receive, send)
 
 
 def create_app(settings: Settings | None = None, store: JobStore | None = None) -> FastAPI:
@@ -62,18 +82,24 @@ def create_app(settings: Settings | None = None, store: JobStore | None = None) 
     app.state.store = job_store
     app.state.metrics = Metrics(job_store.counts, tuple(s.value for s in JobState))
     app.state.plots = PlotCache()
+    app.state.fit_plots = FitPlotCache()
     app.state.status_cache = StatusCache()
     app.state.job_feed = JobFeed(job_store.get, settings.sse_poll_s)
     app.state.sim_limiter = anyio.CapacityLimiter(settings.max_concurrent_simulations)
 
     install_handlers(app)
     app.include_router(jobs)
+    app.include_router(calibrations)
     app.include_router(sim)
     app.include_router(ops)
     install_dashboard(app)
 
     # added innermost first: metrics -> auth -> size limit -> app
-    app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_request_bytes)
+    app.add_middleware(
+        PerPathBodyLimit,
+        max_bytes=settings.max_request_bytes,
+        upload_bytes=settings.max_calibration_bytes,
+    )
     app.add_middleware(AuthMiddleware, keyring=settings.keyring)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
 

@@ -35,6 +35,26 @@ CROSS_FIELD_RULES: tuple[tuple[str, str], ...] = (
     ("needs ci95", "a calibration result's ci95: [low, high] with low <= high"),
     ("out of range:", "numbers whose products overflow a float (duration_s / sample_time_s, "
      "gains so large the stability certificate overflows)"),
+    # calibrations (docs/calibration.md): what relates a parameter path, its bounds and the
+    # base scenario, and a run's CSV text to the base's sample time
+    ("must be positive with log: true", "a calibration bound with log: true: 0 < low"),
+    ("is named twice", "a calibration's run names: each once over runs and holdout"),
+    ("no such run", "every run a calibration spec names has its file"),
+    ("not named in the spec's runs or holdout", "every uploaded file is a run the spec names"),
+    ("could be any of the runs", "an uploaded file's name picks one run"),
+    ("gives an invalid scenario", "a calibration's bounds keep the base scenario valid"),
+    ("does not enter the plant", "a calibrated parameter is one the replayed plant depends on"),
+    ("in the plant (only their product is seen)", "two calibrated parameters are not one product"),
+    ("enters the plant nonlinearly", "a calibrated parameter enters the plant linearly"),
+    ("cannot be varied around the reference point", "a calibrated parameter can vary in its bounds"),
+    ("no valid scenario within the bounds", "a calibration's bounds hold a valid scenario"),
+    ("a replay does not depend on", "an integer calibrated parameter is control_delay_samples"),
+    ("must be whole numbers", "control_delay_samples' calibration bounds are integers"),
+    ("must lie within 0..", "control_delay_samples' calibration bounds lie in 0..5"),
+    ("removes the spool state", "valve.time_constant_s' calibration bounds stay above 0"),
+    ("name at least one continuous parameter", "a calibration fits a continuous parameter"),
+    (", row ", "a run's CSV text is a recording at the base's sample time: a header naming t_s, "
+     "command_m3_per_s, angle_deg; at least 100 numeric rows; t_s = k * sample_time_s from 0"),
 )
 
 
@@ -250,6 +270,57 @@ def simulate_request_schemas() -> dict[str, Any]:
     }
 
 
+def calibration_schemas() -> dict[str, Any]:
+    """The calibration spec (`tuner.calibrate.CalibrationSpec`, the one definition) as the two
+    body forms of POST /v1/calibrations take it: `CalibrationRequest` (runs and holdout inline,
+    `{name: CSV text}`) and `CalibrationUpload` (multipart: the spec, `CalibrationSpec`, runs
+    named by file, plus one text part per run)."""
+    import json
+
+    from tuner.calibrate import CalibrationSpec
+
+    renames = {"Noise": "CalibrationNoise", "ParameterBound": "CalibrationBound"}
+    text = json.dumps(CalibrationSpec.model_json_schema(ref_template=REF))
+    for old, new in renames.items():
+        text = text.replace(f'"{REF.format(model=old)}"', f'"{REF.format(model=new)}"')
+    spec = json.loads(text)
+    defs = {renames[k]: {**v, "title": renames[k]} for k, v in spec.pop("$defs", {}).items()}
+    spec["properties"]["base"] = {
+        **scenario_ref_schema(),
+        "default": "paper-30m",
+        "description": "the model before calibration: a preset name or a scenario document",
+    }
+    spec["x-cross-field-rules"] = [rule for _, rule in CROSS_FIELD_RULES]
+    csv = {"type": "string", "description": "the run's CSV text (docs/calibration.md)"}
+    request = json.loads(json.dumps(spec))
+    request["title"] = "CalibrationRequest"
+    request["description"] = (
+        "A calibration job with its recorded runs inline: `runs` (fitted) and `holdout` "
+        "(replayed only) map each run's name to its CSV text."
+    )
+    request["properties"]["runs"] = {
+        "type": "object", "additionalProperties": csv, "minProperties": 1,
+        "description": "fitted runs: name -> CSV text",
+    }  # fmt: skip
+    request["properties"]["holdout"] = {
+        "type": "object", "additionalProperties": csv, "default": {},
+        "description": "held-out runs (replayed with the result, never fitted): name -> CSV text",
+    }  # fmt: skip
+    upload = {
+        "title": "CalibrationUpload",
+        "type": "object",
+        "required": ["spec"],
+        "properties": {"spec": _ref("CalibrationSpec")},
+        "additionalProperties": {
+            "type": "string",
+            "description": "one run's CSV text; the part's name is the run's name in the spec",
+        },
+        "description": "`spec`: the calibration spec as `tuner calibrate` reads it (JSON or "
+        "YAML; runs named by file); every other part is the CSV of one run it names.",
+    }
+    return {**defs, "CalibrationSpec": spec, "CalibrationRequest": request, "CalibrationUpload": upload}
+
+
 JOB_OPERATIONS = {  # link name -> (path, method) of an operation on one job
     "GetJob": ("/v1/jobs/{job_id}", "get"),
     "GetResult": ("/v1/jobs/{job_id}/result", "get"),
@@ -259,36 +330,49 @@ JOB_OPERATIONS = {  # link name -> (path, method) of an operation on one job
 }
 
 
+CALIBRATION_OPERATIONS = {  # the same for one calibration
+    "GetCalibration": ("/v1/calibrations/{calibration_id}", "get"),
+    "GetCalibrationResult": ("/v1/calibrations/{calibration_id}/result", "get"),
+    "GetCalibrationPlot": ("/v1/calibrations/{calibration_id}/plot.png", "get"),
+    "GetCalibrationEvents": ("/v1/calibrations/{calibration_id}/events", "get"),
+    "CancelCalibration": ("/v1/calibrations/{calibration_id}/cancel", "post"),
+}
+
+
 def _add_links(doc: dict[str, Any]) -> None:
-    """OpenAPI links from the operations that return job ids to the operations on one job, so
-    clients (and schemathesis' stateful phase) follow real ids."""
+    """OpenAPI links from the operations that return job (calibration) ids to the operations
+    on one job (calibration), so clients (and schemathesis' stateful phase) follow real ids."""
     paths = doc.get("paths", {})
 
-    def links(pointer: str) -> dict[str, Any]:
+    def links(pointer: str, targets: dict[str, tuple[str, str]], param: str) -> dict[str, Any]:
         out = {}
-        for name, (path, method) in JOB_OPERATIONS.items():
+        for name, (path, method) in targets.items():
             operation = paths.get(path, {}).get(method)
             if operation is not None and "operationId" in operation:
                 out[name] = {
                     "operationId": operation["operationId"],
-                    "parameters": {"job_id": f"$response.body#{pointer}"},
-                    "description": f"{method.upper()} {path} of this job",
+                    "parameters": {param: f"$response.body#{pointer}"},
+                    "description": f"{method.upper()} {path} of this {param.removesuffix('_id')}",
                 }
         return out
 
+    job, calibration = (JOB_OPERATIONS, "job_id"), (CALIBRATION_OPERATIONS, "calibration_id")
     sources = [
-        ("/v1/jobs", "post", ("200", "202"), "/id"),
-        ("/v1/jobs/{job_id}", "get", ("200",), "/id"),
-        ("/v1/jobs/{job_id}/cancel", "post", ("200", "202"), "/id"),
+        ("/v1/jobs", "post", ("200", "202"), "/id", job),
+        ("/v1/jobs/{job_id}", "get", ("200",), "/id", job),
+        ("/v1/jobs/{job_id}/cancel", "post", ("200", "202"), "/id", job),
+        ("/v1/calibrations", "post", ("200", "202"), "/id", calibration),
+        ("/v1/calibrations/{calibration_id}", "get", ("200",), "/id", calibration),
+        ("/v1/calibrations/{calibration_id}/cancel", "post", ("200", "202"), "/id", calibration),
     ]
-    for path, method, codes, pointer in sources:
+    for path, method, codes, pointer, (targets, param) in sources:
         operation = paths.get(path, {}).get(method)
         if operation is None:
             continue
         for code in codes:
             response = operation.get("responses", {}).get(code)
             if response is not None:
-                response["links"] = links(pointer)
+                response["links"] = links(pointer, targets, param)
 
 
 def build_openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
@@ -318,6 +402,7 @@ def build_openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
     components = doc.setdefault("components", {})
     schemas = components.setdefault("schemas", {})
     _add_schemas(schemas, job_spec_schemas(settings))
+    _add_schemas(schemas, calibration_schemas())
     schemas.update(simulate_request_schemas())  # replaces FastAPI's looser one
     if settings.auth_enabled:
         components.setdefault("securitySchemes", {}).update(

@@ -123,6 +123,18 @@ def field_error(field: str, message: str) -> FieldError:
     return FieldError(field=field, message=message, pointer=_pointer(field))
 
 
+class PointedInput(InvalidInput):
+    """An `InvalidInput` whose JSON pointer is known exactly (document keys with dots in them,
+    such as a calibration's run names and parameter paths, defeat `_pointer`'s guess)."""
+
+    def __init__(self, field: str, message: str, pointer: str | None) -> None:
+        super().__init__(field, message)
+        self.pointer = pointer
+
+    def __reduce__(self) -> tuple[type, tuple[str, str, str | None]]:  # type: ignore[override]
+        return (type(self), (self.field, self.message, self.pointer))
+
+
 @contextmanager
 def located(prefix: str) -> Iterator[None]:
     """Re-raise `InvalidInput` from the block with its field prefixed (e.g. ``body``), so every
@@ -141,11 +153,14 @@ def _loc_to_field(loc: Sequence[Any]) -> str:
 async def _invalid_input(request: Request, exc: Exception) -> ProblemResponse:
     assert isinstance(exc, InvalidInput)
     field = exc.field or "request"
+    error = field_error(field, exc.message)
+    if isinstance(exc, PointedInput):
+        error = FieldError(field=field, message=exc.message, pointer=exc.pointer)
     return problem_response(
         422,
         str(exc),
         slug="invalid-input",
-        errors=[field_error(field, exc.message)],
+        errors=[error],
         instance=request.url.path,
     )
 

@@ -179,3 +179,83 @@ class Health(BaseModel):
 
 class Readiness(BaseModel):
     status: Literal["ready"] = "ready"
+
+
+# ---------------------------------------------------------------- calibrations
+
+
+class CalibrationProgress(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    evaluations: int = Field(
+        default=0, description="replays and Jacobians of the fit so far (a Jacobian counts one)"
+    )
+    best_weighted_rms: float | None = Field(
+        default=None, description="best weighted RMS of the residuals so far (1 = the noise level)"
+    )
+    phase: str | None = Field(default=None, description="what the fit is doing (screening, ...)")
+
+
+class CalibrationLinks(BaseModel):
+    self: str
+    result: str
+    events: str
+    plot: str
+    cancel: str
+
+
+class RunSummary(BaseModel):
+    rows: int = Field(description="data rows of the run's CSV")
+    sha256: str = Field(description="SHA-256 of the CSV text as uploaded")
+    fitted: bool = Field(description="true: fitted (runs); false: only replayed (holdout)")
+
+
+class CalibrationStatus(BaseModel):
+    id: str
+    name: str = Field(description="the name of the fitted scenario (the spec's name)")
+    owner: str | None = Field(
+        default=None, description="the tenant that submitted it (null: auth was off)"
+    )
+    state: JobState
+    attempts: int
+    max_attempts: int
+    cancel_requested: bool
+    progress: CalibrationProgress
+    error: str | None = Field(default=None, description="why it failed (state failed)")
+    base: str | None = Field(default=None, description="the base preset's name (null: inline)")
+    parameters: list[str] = Field(description="the fitted parameters' paths in the scenario")
+    runs: dict[str, RunSummary] = Field(description="the recorded runs by name")
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    updated_at: datetime | None = None
+    version: int = Field(description="increases with every change (the ETag)")
+    links: CalibrationLinks
+
+
+class CalibrationPage(BaseModel):
+    items: list[CalibrationStatus]
+    next_cursor: str | None = Field(
+        default=None, description="pass as `cursor` for the next page; null on the last page"
+    )
+    links: JobPageLinks = Field(default_factory=JobPageLinks)
+
+
+class CalibrationDocument(BaseModel):
+    """A calibration result (`calibration/v1`, docs/calibration.md): the fitted scenario, per
+    parameter the estimate, standard error and 95 % interval, correlations, fit and holdout
+    RMSEs, warnings and provenance. Usable inline as a tuning job's scenario
+    (`{calibration: ...}`) and `variations.from_calibration`."""
+
+    model_config = ConfigDict(extra="allow", populate_by_name=True)
+
+    schema_: Literal["calibration/v1"] = Field(alias="schema")
+    scenario: dict[str, Any] = Field(description="the fitted scenario document")
+    parameters: dict[str, dict[str, Any]] = Field(
+        description="path -> {estimate, std_error, ci95: [low, high], initial, bounds, ...}"
+    )
+    correlation: dict[str, Any]
+    fit: dict[str, dict[str, Any]] = Field(description="fitted run -> angle/pressure RMSE")
+    holdout: dict[str, dict[str, Any]] = Field(description="held-out run -> angle/pressure RMSE")
+    warnings: list[str]
+    provenance: dict[str, Any]

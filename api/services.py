@@ -30,7 +30,7 @@ from api.schemas import (
 )
 from api.settings import Settings
 from jobs.errors import JobNotFound
-from jobs.store import Job, JobPage, JobState, JobStore
+from jobs.store import DEFAULT_KIND, Job, JobPage, JobState, JobStore
 from models.errors import Conflict, InvalidInput
 from models.scenario import PRESET_NAMES, scenario_from_document
 
@@ -183,9 +183,10 @@ def can_see(job: Job, principal: Principal | None) -> bool:
 
 
 def get_job(store: JobStore, job_id: str, *, principal: Principal | None) -> Job:
-    """The job, or `JobNotFound` if it does not exist or belongs to someone else."""
+    """The tuning job, or `JobNotFound` if it does not exist, belongs to someone else or is a
+    job of another kind (a calibration: see `api.calibration_services`)."""
     job = store.get(job_id)
-    if not can_see(job, principal):
+    if not can_see(job, principal) or job.kind != DEFAULT_KIND:
         raise JobNotFound(job_id)
     return job
 
@@ -222,7 +223,7 @@ class StatusCache:
 def _peek_visible(
     store: JobStore, job_id: str, principal: Principal | None, if_none_match: str | None
 ) -> tuple[str, bool]:
-    peeked = store.peek(job_id)
+    peeked = store.peek(job_id, kind=DEFAULT_KIND)
     if peeked is None or not owner_visible(peeked[1], principal):
         raise JobNotFound(job_id)
     tag = f'"{job_id}.{peeked[0]}"'
@@ -278,9 +279,9 @@ def list_jobs(
     limit: int = 50,
     cursor: str | None = None,
 ) -> JobPage:
-    """A page of the jobs `principal` may see, newest first."""
+    """A page of the tuning jobs `principal` may see, newest first."""
     owner = None if principal is None or principal.admin else principal.name
-    return store.list(state=state, limit=limit, cursor=cursor, owner=owner)
+    return store.list(state=state, limit=limit, cursor=cursor, owner=owner, kind=DEFAULT_KIND)
 
 
 def cancel_job(store: JobStore, job_id: str, *, principal: Principal | None) -> Job:

@@ -8,6 +8,7 @@
 | `TUNER_ADMIN_KEYS` | empty | comma-separated `name:key` operator keys: they see every tenant's jobs |
 | `TUNER_MAX_ACTIVE_JOBS_PER_TENANT` | 20 | queued + running jobs one tenant may have; more -> 429 with Retry-After |
 | `TUNER_MAX_REQUEST_BYTES` | 1048576 | larger request bodies get 413 |
+| `TUNER_MAX_CALIBRATION_BYTES` | 16777216 | the limit of `POST /v1/calibrations` instead (its bodies carry recorded runs: ~0.5 MB per 8 s run) |
 | `TUNER_MAX_SIMULATIONS` | 100000 | per-job cap on `budget.max_simulations` |
 | `TUNER_MAX_WALL_S` | 3600 | per-job cap on `budget.max_wall_s` [s] |
 | `TUNER_BUDGET_POLICY` | `reject` | `reject`: an explicit budget above a cap is a 422 naming the field; `clamp`: lowered to the cap |
@@ -48,6 +49,7 @@ class Settings(BaseSettings):
     admin_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
     max_active_jobs_per_tenant: Annotated[int, Field(ge=1)] = 20
     max_request_bytes: Annotated[int, Field(ge=1024)] = 1_048_576
+    max_calibration_bytes: Annotated[int, Field(ge=1024)] = 16_777_216
     max_simulations: Annotated[int, Field(ge=1)] = 100_000
     max_wall_s: Annotated[float, Field(gt=0)] = 3600.0
     budget_policy: Literal["reject", "clamp"] = "reject"

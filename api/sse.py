@@ -125,6 +125,16 @@ class JobFeed:
                 self._publish(watch, job)
 
 
+def _job_document(job: Job) -> dict[str, Any]:
+    return job_status(job).model_dump(mode="json")
+
+
+def event_schema(status_model: str) -> dict[str, Any]:
+    """`EVENT_SCHEMA` with the events' documents of `status_model` (a components schema)."""
+    data = {**EVENT_SCHEMA["properties"]["data"], "contentSchema": {"$ref": f"#/components/schemas/{status_model}"}}
+    return {**EVENT_SCHEMA, "properties": {**EVENT_SCHEMA["properties"], "data": data}}
+
+
 async def job_events(
     request: Request,
     job: Job,
@@ -132,9 +142,13 @@ async def job_events(
     *,
     max_s: float,
     last_version: int | None = None,
+    render: Callable[[Job], dict[str, Any]] | None = None,
 ) -> AsyncIterator[bytes]:
     """The stream; ends after `done`, after `max_s` (clients reconnect with Last-Event-ID and
-    miss nothing), or when the client went away. Job snapshots come from `feed`."""
+    miss nothing), or when the client went away. Job snapshots come from `feed`; `render`
+    makes an event's document (default: the tuning job's `JobStatus`)."""
+    if render is None:
+        render = _job_document
     deadline = anyio.current_time() + max_s
     last_sent = anyio.current_time()
     retry: int | None = RETRY_MS  # sent once, with the first event
@@ -143,7 +157,7 @@ async def job_events(
         while True:
             changed = last_version is None or current.version > last_version
             # the document only when an event carries it
-            doc = job_status(current).model_dump(mode="json") if changed or current.finished else {}
+            doc = render(current) if changed or current.finished else {}
             if changed:
                 last_version = current.version
                 last_sent = anyio.current_time()
