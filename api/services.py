@@ -138,6 +138,29 @@ def etag_matches(if_none_match: str | None, tag: str) -> bool:
 
 # ---------------------------------------------------------------- submission
 
+_CALIBRATED_KEYS = ("from_calibration", "draws", "seed")
+
+
+def _calibrated_blocks_alone(spec: dict[str, Any]) -> dict[str, Any]:
+    """The normalised spec with every Monte-Carlo block that draws `from_calibration` cut to
+    that, `draws` and `seed`: normalising fills in the other ranges' defaults, which a block
+    drawing from a calibration refuses (`tuner.jobspec.MonteCarlo`), so the stored spec
+    would fail in the worker although the submitted one was valid."""
+
+    def alone(block: Any) -> Any:
+        if isinstance(block, dict) and block.get("from_calibration") is not None:
+            return {k: block[k] for k in _CALIBRATED_KEYS if k in block}
+        return block
+
+    out = dict(spec)
+    if "variations" in out:
+        out["variations"] = alone(out["variations"])
+    validation = out.get("validation")
+    if isinstance(validation, dict) and "monte_carlo" in validation:
+        out["validation"] = {**validation, "monte_carlo": alone(validation["monte_carlo"])}
+    return out
+
+
 
 def submit_job(
     store: JobStore,
@@ -158,7 +181,7 @@ def submit_job(
         except OverflowError as exc:  # e.g. duration_s / sample_time_s beyond float range
             raise InvalidInput("", f"a number is out of range: {exc}") from None
         spec = apply_caps(raw_spec, spec, settings)
-    spec = json_safe(spec)
+    spec = _calibrated_blocks_alone(json_safe(spec))
     owner = None if principal is None else principal.name
     if idempotency_key is not None and owner is not None:
         idempotency_key = f"{owner}\x1f{idempotency_key}"

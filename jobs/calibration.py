@@ -1,7 +1,9 @@
 """The runner of calibration jobs: `tuner.calibrate.run_calibration` in the job queue.
 
-A calibration job's spec is the calibration spec document (``runs`` and ``holdout`` as lists of
-run names, as the CLI's spec names its files); its inputs (`JobStore.inputs`, handed to the
+A calibration job's spec is ``{"calibration": <the calibration spec document>, "runs": {name:
+summary}}`` as `api.calibration_services` stores it (a bare calibration spec document works
+too); the spec's ``runs`` and ``holdout`` are lists of run names, as the CLI's spec names its
+files; its inputs (`JobStore.inputs`, handed to the
 runner as ``ctx.inputs``) are ``{"runs": {name: CSV text}}``. Progress is reported as
 ``simulations`` = replay evaluations so far (a Jacobian counts as one), ``best_objective`` =
 the best weighted RMS of the residuals so far, and the fit's ``phase``. A stop request
@@ -35,7 +37,8 @@ def run_calibration_job(spec: dict[str, Any], ctx: CalibrationContext) -> dict[s
     def progress(evaluations: int, best: float | None, **extra: Any) -> None:
         ctx.progress(int(evaluations), best, **extra)
 
+    doc = spec["calibration"] if isinstance(spec.get("calibration"), dict) else spec
     try:
-        return run_calibration(spec, runs, progress=progress, should_stop=ctx.should_stop)
+        return run_calibration(doc, runs, progress=progress, should_stop=ctx.should_stop)
     except Stopped as exc:
         raise JobStopped(str(exc)) from exc
