@@ -72,11 +72,14 @@ def code_flavour() -> str:
     return "casadi-vm" if cc is None else " ".join((Path(cc).name, CFLAGS[0], *arch_flags(), *CFLAGS[1:3]))
 
 
-def compile_library(name: str, functions: list[ca.Function], extra_flags: tuple[str, ...] = ()) -> Path | None:
+def compile_library(
+    name: str, functions: list[ca.Function], extra_flags: tuple[str, ...] = (), extra_source: str = ""
+) -> Path | None:
     """Generate C for `functions`, compile it once per machine (cached by a hash of the source
     and flags) and return the shared library's path; None when no compiler is available.
     `extra_flags` (e.g. `-ffp-contract=off`: no fused multiply-adds, the virtual machine's
-    rounding) are added to the flags and to the cache key."""
+    rounding) are added to the flags and to the cache key; `extra_source` is C appended to the
+    generated code (it may call the generated functions by name)."""
     cc = compiler()
     if cc is None:
         return None
@@ -86,7 +89,7 @@ def compile_library(name: str, functions: list[ca.Function], extra_flags: tuple[
         for f in functions:
             cg.add(f)
         cg.generate(tmp + os.sep)
-        source = Path(tmp, f"{name}.c").read_bytes()
+        source = Path(tmp, f"{name}.c").read_bytes() + extra_source.encode()
     digest = hashlib.sha256(source + " ".join(flags).encode() + str(ca.CasadiMeta.version()).encode()).hexdigest()[:20]
     directory = cache_dir()
     lib = directory / f"{name}-{digest}.so"

@@ -11,11 +11,13 @@ The loop is `step.mapaccum(N+1)` over the symbolic sample step of `tuner.steps`.
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -69,9 +71,9 @@ def time_loads(key: ModelKey, stages: NDArray[np.float64], p: NDArray[np.float64
     """The time-only load [N] at every stage time of `stages` (the `build_time_load` expression):
     compiled without fused multiply-adds (the virtual machine's values bit for bit), else the
     NumPy interpreter of the same instructions, else CasADi's map (~0.1 s)."""
-    native = _time_load_native(key, stages.size)
+    native = _time_load_native(key)
     if native is not None:
-        return native(stages.reshape(1, -1, order="F"), p)[0].reshape(stages.shape, order="F")
+        return native(stages, p)
     time_load = build_time_load(key)
     fast = evaluate_elementwise(time_load, [[stages], list(p)])
     if fast is not None:
@@ -79,17 +81,55 @@ def time_loads(key: ModelKey, stages: NDArray[np.float64], p: NDArray[np.float64
     return np.array(time_load.map(stages.size)(stages.reshape(1, -1, order="F"), p)).reshape(stages.shape, order="F")
 
 
+# A plain C loop over the compiled scalar `time_load` (one call per time, `p` passed once): a
+# CasADi `map` would copy `p` once per time first (a repmat of n x len(p) values).
+_TIME_LOAD_LOOP = r"""
+#define TL_MAX 64
+int time_loads_loop(const casadi_real* t, const casadi_real* p, casadi_real* out, long long n) {
+  const casadi_real* arg[TL_MAX]; casadi_real* res[TL_MAX]; casadi_int iw[TL_MAX]; casadi_real w[TL_MAX];
+  casadi_int sz_arg, sz_res, sz_iw, sz_w;
+  long long i;
+  if (time_load_work(&sz_arg, &sz_res, &sz_iw, &sz_w) || sz_arg > TL_MAX || sz_res > TL_MAX || sz_iw > TL_MAX || sz_w > TL_MAX) return 2;
+  for (i = 0; i < n; ++i) {
+    arg[0] = t + i;
+    arg[1] = p;
+    res[0] = out + i;
+    if (time_load(arg, res, iw, w, 0)) return 1;
+  }
+  return 0;
+}
+"""
+
+
+class _TimeLoadLoop:
+    """`time_loads_loop` of a compiled library through ctypes (the GIL is released while it runs)."""
+
+    def __init__(self, lib: Path) -> None:
+        self._dll = ctypes.CDLL(str(lib))
+        self._f = self._dll.time_loads_loop
+        self._f.restype = ctypes.c_int
+        self._f.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong]
+
+    def __call__(self, t: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.float64]:
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        p = np.ascontiguousarray(p, dtype=np.float64)
+        out = np.empty_like(t)
+        if self._f(t.ctypes.data, p.ctypes.data, out.ctypes.data, t.size) != 0:
+            raise RuntimeError("native call time_loads_loop failed")
+        return out
+
+
 @functools.lru_cache(maxsize=64)
-def _time_load_native(key: ModelKey, size: int) -> NativeFunction | None:
-    """The time load mapped over `size` times, compiled (cached on disk and in the index)."""
-    name, structure = "time_loads", f"{key.plant!r} {key.n_params} {size}"
+def _time_load_native(key: ModelKey) -> _TimeLoadLoop | None:
+    """The time load as a compiled loop over any number of times (cached on disk and in the index)."""
+    name, structure = "time_loads", f"{key.plant!r} {key.n_params} loop"
     lib = cached_library(name, structure)
     if lib is None:
-        lib = compile_library(name, [build_time_load(key).map("time_loads", "serial", size, [1], [])], ("-ffp-contract=off",))
+        lib = compile_library(name, [build_time_load(key)], ("-ffp-contract=off",), _TIME_LOAD_LOOP)
         if lib is None:
             return None
         record_library(name, structure, lib)
-    return NativeFunction(lib, ca.external("time_loads", str(lib)))
+    return _TimeLoadLoop(lib)
 
 
 @dataclass(frozen=True)
