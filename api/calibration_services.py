@@ -211,6 +211,11 @@ def pointer_in(doc: Any, path: str) -> str:
     return pointer
 
 
+def _names(spec: dict[str, Any], group: str) -> list[str]:
+    value = spec.get(group)
+    return [n for n in value if isinstance(n, str)] if isinstance(value, list) else []
+
+
 _INDEXED = re.compile(r"^(runs|holdout)\.(\d+)(?:\.(.*))?$")
 
 
@@ -218,13 +223,13 @@ def _located(exc: InvalidInput, inp: CalibrationInput) -> InvalidInput:
     """`exc` from the tuner, renamed to what the client sent (see the module docstring)."""
     field = exc.field or ""
     for group in RUN_GROUPS:  # a CSV error: its field is "<file>, row R, column C"
-        for name in sorted(inp.spec.get(group) or [], key=len, reverse=True):
-            if isinstance(name, str) and (field == name or field.startswith(name + ", ")):
+        for name in sorted(_names(inp.spec, group), key=len, reverse=True):
+            if field == name or field.startswith(name + ", "):
                 pointer = f"/{group}/{_escape(name)}" if inp.inline else None
                 return PointedInput(f"body.{group}.{name}", f"{field}: {exc.message}", pointer)
     m = _INDEXED.match(field)
     if m and inp.inline:  # runs.0 of the list we made -> the run's name in the mapping
-        names = inp.spec.get(m.group(1)) or []
+        names = _names(inp.spec, m.group(1))
         i = int(m.group(2))
         if i < len(names):
             name = names[i]

@@ -482,10 +482,29 @@ def _new_context(text: str, chosen: str | None) -> dict[str, Any]:
 
 @router.get("/new", response_class=HTMLResponse)
 def new_page(
-    request: Request, example: Annotated[str | None, Query(max_length=100)] = None
+    request: Request,
+    example: Annotated[str | None, Query(max_length=100)] = None,
+    calibration: Annotated[str | None, Query(max_length=200)] = None,
 ) -> Response:
-    principal_of(request)
+    """The spec editor, prefilled from an example, or (`?calibration=ID`) with a tuning job
+    over that calibration's result."""
+    principal = principal_of(request)
     ex = examples()
+    if calibration is not None:
+        from api import calibration_services
+        from api.dashboard.calibration_pages import tuning_spec_text
+
+        try:
+            job = calibration_services.get_calibration(
+                _store(request), calibration, principal=principal
+            )
+            result = calibration_services.require_result(job)
+        except NotFound:
+            return not_found(request, f"calibration {calibration} not found")
+        except TunerError as exc:
+            return render(request, "error.html", {"title": "No result", "message": str(exc)}, 409)
+        text = tuning_spec_text(result, calibration_services.calibration_status(job).name)
+        return render(request, "new.html", _new_context(text, None))
     chosen = example if example in ex else next(iter(ex), None)
     return render(request, "new.html", _new_context(ex.get(chosen or "", "{}\n"), chosen))
 

@@ -144,10 +144,11 @@
     var o = {
       height: 240,
       scales: { x: { time: false }, y: { distr: 3 } },
-      axes: [{ label: "simulations", size: 36 }, { label: "best rmse_deg (log)", size: 72 }],
+      axes: [{ label: el.dataset.xLabel || "simulations", size: 36 },
+             { label: el.dataset.yLabel || "best rmse_deg (log)", size: 72 }],
       series: [
-        { label: "simulations" },
-        { label: "best objective [deg]", stroke: COLORS[0], width: 2, points: { show: true, size: 5 },
+        { label: el.dataset.xLabel || "simulations" },
+        { label: el.dataset.yLabel ? "best" : "best objective [deg]", stroke: COLORS[0], width: 2, points: { show: true, size: 5 },
           paths: uPlot.paths.stepped({ align: 1 }) }
       ]
     };
@@ -212,10 +213,42 @@
     }
   }
 
+  /* a calibration page (/calibrations/{id}): its status documents (CalibrationStatus) */
+  function onCalibrationProgress(status) {
+    var page = document.getElementById("calibration");
+    if (!page || page.dataset.calibrationId !== status.id) return;
+    window.tunerProgressEvents = (window.tunerProgressEvents || 0) + 1;
+    var p = status.progress || {};
+    var state = document.getElementById("state");
+    if (state) { state.textContent = status.state; state.className = "state state-" + status.state; }
+    page.dataset.state = status.state;
+    setText("evaluations", String(p.evaluations || 0));
+    setText("best", fmt(p.best_weighted_rms));
+    setText("attempts", status.attempts + "/" + status.max_attempts);
+    setText("phase", p.phase ? " · " + p.phase : "");
+    if (status.cancel_requested) {
+      var btn = document.getElementById("cancel");
+      if (btn) btn.disabled = true;
+      setText("cancel-note", "cancel requested");
+    }
+    var chart = document.getElementById("history-chart");
+    if (chart && p.best_weighted_rms > 0) {
+      var pts = chart._points || (chart._points = []);
+      var last = pts[pts.length - 1];
+      if (!last || (p.evaluations >= last[0] && (last[0] !== p.evaluations || last[1] !== p.best_weighted_rms))) {
+        pts.push([p.evaluations, p.best_weighted_rms]);
+        drawHistory(chart);
+      }
+    }
+  }
+
   document.addEventListener("sse:progress", function (e) {
     var data = e.detail && e.detail.data;
     if (typeof data !== "string") return;
-    try { onProgress(JSON.parse(data)); } catch (err) { /* not a status document */ }
+    var status;
+    try { status = JSON.parse(data); } catch (err) { return; /* not a status document */ }
+    if (status && status.links && String(status.links.self).indexOf("/v1/calibrations/") === 0) onCalibrationProgress(status);
+    else onProgress(status);
   });
 
   /* scenario selector of the trajectory */
