@@ -53,7 +53,8 @@ async def read_calibration(request: Request) -> cal.CalibrationInput:
         parts = []
         for name, value in form.multi_items():
             if isinstance(value, UploadFile):
-                parts.append(cal.Part(name, value.filename, await value.read()))
+                content_type = value.headers.get("content-type")
+                parts.append(cal.Part(name, value.filename, await value.read(), content_type))
             else:
                 parts.append(cal.Part(name, None, value.encode("utf-8")))
     return cal.from_parts(parts)

@@ -37,7 +37,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from api.auth import Principal
-from api.bodies import parse_document
+from api.bodies import JSON_TYPES, YAML_TYPES, parse_document
 from api.problems import PointedInput
 from api.schemas import (
     CalibrationLinks,
@@ -124,6 +124,7 @@ class Part:
     name: str
     filename: str | None
     content: bytes
+    content_type: str | None = None
 
 
 def _text(part: Part, field: str) -> str:
@@ -141,9 +142,8 @@ def from_parts(parts: list[Part]) -> CalibrationInput:
     if len(specs) > 1:
         raise InvalidInput("body.spec", "more than one part named spec")
     spec_part = specs[0]
-    kind = "json" if (spec_part.filename or "").lower().endswith(".json") else "yaml"
-    try:  # YAML is a superset of JSON; a .json file gets JSON's messages
-        doc = parse_document(spec_part.content, kind)
+    try:
+        doc = parse_document(spec_part.content, _spec_syntax(spec_part))
     except InvalidInput as exc:
         raise InvalidInput("body.spec", exc.message) from None
     names: list[str] = []
@@ -160,6 +160,22 @@ def from_parts(parts: list[Part]) -> CalibrationInput:
             raise InvalidInput(f"body.{part.name}", f"a second file for run {name!r}")
         texts[name] = _text(part, f"body.runs.{name}")
     return CalibrationInput(doc, texts, inline=False, document=doc)
+
+
+def _spec_syntax(part: Part) -> str:
+    """JSON or YAML: by the part's content type, else its filename, else its first character
+    (YAML 1.1 would read JSON's `1e-06` as a string)."""
+    media = (part.content_type or "").split(";", 1)[0].strip().lower()
+    if media in JSON_TYPES:
+        return "json"
+    if media in YAML_TYPES:
+        return "yaml"
+    name = (part.filename or "").lower()
+    if name.endswith(".json"):
+        return "json"
+    if name.endswith((".yaml", ".yml")):
+        return "yaml"
+    return "json" if part.content.lstrip()[:1] in (b"{", b"[") else "yaml"
 
 
 def _run_of(part: Part, names: list[str]) -> str:

@@ -156,6 +156,7 @@ async def _invalid_input(request: Request, exc: Exception) -> ProblemResponse:
     error = field_error(field, exc.message)
     if isinstance(exc, PointedInput):
         error = FieldError(field=field, message=exc.message, pointer=exc.pointer)
+    log.debug("422 on %s %s: %s", request.method, request.url.path, exc)
     return problem_response(
         422,
         str(exc),
