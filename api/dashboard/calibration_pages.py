@@ -9,17 +9,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import Annotated, Any
+from urllib.parse import urlencode
 
 import yaml
-from fastapi import APIRouter, Form, Request
+from fastapi import APIRouter, Form, Query, Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from markupsafe import escape
 
 from api import calibration_services as cal
 from api.dashboard import views
-from api.dashboard.pages import _store, check_csrf, not_found, principal_of, render
+from api.dashboard.pages import PAGE_SIZE, _store, check_csrf, not_found, principal_of, render
+from api.problems import located
 from jobs.store import Job, JobState
-from models.errors import NotFound, TunerError
+from models.errors import InvalidInput, NotFound, TunerError
 
 router = APIRouter(include_in_schema=False)
 ACTIVE = {JobState.QUEUED, JobState.RUNNING}
@@ -118,6 +120,46 @@ def _context(job: Job) -> dict[str, Any]:
             "search": r.get("search") or {},
         }
     return ctx
+
+
+@router.get("/calibrations", response_class=HTMLResponse)
+def calibration_list(
+    request: Request,
+    state: Annotated[str | None, Query(max_length=20)] = None,
+    cursor: Annotated[str | None, Query(max_length=500)] = None,
+    limit: Annotated[int, Query(ge=1, le=200)] = PAGE_SIZE,
+) -> Response:
+    """The calibrations the key may see, newest first, by state, in pages."""
+    principal = principal_of(request)
+    try:
+        chosen = JobState(state) if state else None
+    except ValueError:
+        message = f"query.state: must be one of {', '.join(s.value for s in JobState)}"
+        return render(request, "error.html", {"title": "Bad request", "message": message}, 422)
+    try:
+        with located("query"):
+            items, next_cursor = cal.list_calibrations(
+                _store(request), principal=principal, state=chosen, limit=limit, cursor=cursor
+            )
+    except InvalidInput as exc:
+        return render(request, "error.html", {"title": "Bad request", "message": str(exc)}, 422)
+    except NotFound as exc:
+        return not_found(request, str(exc))
+    params = {"state": chosen.value} if chosen else {}
+    rows = [
+        {"c": cal.calibration_status(j), "created": views.fmt_time(j.created_at),
+         "wall": views.fmt_duration(views.wall_s(j))}
+        for j in items
+    ]  # fmt: skip
+    nxt = f"/calibrations?{urlencode({**params, 'cursor': next_cursor})}" if next_cursor else None
+    ctx = {
+        "rows": rows,
+        "state": chosen.value if chosen else "",
+        "states": [s.value for s in JobState],
+        "next_url": nxt,
+        "first_url": f"/calibrations?{urlencode(params)}" if cursor else None,
+    }
+    return render(request, "calibrations.html", ctx)
 
 
 @router.get("/calibrations/{calibration_id}", response_class=HTMLResponse)

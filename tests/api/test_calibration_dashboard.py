@@ -116,6 +116,13 @@ def test_finished_failed_and_cancelled_pages(client: TestClient, store: JobStore
     assert client.get("/new?calibration=nope").status_code == 404
     assert client.get(f"/new?calibration={failed.id}").status_code == 409
     assert client.get("/calibrations/nope").status_code == 404
+    listing = client.get("/calibrations").text
+    ids = re.findall(r'class="calibration-row" data-calibration-id="(\w+)" data-state="(\w+)"', listing)
+    assert ids == [(done.id, "succeeded"), (stopped.id, "cancelled"), (failed.id, "failed")]
+    assert done.id not in client.get("/").text  # the job list has tuning jobs only
+    only = client.get("/calibrations?state=failed").text
+    assert failed.id in only and done.id not in only
+    assert client.get("/calibrations?state=bogus").status_code == 422
     assert client.get(f"/jobs/{done.id}").status_code == 404  # a calibration is not a job page
 
 
@@ -127,7 +134,9 @@ def test_a_tenant_sees_only_its_own_calibration_pages(store: JobStore):
         client.post("/login", data={"api_key": "kb", "csrf_token": csrf(client)})
         assert client.get(f"/calibrations/{job.id}").status_code == 404
         assert client.get(f"/calibrations/{job.id}/calibrated.json").status_code == 404
+        assert job.id not in client.get("/calibrations").text
     with TestClient(app) as client:
         client.post("/login", data={"api_key": "ka", "csrf_token": csrf(client)})
         page = client.get(f"/calibrations/{job.id}", follow_redirects=False)
         assert page.status_code == 200 and 'data-calibration-id="' + job.id in page.text
+        assert job.id in client.get("/calibrations").text
