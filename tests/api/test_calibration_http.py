@@ -159,6 +159,9 @@ def test_yaml_and_multipart_bodies_and_cancel_while_queued(client: TestClient) -
     other = files[:1] + [("run", ("fit-a.csv", short_run("fit-b.csv", 150), "text/csv"))] + files[2:]
     assert client.post("/v1/calibrations", files=other,
                        headers={"Idempotency-Key": "up-1"}).status_code == 409  # fmt: skip
+    for path in ("", "/result", "/plot.png", "/events"):  # not a tuning job
+        assert client.get(f"/v1/jobs/{up['id']}{path}").status_code == 404
+    assert client.post(f"/v1/jobs/{up['id']}/cancel").status_code == 404
     r = client.post(up["links"]["cancel"])
     assert r.status_code == 200 and r.json()["state"] == "cancelled"
     assert client.get(up["links"]["result"]).status_code == 409
