@@ -67,7 +67,11 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=cmd_serve)
 
     p = subparsers.add_parser(
-        "submit", help="submit a tuning job (JSON or YAML spec); prints its id"
+        "submit",
+        help="submit a tuning job or a calibration (JSON or YAML spec); prints its id",
+        description="Submit a tuning job spec to POST /v1/jobs, or a calibration spec (one "
+        "with runs and parameters, as `tuner calibrate` reads it) with its run files to POST "
+        "/v1/calibrations. `status` and `result` take the id of either.",
     )
     p.add_argument("spec_file", metavar="SPEC_FILE", type=Path)
     p.add_argument("--wait", action="store_true", help="follow the job's progress until it ends")
@@ -75,12 +79,14 @@ def register(subparsers: Any) -> None:
     _add_client_options(p)
     p.set_defaults(func=cmd_submit)
 
-    p = subparsers.add_parser("status", help="print a job's status (JSON)")
+    p = subparsers.add_parser("status", help="print a job's (or calibration's) status (JSON)")
     p.add_argument("job_id", metavar="ID")
     _add_client_options(p)
     p.set_defaults(func=cmd_status)
 
-    p = subparsers.add_parser("result", help="fetch a job's gain set")
+    p = subparsers.add_parser(
+        "result", help="fetch a job's gain set (or a calibration's calibration/v1 result)"
+    )
     p.add_argument("job_id", metavar="ID")
     p.add_argument("-o", "--output", type=Path, default=None, help="write here (default stdout)")
     _add_client_options(p)
@@ -139,8 +145,45 @@ def _client(args: argparse.Namespace) -> ApiClient:
     return ApiClient(args.url or default_url(), api_key=args.api_key)
 
 
+def is_calibration(spec: dict[str, Any]) -> bool:
+    """A calibration spec names runs and parameters (a tuning job spec has neither field)."""
+    return "runs" in spec and "parameters" in spec
+
+
+def calibration_upload(path: Path) -> tuple[dict[str, Any], dict[str, str]]:
+    """(spec, {run name: CSV text}) of a calibration spec file, as the server takes them: run
+    files read relative to the spec's folder, a `base` scenario file inlined (the service reads
+    no files)."""
+    from models.scenario import PRESET_NAMES
+    from tuner.calibrate import SCHEMA, read_spec_file
+
+    doc, texts, folder = read_spec_file(path)
+    base = doc.get("base")
+    if isinstance(base, str) and base not in PRESET_NAMES:
+        file = Path(base) if Path(base).is_absolute() else folder / base
+        if not file.exists():
+            raise InvalidInput("base", f"neither a preset ({', '.join(PRESET_NAMES)}) nor a file: {base}")
+        scenario = read_document(file)
+        if isinstance(scenario, dict) and scenario.get("schema") == SCHEMA:
+            scenario = scenario.get("scenario")
+        doc = {**doc, "base": scenario}
+    return doc, texts
+
+
 def progress_line(status: dict[str, Any]) -> str:
     progress = status.get("progress") or {}
+    if "evaluations" in progress:  # a calibration
+        parts = [f"calibration {status.get('id')}: {status.get('state')}",
+                 f"evaluations={progress.get('evaluations')}"]  # fmt: skip
+        best = progress.get("best_weighted_rms")
+        if isinstance(best, int | float):
+            parts.append(f"best_weighted_rms={best:.5g}")
+        if progress.get("phase"):
+            parts.append(str(progress["phase"]))
+        parts.append(f"attempt {status.get('attempts')}/{status.get('max_attempts')}")
+        if status.get("error"):
+            parts.append(f"error: {status['error']}")
+        return "  ".join(parts)
     parts = [f"job {status.get('id')}: {status.get('state')}"]
     sims = progress.get("simulations")
     if sims is not None:
@@ -155,10 +198,10 @@ def progress_line(status: dict[str, Any]) -> str:
     return "  ".join(parts)
 
 
-def _follow(client: ApiClient, job_id: str) -> dict[str, Any]:
+def _follow(client: ApiClient, job_id: str, collection: str = "jobs") -> dict[str, Any]:
     """Print a progress line per `progress` event; return the final status."""
     final: dict[str, Any] = {}
-    for event in client.events(job_id):
+    for event in client.events(job_id, collection=collection):
         if not isinstance(event.data, dict):
             continue
         if event.event == "progress":
@@ -183,14 +226,20 @@ def _run_client(func: Any) -> int:
 def cmd_submit(args: argparse.Namespace) -> int:
     def run() -> int:
         spec = _read_spec(args.spec_file)
+        calibration = is_calibration(spec)
         with _client(args) as client:
-            status = client.submit(spec, idempotency_key=args.idempotency_key)
+            if calibration:
+                doc, runs = calibration_upload(args.spec_file)
+                status = client.submit_calibration(doc, runs, idempotency_key=args.idempotency_key)
+            else:
+                status = client.submit(spec, idempotency_key=args.idempotency_key)
             print(status["id"], flush=True)
             if not args.wait:
                 return EXIT_OK
-            final = _follow(client, status["id"])
+            final = _follow(client, status["id"], "calibrations" if calibration else "jobs")
         state = final.get("state")
-        print(f"job {status['id']} {state}", file=sys.stderr)
+        what = "calibration" if calibration else "job"
+        print(f"{what} {status['id']} {state}", file=sys.stderr)
         return EXIT_OK if state == "succeeded" else EXIT_FAILED
 
     return _run_client(run)

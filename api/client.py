@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import posixpath
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -108,17 +109,49 @@ class ApiClient:
         if response.status_code >= 500:
             raise ServerError(describe_problem(response))
 
+    def submit_calibration(
+        self,
+        spec: dict[str, Any],
+        runs: dict[str, str],
+        idempotency_key: str | None = None,
+    ) -> dict[str, Any]:
+        """POST /v1/calibrations as multipart: the spec (JSON) and one part per run, named
+        after it (`runs`: CSV text by the run's name in the spec)."""
+        headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
+        files: list[tuple[str, tuple[str | None, bytes, str]]] = [
+            ("spec", ("spec.json", json.dumps(spec).encode(), "application/json"))
+        ]
+        for name, text in runs.items():
+            files.append((name, (posixpath.basename(name) or name, text.encode(), "text/csv")))
+        body: dict[str, Any] = self._request(
+            "POST", "/v1/calibrations", files=files, headers=headers
+        ).json()
+        return body
+
+    def _either(self, job_id: str, suffix: str = "") -> httpx.Response:
+        """GET a tuning job's resource, else (404) the calibration's of that id."""
+        try:
+            response = self._http.get(f"/v1/jobs/{job_id}{suffix}")
+            if response.status_code == 404:
+                response = self._http.get(f"/v1/calibrations/{job_id}{suffix}")
+        except httpx.HTTPError as exc:
+            raise ServerError(f"cannot reach {self.url}: {exc}") from exc
+        self._check(response)
+        return response
+
     def submit(self, spec: dict[str, Any], idempotency_key: str | None = None) -> dict[str, Any]:
         headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
         body: dict[str, Any] = self._request("POST", "/v1/jobs", json=spec, headers=headers).json()
         return body
 
     def status(self, job_id: str) -> dict[str, Any]:
-        body: dict[str, Any] = self._request("GET", f"/v1/jobs/{job_id}").json()
+        """The status of a tuning job, or of a calibration of that id."""
+        body: dict[str, Any] = self._either(job_id).json()
         return body
 
     def result(self, job_id: str) -> dict[str, Any]:
-        body: dict[str, Any] = self._request("GET", f"/v1/jobs/{job_id}/result").json()
+        """A tuning job's gain set, or a calibration's calibration/v1 document."""
+        body: dict[str, Any] = self._either(job_id, "/result").json()
         return body
 
     def cancel(self, job_id: str) -> dict[str, Any]:
@@ -140,9 +173,11 @@ class ApiClient:
                 raise ServerError(f"{self.url} did not become healthy within {timeout:.0f} s")
             time.sleep(0.1)
 
-    def events(self, job_id: str, reconnects: int = 5) -> Iterator[Event]:
-        """Follow /v1/jobs/{id}/events until the `done` event (reconnecting with Last-Event-ID
-        if the stream breaks)."""
+    def events(
+        self, job_id: str, reconnects: int = 5, collection: str = "jobs"
+    ) -> Iterator[Event]:
+        """Follow /v1/jobs/{id}/events (`collection` "calibrations": /v1/calibrations/...)
+        until the `done` event (reconnecting with Last-Event-ID if the stream breaks)."""
         last_id: str | None = None
         failures = 0
         while True:
@@ -152,7 +187,7 @@ class ApiClient:
             try:
                 with self._http.stream(
                     "GET",
-                    f"/v1/jobs/{job_id}/events",
+                    f"/v1/{collection}/{job_id}/events",
                     headers=headers,
                     timeout=httpx.Timeout(30.0, read=60.0),
                 ) as response:
