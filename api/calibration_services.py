@@ -45,7 +45,7 @@ from api.schemas import (
     CalibrationStatus,
     RunSummary,
 )
-from api.services import _error_text, _ts, json_safe, owner_visible
+from api.services import error_text, json_safe, owner_visible, timestamp
 from api.settings import Settings
 from jobs.store import CALIBRATION_KIND, Job, JobPage, JobState, JobStore
 from models.errors import Conflict, InvalidInput, NotFound
@@ -394,14 +394,14 @@ def calibration_status(job: Job) -> CalibrationStatus:
                 }
             )
         ),
-        error=_error_text(job.error),
+        error=error_text(job.error),
         base=base if isinstance(base, str) else None,
         parameters=[str(p) for p in (cal.get("parameters") or {})],
         runs={str(n): RunSummary.model_validate(r) for n, r in runs.items()},
-        created_at=_ts(job.created_at) or datetime.now(UTC),
-        started_at=_ts(job.started_at),
-        finished_at=_ts(job.finished_at),
-        updated_at=_ts(job.updated_at),
+        created_at=timestamp(job.created_at) or datetime.now(UTC),
+        started_at=timestamp(job.started_at),
+        finished_at=timestamp(job.finished_at),
+        updated_at=timestamp(job.updated_at),
         version=int(job.version),
         links=calibration_links(str(job.id)),
     )
@@ -418,7 +418,7 @@ def require_result(job: Job) -> dict[str, Any]:
         result: dict[str, Any] = json_safe(dict(job.result))
         return result
     if state is JobState.FAILED:
-        raise Conflict(f"calibration {job.id} failed, it has no result: {_error_text(job.error)}")
+        raise Conflict(f"calibration {job.id} failed, it has no result: {error_text(job.error)}")
     if state is JobState.CANCELLED:
         raise Conflict(f"calibration {job.id} was cancelled, it has no result")
     raise Conflict(f"calibration {job.id} is {state.value}; its result is not ready yet")

@@ -53,7 +53,7 @@ def json_safe(value: Any) -> Any:
     return value
 
 
-def _ts(value: Any) -> datetime | None:
+def timestamp(value: Any) -> datetime | None:
     if value is None:
         return None
     if isinstance(value, datetime):
@@ -66,7 +66,7 @@ def _ts(value: Any) -> datetime | None:
     raise TypeError(f"not a timestamp: {value!r}")
 
 
-def _error_text(error: Any) -> str | None:
+def error_text(error: Any) -> str | None:
     if error is None or isinstance(error, str):
         return error
     if isinstance(error, dict):
@@ -106,12 +106,12 @@ def job_status(job: Job) -> JobStatus:
         max_attempts=int(job.max_attempts),
         cancel_requested=bool(job.cancel_requested),
         progress=JobProgress.model_validate(progress),
-        error=_error_text(job.error),
+        error=error_text(job.error),
         budget=json_safe(budget) if isinstance(budget, dict) else None,
-        created_at=_ts(job.created_at) or datetime.now(UTC),
-        started_at=_ts(job.started_at),
-        finished_at=_ts(job.finished_at),
-        updated_at=_ts(job.updated_at),
+        created_at=timestamp(job.created_at) or datetime.now(UTC),
+        started_at=timestamp(job.started_at),
+        finished_at=timestamp(job.finished_at),
+        updated_at=timestamp(job.updated_at),
         version=int(job.version),
         links=job_links(str(job.id)),
     )
@@ -333,7 +333,7 @@ def require_result(job: Job) -> dict[str, Any]:
     if state is JobState.SUCCEEDED and job.result is not None:
         return dict(job.result)
     if state is JobState.FAILED:
-        raise Conflict(f"job {job.id} failed, it has no result: {_error_text(job.error)}")
+        raise Conflict(f"job {job.id} failed, it has no result: {error_text(job.error)}")
     if state is JobState.CANCELLED:
         raise Conflict(f"job {job.id} was cancelled, it has no result")
     raise Conflict(f"job {job.id} is {state.value}; its result is not ready yet")
