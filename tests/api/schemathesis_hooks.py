@@ -9,6 +9,8 @@ of the documented cross-field rules (`api.openapi.CROSS_FIELD_RULES`, in the Ope
 from __future__ import annotations
 
 import json
+import re
+from collections import Counter
 from typing import Any
 
 import schemathesis
@@ -44,3 +46,88 @@ def filter_failure(ctx: Any, failure: Any, case: Any, response: Any) -> bool:
         return True
     accepted_reasons.append(reason)
     return False
+
+
+# ---------------------------------------------------------------- the coverage phase's repeats
+
+CONTROLLER_FIELDS = frozenset({"controller", "bounds", "fixed", "warm_start", "gains"})
+"""Top-level body fields whose schema differs between the per-controller variants (the `oneOf`
+of JobSpec and SimulateRequest); every other field has the same schema in every variant."""
+
+FULL_MEDIA_TYPES = frozenset({None, "application/json", "multipart/form-data"})
+"""Media types whose coverage cases are all sent. The YAML types (`application/yaml` and its two
+aliases, one parser: `api.bodies.YAML_TYPES`) carry the same documents; each gets one case per
+coverage scenario and generation mode (about 30 per operation), as long as the server parses
+YAML in pure Python (~13 ms a 2.5 KB body here: 54 000 of the 72 000 coverage cases of
+POST /v1/jobs are YAML, ~8 min of the in-process run)."""
+
+_VARIANT = re.compile(r"^/oneOf/\d+")
+_TOP_FIELD = re.compile(r"^/oneOf/\d+/properties/([^/]+)")
+_DESCRIBED_FIELD = re.compile(r"^Object with valid '([^']+)' value")
+
+
+class CoverageRepeats:
+    """A `filter_case` hook (register it on one schema: `schema.hook("filter_case")(CoverageRepeats())`) that
+    sends each distinct coverage case of a document body once. Two repeats are dropped:
+
+    - the same mutation of a controller-independent field (a scenario, `variations`,
+      `validation`, `budget`, ...) under each per-controller variant of JobSpec (4 variants) and
+      SimulateRequest (5): it is sent in the first variant that generates it; mutations of the
+      controller-dependent fields (`CONTROLLER_FIELDS`) are sent in every variant;
+    - the same document again under another media type than JSON (`FULL_MEDIA_TYPES`).
+
+    Counts what the coverage phase generated and what it sent, per operation and media type.
+    Other phases are not touched."""
+
+    def __init__(self) -> None:
+        self.seen: set[tuple[Any, ...]] = set()
+        self.generated: Counter[tuple[str, str | None]] = Counter()
+        self.sent: Counter[tuple[str, str | None]] = Counter()
+
+    def _mutated_field(self, location: str, description: str) -> str | None:
+        if m := _TOP_FIELD.match(location):
+            return m.group(1)
+        if location == "" and (m := _DESCRIBED_FIELD.match(description)):
+            return m.group(1)
+        return None
+
+    def key(self, case: Any) -> tuple[Any, ...]:
+        data = case.meta.phase.data
+        location, description = data.location or "", data.description
+        body = case.body
+        field = self._mutated_field(location, description)
+        variant_free = field is not None and field not in CONTROLLER_FIELDS
+        if variant_free and isinstance(body, dict):
+            body = {k: v for k, v in body.items() if k not in CONTROLLER_FIELDS}
+            location = _VARIANT.sub("", location)
+        else:  # sent in every variant: the key keeps the variant
+            variant_free = False
+        return (
+            case.operation.label,
+            case.media_type if case.media_type in FULL_MEDIA_TYPES else "document",
+            location,
+            description,
+            str(data.scenario),
+            case.meta.generation.mode.value,
+            case.method,
+            json.dumps(body, sort_keys=True, default=repr) if variant_free else id(case),
+        )
+
+    def __call__(self, ctx: Any, case: Any) -> bool:
+        meta = getattr(case, "meta", None)
+        if meta is None or meta.phase.name.value != "coverage":
+            return True
+        where = (case.operation.label, case.media_type)
+        self.generated[where] += 1
+        if case.media_type not in FULL_MEDIA_TYPES:
+            sample = ("sample", *where, str(meta.phase.data.scenario), meta.generation.mode.value)
+            if sample in self.seen:
+                return False
+            self.seen.add(sample)
+        else:
+            key = self.key(case)
+            if key in self.seen:
+                return False
+            self.seen.add(key)
+        self.sent[where] += 1
+        return True

@@ -2,19 +2,34 @@
 it: every check (server errors, status codes, content types, headers, response schemas,
 negative data rejected, positive data accepted, Allow headers, missing required headers, auth,
 use after free, resource availability, ...) over every phase (examples, coverage, fuzzing,
-stateful: links from POST /v1/jobs to its result, plot, events and cancel), in process through
-schemathesis' engine on the ASGI app. Any failure fails the test, not only 5xx.
+stateful: links from POST /v1/jobs and POST /v1/calibrations to their status, result, plot,
+events and cancel) of every operation, in process through schemathesis' engine on the ASGI app.
+Any failure fails the test, not only 5xx.
 
-The store is a real SQLite database seeded with jobs in every state; their ids are the
-`job_id` examples, so the examples and coverage phases hit existing jobs too. The only 422s
-accepted for schema-valid bodies are the documented cross-field rules
+The store is a real SQLite database seeded with tuning jobs and calibrations in every state
+(a real calibration run to success by a real worker); their ids are the `job_id` and
+`calibration_id` examples, so the examples and coverage phases hit existing ones too. The only
+422s accepted for schema-valid bodies are the documented cross-field rules
 (tests/api/schemathesis_hooks.py). Event streams are short (`sse_max_s`), so they are tested
-too."""
+too.
+
+The coverage phase runs on every operation. Its cases of the document bodies are sent once
+each (`schemathesis_hooks.CoverageRepeats`): POST /v1/jobs generates ~72 000 (4 media types x
+4 per-controller variants of JobSpec, each holding 6 scenario documents), POST /v1/simulate
+~3 800; the same mutation of a controller-independent field is sent in one variant, the YAML
+types get a sample (the live run, `python -m tests.api.live_schemathesis`, sends them all).
+Simulations run on CasADi's virtual machine (`TUNER_NO_COMPILE=1`): each new scenario structure
+(delay, friction, dead band, loads, sample count...) is a new model, ~0.3 s to build there
+against ~3 s to compile; the contract does not depend on how the rollout is executed."""
 
 from __future__ import annotations
 
+import importlib
+import os
 import shutil
 import tempfile
+import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,37 +39,103 @@ import schemathesis
 from schemathesis.checks import CHECKS
 from schemathesis.engine import Status, events, from_schema
 
+from api import calibration_services as cal
 from api import create_app
-from jobs.store import JobStore, open_store
+from jobs.store import JobState, JobStore, open_store
+from jobs.worker import Worker
 from tests.api import schemathesis_hooks
 from tests.api.conftest import gainset_doc, make_settings
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 MAX_EXAMPLES = 10  # per operation and phase
 SIMULATE_EXAMPLES = 5  # each new scenario structure builds a model
 SEED = 20261216
+RECORDINGS = Path(__file__).resolve().parents[2] / "examples" / "recordings"
+DOCUMENT_OPERATIONS = ("POST /v1/jobs", "POST /v1/simulate", "POST /v1/calibrations")
 
 
-def _seed(store: JobStore) -> list[str]:
-    """Jobs in every state: succeeded, failed, running, queued, cancelled."""
-    ids = []
-    for i in range(5):
-        job, _ = store.submit({"seeded": i})
-        ids.append(job.id)
-    for i in range(3):  # claims the three oldest
+def _first_rows(name: str, rows: int = 300) -> str:
+    lines = (RECORDINGS / name).read_text().splitlines()
+    return "\n".join(lines[: rows + 1]) + "\n"
+
+
+CALIBRATION = {
+    "name": "seeded", "base": "paper-30m",
+    "runs": {"fit-a.csv": _first_rows("fit-a.csv")},
+    "holdout": {"holdout.csv": _first_rows("holdout.csv")},
+    "parameters": {"truth_factors.bulk_modulus": {"low": 0.4, "high": 2.0},
+                   "truth_factors.viscous_damping": {"low": 0.5, "high": 2.0}},
+    "starts": 1, "max_evaluations": 20,
+}  # fmt: skip
+"""A calibration that runs in about a second: 2 parameters, one start, 300-sample runs."""
+
+
+def _seed(store: JobStore) -> dict[str, list[str]]:
+    """Tuning jobs and calibrations in every state (succeeded, failed, running, queued,
+    cancelled), the ids of each kind in that order. The calibration that succeeds is run by a
+    real worker, so its result and fit plot exist. Jobs of both kinds share one queue and
+    `claim` takes the oldest queued one: each is claimed right after it is submitted."""
+    settings = make_settings()
+
+    def tuning() -> str:
+        return store.submit({"seeded": len(ids["job_id"])})[0].id
+
+    def calibration() -> str:
+        checked = cal.check_calibration(cal.from_document(CALIBRATION))
+        return cal.submit_calibration(store, settings, checked, None)[0].id
+
+    def claim(job_id: str) -> str:
         claimed = store.claim("schemathesis", 3600.0)
-        assert claimed is not None and claimed.lease_token is not None
-        if i == 0:
-            store.complete(claimed.id, claimed.lease_token, gainset_doc())
-        elif i == 1:
-            store.fail(claimed.id, claimed.lease_token, "RuntimeError: seeded failure")
-    store.request_cancel(ids[4])
+        assert claimed is not None and claimed.id == job_id and claimed.lease_token is not None
+        return claimed.lease_token
+
+    ids: dict[str, list[str]] = {"job_id": [], "calibration_id": []}
+    for kind, submit in (("job_id", tuning), ("calibration_id", calibration)):
+        done = submit()
+        if kind == "calibration_id":
+            assert Worker(store, heartbeat_s=0.1, poll_s=0.05, lease_s=30.0).run_once()
+            assert store.get(done).state is JobState.SUCCEEDED, store.get(done).error
+        else:
+            store.complete(done, claim(done), gainset_doc())
+        failed = submit()
+        store.fail(failed, claim(failed), "RuntimeError: seeded failure")
+        running = submit()
+        claim(running)
+        ids[kind] += [done, failed, running]
+    for kind, submit in (("job_id", tuning), ("calibration_id", calibration)):
+        queued, cancelled = submit(), submit()
+        store.request_cancel(cancelled)
+        ids[kind] += [queued, cancelled]
     return ids
 
 
 @pytest.fixture(scope="module")
-def seeded() -> Iterator[tuple[JobStore, list[str]]]:
+def virtual_machine() -> Iterator[None]:
+    """`TUNER_NO_COMPILE=1` for this module; the models it builds are dropped afterwards (the
+    in-process caches do not know how a model runs: later tests reload native code)."""
+    from tuner import compile as compile_mod
+    from tuner import rollout
+
+    simulate_mod = importlib.import_module("tuner.simulate")  # `tuner.simulate` is a function
+
+    compile_mod.model_fingerprint()  # cached with the compiler the rest of the session uses
+    old = os.environ.get("TUNER_NO_COMPILE")
+    os.environ["TUNER_NO_COMPILE"] = "1"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("TUNER_NO_COMPILE", None)
+        else:
+            os.environ["TUNER_NO_COMPILE"] = old
+        rollout.compiled.cache_clear()
+        rollout._time_load_native.cache_clear()
+        simulate_mod._PREPARED.clear()
+
+
+@pytest.fixture(scope="module")
+def seeded(virtual_machine: None) -> Iterator[tuple[JobStore, dict[str, list[str]]]]:
     tmp = Path(tempfile.mkdtemp(prefix="tuner-schemathesis-"))
     store = open_store(f"sqlite:///{tmp / 'jobs.db'}")
     try:
@@ -64,19 +145,35 @@ def seeded() -> Iterator[tuple[JobStore, list[str]]]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _with_job_examples(doc: dict[str, Any], ids: list[str]) -> None:
-    """The seeded job ids as examples of every `job_id` path parameter."""
+def _with_id_examples(doc: dict[str, Any], ids: dict[str, list[str]]) -> None:
+    """The seeded ids as examples of every `job_id` / `calibration_id` path parameter."""
     for item in doc["paths"].values():
         for operation in item.values():
             for param in operation.get("parameters", []):
-                if param.get("name") == "job_id" and param.get("in") == "path":
-                    param["examples"] = {f"job{i}": {"value": v} for i, v in enumerate(ids)}
+                values = ids.get(param.get("name"))
+                if values is not None and param.get("in") == "path":
+                    stem = param["name"].removesuffix("_id")
+                    param["examples"] = {f"{stem}{i}": {"value": v} for i, v in enumerate(values)}
 
 
-def test_every_check_every_phase(seeded: tuple[JobStore, list[str]]) -> None:
+def _failure_text(event: events.ScenarioFinished) -> list[str]:
+    out = []
+    for checks in event.recorder.checks.values():
+        for check in checks:
+            if check.failure_info is not None:
+                out.append(
+                    f"{event.phase.value} {event.label}: {check.name}: "
+                    f"{check.failure_info.failure.title} "
+                    f"({check.failure_info.failure.message[:300]})\n"
+                    f"{check.failure_info.code_sample[:1500]}"
+                )
+    return out
+
+
+def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) -> None:
     store, ids = seeded
     app = create_app(make_settings(sse_poll_s=0.01, sse_max_s=0.05), store=store)
-    _with_job_examples(app.openapi(), ids)
+    _with_id_examples(app.openapi(), ids)
     paths = set(app.openapi()["paths"])
     not_ours = sorted(p for p in paths if not (p.startswith("/v1/") or p in {
         "/healthz", "/readyz", "/metrics"}))  # fmt: skip
@@ -91,41 +188,59 @@ def test_every_check_every_phase(seeded: tuple[JobStore, list[str]]) -> None:
             "generation": {"max-examples": MAX_EXAMPLES, "mode": "all"},
             "operations": [
                 {"include-path": "/v1/simulate", "generation": {"max-examples": SIMULATE_EXAMPLES}},
-                # the coverage phase of the two document bodies (thousands of boundary cases of
-                # JobSpec / SimulateRequest, minutes here) runs in the live acceptance run,
-                # `python -m tests.api.live_schemathesis`; their other phases run here
-                {"include-path": "/v1/simulate", "phases": {"coverage": {"enabled": False}}},
-                {"include-name": "POST /v1/jobs", "phases": {"coverage": {"enabled": False}}},
             ],
         }
     )
     schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
+    repeats = schemathesis_hooks.CoverageRepeats()
+    schema.hook("filter_case")(repeats)
     schemathesis_hooks.accepted_reasons.clear()
     failures: list[str] = []
     errors: list[str] = []
     tested: dict[str, set[str]] = {}
+    cases: Counter[str] = Counter()
+    seconds: Counter[str] = Counter()
+    coverage_cases: Counter[str] = Counter()
+    coverage_s: Counter[str] = Counter()
+    started = time.monotonic()
     for event in from_schema(schema).execute():
-        if isinstance(event, events.ScenarioFinished):
+        if isinstance(event, events.PhaseStarted):
+            started = time.monotonic()
+        elif isinstance(event, events.PhaseFinished):
+            seconds[event.phase.name.value] += time.monotonic() - started
+        elif isinstance(event, events.ScenarioFinished):
+            phase = event.phase.value
+            cases[phase] += len(event.recorder.cases)
+            if phase == "coverage":
+                coverage_cases[event.label or ""] += len(event.recorder.cases)
+                coverage_s[event.label or ""] += event.elapsed_time
             if event.status is not Status.SKIP:
-                tested.setdefault(event.phase.value, set()).add(event.label or "")
+                tested.setdefault(phase, set()).add(event.label or "")
             if event.status in (Status.FAILURE, Status.ERROR):
-                for checks in event.recorder.checks.values():
-                    for check in checks:
-                        if check.failure_info is not None:
-                            failures.append(
-                                f"{event.phase.value} {event.label}: {check.name}: "
-                                f"{check.failure_info.failure.title} "
-                                f"({check.failure_info.failure.message[:300]})\n"
-                                f"{check.failure_info.code_sample[:1500]}"
-                            )
+                failures += _failure_text(event)
                 if event.status is Status.ERROR:
-                    errors.append(f"{event.phase.value} {event.label}: error")
+                    errors.append(f"{phase} {event.label}: error")
         elif isinstance(event, events.NonFatalError | events.FatalError):
             errors.append(str(getattr(event, "info", event))[:500])
+    lines = [f"{phase}: {cases[phase]} cases, {seconds[phase]:.1f} s" for phase in seconds]
+    for label in DOCUMENT_OPERATIONS:
+        generated = sum(n for (op, _), n in repeats.generated.items() if op == label)
+        lines.append(
+            f"coverage {label}: {coverage_cases[label]} cases sent of {generated} generated, "
+            f"{coverage_s[label]:.1f} s"
+        )
+    summary = "\n".join(lines)
+    print(summary)
     assert not errors, "\n".join(errors)
     assert not failures, "\n".join(sorted(set(failures)))
     operations = {f"{m.upper()} {p}" for p, item in app.openapi()["paths"].items() for m in item}
-    documents = {"POST /v1/jobs", "POST /v1/simulate"}
-    assert tested.get("fuzzing", set()) >= operations, operations - tested.get("fuzzing", set())
-    assert tested.get("coverage", set()) >= operations - documents, tested.get("coverage")
+    for phase in ("coverage", "fuzzing"):
+        missing = operations - tested.get(phase, set())
+        assert not missing, (phase, missing)
     assert "stateful" in tested, tested
+    # every media type of every document body reached the server in the coverage phase
+    for path, item in app.openapi()["paths"].items():
+        for method, operation in item.items():
+            label = f"{method.upper()} {path}"
+            for media in operation.get("requestBody", {}).get("content", {}):
+                assert repeats.sent[(label, media)] > 0, (label, media, summary)
