@@ -2,11 +2,14 @@
 
     .venv/bin/python -m tests.api.live_schemathesis [--max-examples 100] [--seed 1] [--workers 0]
 
-Starts `tuner serve --workers 0` on a temporary SQLite database, runs one small tuning job to
-success with `tuner worker --once` (so `/result` and `/plot.png` have a real gain set to serve),
-then runs the stock schemathesis CLI with every check and phase, event streams excluded, the
-cross-field hook (`tests/api/schemathesis_hooks.py`), and that job's id as the `job_id` value
-(stateful links still follow the ids POST /v1/jobs returns). Exits with schemathesis' code."""
+Starts `tuner serve --workers 0` on a temporary SQLite database, runs one small tuning job and
+one small calibration to success with `tuner worker --once` (so `/result` and `/plot.png` of
+both have a real result to serve), then runs the stock schemathesis CLI with every check and
+phase, event streams excluded, the cross-field hook (`tests/api/schemathesis_hooks.py`), and
+their ids as the `job_id` and `calibration_id` values (stateful links still follow the ids
+POST /v1/jobs and POST /v1/calibrations return). Every coverage case is sent (the in-process
+test, tests/api/test_schemathesis.py, sends each distinct one once). Exits with schemathesis'
+code."""
 
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ import httpx
 
 from tests.api.conftest import free_port
 from tests.api.test_e2e import tuner_command
+from tests.api.test_schemathesis import CALIBRATION
 
 SMALL_JOB = {"name": "seed", "scenarios": ["paper-ideal"], "budget": {"max_simulations": 40}}
 
@@ -59,11 +63,17 @@ def main() -> int:
                     return 1
                 time.sleep(0.3)
             job = httpx.post(f"{url}/v1/jobs", json=SMALL_JOB, timeout=30).json()
-            subprocess.run(tuner_command() + ["worker", "--once"], env=env, check=True, timeout=600)
-            state = httpx.get(f"{url}/v1/jobs/{job['id']}", timeout=30).json()["state"]
-            assert state == "succeeded", state
+            calibration = httpx.post(f"{url}/v1/calibrations", json=CALIBRATION, timeout=30).json()
+            for _ in range(2):  # the oldest queued job first: the tuning job, the calibration
+                worker = tuner_command() + ["worker", "--once"]
+                subprocess.run(worker, env=env, check=True, timeout=600)
+            for kind, doc in (("jobs", job), ("calibrations", calibration)):
+                state = httpx.get(f"{url}/v1/{kind}/{doc['id']}", timeout=30).json()["state"]
+                assert state == "succeeded", (kind, state)
             config = Path(tmp) / "schemathesis.toml"
-            config.write_text(f'[parameters]\njob_id = "{job["id"]}"\n')
+            config.write_text(
+                f'[parameters]\njob_id = "{job["id"]}"\ncalibration_id = "{calibration["id"]}"\n'
+            )
             cmd = [
                 str(Path(sys.executable).with_name("schemathesis")), "--config-file", str(config),
                 "run", f"{url}/openapi.json", "--checks", "all",

@@ -76,10 +76,11 @@ class CoverageRepeats:
       controller-dependent fields (`CONTROLLER_FIELDS`) are sent in every variant;
     - the same document again under another media type than JSON (`FULL_MEDIA_TYPES`).
 
-    Counts what the coverage phase generated and what it sent, per operation and media type.
-    Other phases are not touched."""
+    Counts what the coverage phase generated and what it sent, per operation and media type
+    (`send_all`: counts only, every case is sent). Other phases are not touched."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, send_all: bool = False) -> None:
+        self.send_all = send_all
         self.seen: set[tuple[Any, ...]] = set()
         self.generated: Counter[tuple[str, str | None]] = Counter()
         self.sent: Counter[tuple[str, str | None]] = Counter()
@@ -119,7 +120,9 @@ class CoverageRepeats:
             return True
         where = (case.operation.label, case.media_type)
         self.generated[where] += 1
-        if case.media_type not in FULL_MEDIA_TYPES:
+        if self.send_all:
+            pass
+        elif case.media_type not in FULL_MEDIA_TYPES:
             sample = ("sample", *where, str(meta.phase.data.scenario), meta.generation.mode.value)
             if sample in self.seen:
                 return False

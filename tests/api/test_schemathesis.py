@@ -17,7 +17,9 @@ The coverage phase runs on every operation. Its cases of the document bodies are
 each (`schemathesis_hooks.CoverageRepeats`): POST /v1/jobs generates ~72 000 (4 media types x
 4 per-controller variants of JobSpec, each holding 6 scenario documents), POST /v1/simulate
 ~3 800; the same mutation of a controller-independent field is sent in one variant, the YAML
-types get a sample (the live run, `python -m tests.api.live_schemathesis`, sends them all).
+types get a sample (the live run, `python -m tests.api.live_schemathesis`, sends them all; so
+does this test with `TUNER_TEST_ALL_COVERAGE=1`, ~15 min). `pytest -s` prints the cases and
+seconds of each phase and what the coverage phase generated and sent.
 Simulations run on CasADi's virtual machine (`TUNER_NO_COMPILE=1`): each new scenario structure
 (delay, friction, dead band, loads, sample count...) is a new model, ~0.3 s to build there
 against ~3 s to compile; the contract does not depend on how the rollout is executed."""
@@ -192,7 +194,9 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
         }
     )
     schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
-    repeats = schemathesis_hooks.CoverageRepeats()
+    repeats = schemathesis_hooks.CoverageRepeats(
+        send_all=os.environ.get("TUNER_TEST_ALL_COVERAGE") == "1"
+    )
     schema.hook("filter_case")(repeats)
     schemathesis_hooks.accepted_reasons.clear()
     failures: list[str] = []
@@ -202,6 +206,7 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
     seconds: Counter[str] = Counter()
     coverage_cases: Counter[str] = Counter()
     coverage_s: Counter[str] = Counter()
+    answers: Counter[tuple[str, str, int]] = Counter()
     started = time.monotonic()
     for event in from_schema(schema).execute():
         if isinstance(event, events.PhaseStarted):
@@ -214,6 +219,11 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
             if phase == "coverage":
                 coverage_cases[event.label or ""] += len(event.recorder.cases)
                 coverage_s[event.label or ""] += event.elapsed_time
+                for case_id, node in event.recorder.cases.items():
+                    response = event.recorder.interactions.get(case_id)
+                    if response is not None and response.response is not None:
+                        mode = node.value.meta.generation.mode.value if node.value.meta else "?"
+                        answers[(event.label or "", mode, response.response.status_code)] += 1
             if event.status is not Status.SKIP:
                 tested.setdefault(phase, set()).add(event.label or "")
             if event.status in (Status.FAILURE, Status.ERROR):
@@ -225,10 +235,14 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
     lines = [f"{phase}: {cases[phase]} cases, {seconds[phase]:.1f} s" for phase in seconds]
     for label in DOCUMENT_OPERATIONS:
         generated = sum(n for (op, _), n in repeats.generated.items() if op == label)
+        statuses = {f"{m} {code}": n for (op, m, code), n in sorted(answers.items()) if op == label}
         lines.append(
             f"coverage {label}: {coverage_cases[label]} cases sent of {generated} generated, "
-            f"{coverage_s[label]:.1f} s"
+            f"{coverage_s[label]:.1f} s; answers {statuses}"
         )
+    accepted = Counter(schemathesis_hooks.accepted_reasons).most_common(4)
+    lines.append(f"cross-field 422s of schema-valid bodies: {accepted}")
+    lines.append(f"stateful: {sorted(tested.get('stateful', set()))}")
     summary = "\n".join(lines)
     print(summary)
     assert not errors, "\n".join(errors)
