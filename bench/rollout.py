@@ -2,9 +2,10 @@
 
 Times, in one run on this machine: one compiled rollout (with and without trajectories; the
 public `tuner.simulate` call against the native rollout with trajectories; the `rig-30m`
-rollout with friction, dead band and delay against the paper-30m one), one
-exact gradient of rmse_deg (the optimiser's objective) and one exact Jacobian of (rmse, max
-angle, final angle) w.r.t. all gains, batch throughput on 1 and 2 threads, and the same model as
+rollout with friction, dead band and delay against the paper-30m one, and each of the three
+alone on paper-30m), one exact gradient of rmse_deg (the optimiser's objective) and one exact
+Jacobian of (rmse, max angle, final angle) w.r.t. all gains, batch throughput on 1 and 2
+threads, and the same model as
 per-sample loops with the controller held per sample: the straightforward NumPy loop of the
 issue (bench/numpy_loop.py: array state, NumPy RHS, array RK4 with the same substep count) and
 the same RHS under scipy `solve_ivp`, which carry the targets; and, for comparison, the
@@ -31,11 +32,11 @@ import numpy as np
 import tuner
 from bench.numpy_loop import simulate_numpy
 from models.metrics import SUMMARY
-from models.scenario import preset
+from models.scenario import Scenario, preset
 from tests.reference_model import simulate_reference
 from tuner.gains import gain_vector, parse_gains
 from tuner.rollout import DEFAULT_SUBSTEPS
-from tuner.simulate import prepare
+from tuner.simulate import Prepared, prepare
 
 R = TypeVar("R")
 
@@ -79,6 +80,20 @@ def paired(
     return statistics.median(times), statistics.median(ratios), result
 
 
+def rig_effects_alone() -> list[tuple[str, Scenario]]:
+    """paper-30m with one of rig-30m's effects: its friction, its dead band, its 1-sample delay."""
+    rig = preset("rig-30m").document()
+    out = []
+    for label, change in (
+        ("friction", {"friction": rig["friction"]}),
+        ("dead band", {"valve": rig["valve"]}),
+        ("1-sample delay", {"control_delay_samples": rig["control_delay_samples"]}),
+    ):
+        doc = preset("paper-30m").document() | change | {"name": f"paper-30m-{label.replace(' ', '-')}"}
+        out.append((label, Scenario.model_validate(doc)))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=20)
@@ -105,6 +120,16 @@ def main() -> None:
     # The rig effects of spec section 12 (friction, dead band, 1-sample delay) against paper-30m.
     rig = prepare(preset("rig-30m"), "absmc")
     t_rig, r_rig, rig_summary = paired(lambda: rig.model.summary_of(g, rig.inputs), rollout, 7, 10, 10)
+    # Each effect of rig-30m alone on paper-30m: where the rig's extra time goes.
+    alone: list[tuple[str, float, str, float | None]] = []
+    for label, effect in rig_effects_alone():
+        e = prepare(effect, "absmc")
+
+        def run_effect(e: Prepared = e) -> object:
+            return e.model.summary_of(g, e.inputs)
+
+        t_e, r_e, _ = paired(run_effect, rollout, 5, 10, 10)
+        alone.append((f"  {label} alone (rig-30m's) -> metrics", t_e, f"{r_e:.2f}x the paper-30m one", None))
     t_grad, r_grad, _ = paired(lambda: m.gradient_of(g, i), rollout, 7, slow_repeat=5)
     t_jac, r_jac, _ = paired(lambda: m.jacobian_of(g, i), rollout, 5, slow_repeat=5)
     # 2 threads against 1 thread, paired the same way: throughput = 1 / median(t_2 / t_1).
@@ -131,6 +156,7 @@ def main() -> None:
          f"{r_public:.2f}x the native trajectories row (target <= 1.5)", rmse_c),
         ("rig-30m rollout -> metrics (native call)", t_rig, f"{r_rig:.2f}x the paper-30m one (target <= 1.3)",
          float(rig_summary[SUMMARY.index("rmse_deg")])),
+        *alone,
         ("exact gradient, d rmse / d 11 gains", t_grad, f"{r_grad:.2f}x one rollout (target <= 4)", None),
         ("exact Jacobian, 3 signals x 11 gains", t_jac, f"{r_jac:.2f}x one rollout", None),
         ("batch, 1 thread, per rollout", t_b1, "", None),
@@ -146,6 +172,9 @@ def main() -> None:
     for name, t, note, rmse in rows:
         if name.startswith("rig-30m"):  # another scenario: its own rmse, no comparison
             print(f"{name:<52} {t * 1e3:>9.3f} ms  {rmse:>12.9f} {'':>11}  {note}")
+            continue
+        if name.startswith("  "):  # an effect alone: another scenario, timing only
+            print(f"{name:<52} {t * 1e3:>9.3f} ms  {'':>24}  {note}")
             continue
         err = f"{'':>24}" if rmse is None else f"{rmse:>12.9f} {rmse / rmse_c - 1:>+11.1e}"
         print(f"{name:<52} {t * 1e3:>9.3f} ms  {err}  {note}")
