@@ -172,13 +172,14 @@ def list_jobs(
 )
 async def get_job(
     request: Request,
-    store: StoreDep,
-    principal: PrincipalDep,
     job_id: JobId,
     if_none_match: Annotated[str | None, Header(alias="If-None-Match")] = None,
 ) -> Any:
+    # the hottest route: store and principal read directly, not as dependencies (FastAPI's
+    # dependency resolution was ~40 % of its time in process; docs/service.md)
+    principal = await get_principal(request)
     tag, body = await services.job_status_body_async(
-        store,
+        request.app.state.store,
         request.app.state.status_cache,
         job_id,
         principal=principal,
