@@ -10,6 +10,7 @@ killed (its job's lease expires and another worker retries it). A second Ctrl-C 
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -162,6 +163,11 @@ def serve(
             )  # fmt: skip
         )
         pool.start()
+        # the ~120k objects of the imports (CasADi, NumPy, pydantic, FastAPI) move to the permanent
+        # generation: a full collection no longer walks them (it took 50-120 ms here under load,
+        # stalling every open request), and gen-1 pauses drop from ~5 ms to ~1 ms
+        gc.collect()
+        gc.freeze()
         try:
             server.run()
         except SystemExit as exc:  # uvicorn exits this way when it cannot bind
