@@ -8,6 +8,7 @@ of the documented cross-field rules (`api.openapi.CROSS_FIELD_RULES`, in the Ope
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from collections import Counter
@@ -134,3 +135,24 @@ class CoverageRepeats:
             self.seen.add(key)
         self.sent[where] += 1
         return True
+
+
+def unique_idempotency_key(ctx: Any, case: Any) -> Any:
+    """A `map_case` hook (register it on one schema: `schema.hook("map_case")(...)`): a coverage
+    case that sends an `Idempotency-Key` gets one derived from its own body. The coverage phase
+    builds every body mutation on one template, headers included; with the template's one key,
+    every accepted body after the first is a replay with another body, refused by design (409),
+    so the body would never be judged. The header is still sent, and its own mutations (missing,
+    wrong type, too long, ...) are left as generated."""
+    meta = getattr(case, "meta", None)
+    headers = case.headers
+    if meta is None or meta.phase.name.value != "coverage" or not headers:
+        return case
+    key = next((k for k in headers if k.lower() == "idempotency-key"), None)
+    data = meta.phase.data
+    if key is None or data.parameter_location is not None and data.parameter_location.value == "header":
+        return case
+    body = json.dumps(case.body, sort_keys=True, default=repr)
+    digest = hashlib.sha256(f"{case.media_type}\0{body}".encode()).hexdigest()[:32]
+    headers[key] = f"{headers[key]}-{digest}"[:200]
+    return case

@@ -158,24 +158,45 @@ def _with_id_examples(doc: dict[str, Any], ids: dict[str, list[str]]) -> None:
                     param["examples"] = {f"{stem}{i}": {"value": v} for i, v in enumerate(values)}
 
 
-def _failure_text(event: events.ScenarioFinished) -> list[str]:
-    out = []
+BODY_EXAMPLES = {
+    ("/v1/jobs", "post"): {
+        "name": "example", "scenarios": ["paper-30m"], "controller": "absmc",
+        "bounds": {"k1": {"low": 10.0, "high": 1000.0}}, "budget": {"max_simulations": 200},
+    },
+    ("/v1/calibrations", "post"): CALIBRATION,
+}  # fmt: skip
+"""Valid bodies as the examples of the document request bodies (JSON and YAML). The coverage
+phase builds its cases on the body's example when there is one; without, on a generated
+template whose search bounds have `low == high`, which every positive case inherits: all of
+them were refused by that one cross-field rule (`low < high`), so positive data acceptance of
+JobSpec and CalibrationRequest was never really judged."""
+
+
+def _with_body_examples(doc: dict[str, Any]) -> None:
+    for (path, method), example in BODY_EXAMPLES.items():
+        for media, content in doc["paths"][path][method]["requestBody"]["content"].items():
+            if media != "multipart/form-data":  # the upload form has its own schema
+                content.setdefault("example", example)
+
+
+def _failures(event: events.ScenarioFinished, out: dict[str, str]) -> None:
+    """Each distinct failure (phase, operation, check, title, message) with one request."""
     for checks in event.recorder.checks.values():
         for check in checks:
             if check.failure_info is not None:
-                out.append(
-                    f"{event.phase.value} {event.label}: {check.name}: "
-                    f"{check.failure_info.failure.title} "
-                    f"({check.failure_info.failure.message[:300]})\n"
-                    f"{check.failure_info.code_sample[:1500]}"
+                failure = check.failure_info.failure
+                head = (
+                    f"{event.phase.value} {event.label}: {check.name}: {failure.title} "
+                    f"({failure.message[:300]})"
                 )
-    return out
+                out.setdefault(head, check.failure_info.code_sample[:1500])
 
 
 def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) -> None:
     store, ids = seeded
     app = create_app(make_settings(sse_poll_s=0.01, sse_max_s=0.05), store=store)
     _with_id_examples(app.openapi(), ids)
+    _with_body_examples(app.openapi())
     paths = set(app.openapi()["paths"])
     not_ours = sorted(p for p in paths if not (p.startswith("/v1/") or p in {
         "/healthz", "/readyz", "/metrics"}))  # fmt: skip
@@ -183,10 +204,18 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
     config = schemathesis.Config.from_dict(
         {
             "seed": SEED,
+            "continue-on-failure": True,  # every failure in one run, each operation to its end
             "checks": {name: {"enabled": True} for name in CHECKS.get_all_names()
                        if name != "max_response_time"},  # fmt: skip
             "phases": {name: {"enabled": True}
-                       for name in ("examples", "coverage", "fuzzing", "stateful")},  # fmt: skip
+                       for name in ("examples", "coverage", "fuzzing", "stateful")}  # fmt: skip
+            | {
+                # Schemathesis' error feedback (a generation heuristic, not a check or a phase:
+                # it rewrites the schema from the 422s it reads) takes the `body.` prefix of our
+                # problem fields for a property named `body`, then sends `{"body": {}, ...}` as
+                # schema-valid data: a false positive_data_acceptance failure
+                "fuzzing": {"enabled": True, "error-feedback": {"enabled": False}},
+            },
             "generation": {"max-examples": MAX_EXAMPLES, "mode": "all"},
             "operations": [
                 {"include-path": "/v1/simulate", "generation": {"max-examples": SIMULATE_EXAMPLES}},
@@ -198,8 +227,9 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
         send_all=os.environ.get("TUNER_TEST_ALL_COVERAGE") == "1"
     )
     schema.hook("filter_case")(repeats)
+    schema.hook("map_case")(schemathesis_hooks.unique_idempotency_key)
     schemathesis_hooks.accepted_reasons.clear()
-    failures: list[str] = []
+    failures: dict[str, str] = {}
     errors: list[str] = []
     tested: dict[str, set[str]] = {}
     cases: Counter[str] = Counter()
@@ -227,7 +257,7 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
             if event.status is not Status.SKIP:
                 tested.setdefault(phase, set()).add(event.label or "")
             if event.status in (Status.FAILURE, Status.ERROR):
-                failures += _failure_text(event)
+                _failures(event, failures)
                 if event.status is Status.ERROR:
                     errors.append(f"{phase} {event.label}: error")
         elif isinstance(event, events.NonFatalError | events.FatalError):
@@ -246,7 +276,9 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
     summary = "\n".join(lines)
     print(summary)
     assert not errors, "\n".join(errors)
-    assert not failures, "\n".join(sorted(set(failures)))
+    assert not failures, f"{len(failures)} distinct failures:\n" + "\n".join(
+        f"{head}\n{sample}" for head, sample in sorted(failures.items())
+    )
     operations = {f"{m.upper()} {p}" for p, item in app.openapi()["paths"].items() for m in item}
     for phase in ("coverage", "fuzzing"):
         missing = operations - tested.get(phase, set())
