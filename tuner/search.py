@@ -68,6 +68,8 @@ class SearchResult:
     history: list[tuple[int, float]]  # (simulations so far, best feasible objective so far)
     importances: dict[str, float]
     stats: dict[str, Any] = field(default_factory=dict)
+    # The best's metrics per scenario at FINE_FACTOR x the substeps, when the fine pick ran them.
+    fine_metrics: list[dict[str, Any]] | None = None
 
 
 @dataclass
@@ -140,6 +142,8 @@ class Search:
         self.top: list[Evaluation] = []  # the best distinct feasible candidates seen  # best point of each global run, best run first
         self.race: dict[str, Any] = {}
         self.fine_pick: dict[str, Any] = {}
+        self.fine_metrics: list[dict[str, Any]] | None = None  # of `fine_best`, set by `_fine_pick`
+        self.fine_best: Evaluation | None = None
 
     # -- bookkeeping -------------------------------------------------------------------------
     def _better(self, e: Evaluation) -> bool:
@@ -186,7 +190,8 @@ class Search:
         finally:  # also when stopped (cancel, drain): the checkpoint lets a retry continue
             self._mirror([], [], final=True)
         assert self.best is not None
-        return SearchResult(self.best, self.history, _importances(study), self._stats(study))
+        fine = self.fine_metrics if self.fine_metrics is not None and self.fine_best is self.best else None
+        return SearchResult(self.best, self.history, _importances(study), self._stats(study), fine)
 
     def _stats(self, study: optuna.Study) -> dict[str, Any]:
         return {
@@ -463,7 +468,9 @@ class Search:
         scores = [max(e.penalised, f.penalised) for e, f in zip(pool, fine_evals, strict=True)]
         self.fine_pick = {"candidates": len(pool), "coarse": [e.objective for e in pool],
                           "fine": [f.objective for f in fine_evals]}
-        self.best = pool[int(np.argmin(scores))]
+        pick = int(np.argmin(scores))
+        self.best = self.fine_best = pool[pick]
+        self.fine_metrics = fine_evals[pick].metrics
         self._report()
 
     def _local(self, start_eval: Evaluation, limit: float) -> None:

@@ -31,19 +31,34 @@ def validation_scenarios(spec: JobSpec) -> list[Scenario]:
 
 
 def integration_check(
-    spec: JobSpec, tuning: list[Scenario], gains: dict[str, float], metrics: list[dict[str, Any]]
+    spec: JobSpec,
+    tuning: list[Scenario],
+    gains: dict[str, float],
+    metrics: list[dict[str, Any]],
+    fine_metrics: list[dict[str, Any]] | None = None,
+    executor: Executor | None = None,
 ) -> dict[str, Any]:
     """Re-simulate the result at 4x the RK4 substeps: at tuned optima (rmse below the encoder
     step) the quantiser can amplify integration differences, so the gain set says how far its
-    rmse moves (spec section 6: reported metrics must agree within 0.5 %)."""
+    rmse moves (spec section 6: reported metrics must agree within 0.5 %). `fine_metrics`: the
+    same runs already made (the search's fine pick simulates its finalists at 4x), reused;
+    else the scenarios run as one batch on `executor` (default: this process's threads, the
+    scenarios in parallel)."""
     from tuner.rollout import DEFAULT_SUBSTEPS
+    from tuner.search import FINE_FACTOR
     from tuner.simulate import simulate_many
 
     base = spec.substeps or DEFAULT_SUBSTEPS
+    if FINE_FACTOR != 4 or fine_metrics is None or len(fine_metrics) != len(tuning):
+        check = Objective(spec.controller, tuning, spec.aggregation, spec.constraints, 4 * base, executor)
+        fine_metrics = check.evaluate([gains])[0].metrics or None  # [] when the certificate refuses it
     per: dict[str, Any] = {}
     worst = 0.0
-    for name, sc, m in zip(unique_names(tuning), tuning, metrics, strict=True):
-        fine = simulate_many(sc, [gains], spec.controller, substeps=4 * base)[0]["rmse_deg"]
+    for k, (name, sc, m) in enumerate(zip(unique_names(tuning), tuning, metrics, strict=True)):
+        if fine_metrics is not None:
+            fine = fine_metrics[k]["rmse_deg"]
+        else:
+            fine = simulate_many(sc, [gains], spec.controller, substeps=4 * base)[0]["rmse_deg"]
         ref = m.get("rmse_deg") if m else None
         rel = None if ref is None or fine is None or fine == 0 else abs(ref / fine - 1)
         worst = max(worst, rel or 0.0)
@@ -100,7 +115,7 @@ def run_tuning(
             "scenario_sha256": [scenario_hash(sc) for sc in validation],
         }
     tuning_metrics = best.metrics or [{}] * len(tuning)  # [] when even the best was never simulated
-    integration = integration_check(spec, tuning, best.gains, tuning_metrics)
+    integration = integration_check(spec, tuning, best.gains, tuning_metrics, result.fine_metrics)
     extra = {
         "integration": integration,
         "objective": {
