@@ -19,7 +19,15 @@ each (`schemathesis_hooks.CoverageRepeats`): POST /v1/jobs generates ~72 000 (4 
 ~3 800; the same mutation of a controller-independent field is sent in one variant, the YAML
 types get a sample (the live run, `python -m tests.api.live_schemathesis`, sends them all; so
 does this test with `TUNER_TEST_ALL_COVERAGE=1`, ~15 min). `pytest -s` prints the cases and
-seconds of each phase and what the coverage phase generated and sent.
+seconds of each phase and what the coverage phase generated and sent, with the answers.
+
+The coverage phase builds its body cases on the body's example: valid examples of JobSpec and
+CalibrationRequest are added to this copy of the document (`BODY_EXAMPLES`; without, its
+template had search bounds with low == high and every positive case was refused by that one
+rule), and a case's Idempotency-Key is made its own (`schemathesis_hooks.unique_idempotency_key`;
+the template's one key made each accepted body after the first a 409 replay). Schemathesis'
+error feedback is off: it misreads our problem fields (see the config).
+
 Simulations run on CasADi's virtual machine (`TUNER_NO_COMPILE=1`): each new scenario structure
 (delay, friction, dead band, loads, sample count...) is a new model, ~0.3 s to build there
 against ~3 s to compile; the contract does not depend on how the rollout is executed."""
