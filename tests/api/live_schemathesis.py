@@ -73,6 +73,9 @@ def main() -> int:
             config = Path(tmp) / "schemathesis.toml"
             config.write_text(
                 f'[parameters]\njob_id = "{job["id"]}"\ncalibration_id = "{calibration["id"]}"\n'
+                # error feedback (a generation heuristic) reads the `body.` prefix of our problem
+                # fields as a property named `body` (tests/api/test_schemathesis.py)
+                "[phases.fuzzing.error-feedback]\nenabled = false\n"
             )
             cmd = [
                 str(Path(sys.executable).with_name("schemathesis")), "--config-file", str(config),
