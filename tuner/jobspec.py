@@ -23,6 +23,7 @@ from models.scenario import (
 )
 
 PositiveFloat = Annotated[float, Field(gt=0), NO_BOOL]
+GainValue = Annotated[float, NO_BOOL]
 Fraction = Annotated[float, Field(gt=0, le=1), NO_BOOL]
 
 
@@ -36,8 +37,8 @@ class Bound(Strict):
 
     low: PositiveFloat
     high: PositiveFloat
-    log: bool = True
-    allow_zero: bool = False
+    log: Annotated[bool, Field(strict=True)] = True
+    allow_zero: Annotated[bool, Field(strict=True)] = False
 
     @model_validator(mode="after")
     def _ordered(self) -> Bound:
@@ -203,11 +204,11 @@ class JobSpec(Strict):
     aggregation: Aggregation = Aggregation()
     validation: Validation = Validation()
     bounds: dict[str, Bound] = Field(default_factory=dict)
-    fixed: dict[str, float] = Field(default_factory=dict)
+    fixed: dict[str, GainValue] = Field(default_factory=dict)
     budget: Budget = Budget()
     seed: Annotated[int, Field(ge=0), NO_BOOL] = 0
     strategy: Strategy = Strategy.model_validate({})
-    warm_start: list[dict[str, float]] = Field(default_factory=list)
+    warm_start: list[dict[str, GainValue]] = Field(default_factory=list)
     constraints: Constraints = Constraints()
     substeps: Annotated[int, Field(ge=1, le=16), NO_BOOL] | None = None
 
@@ -225,12 +226,16 @@ def _check_names(spec: JobSpec) -> None:
         for k in keys:
             if k not in names:
                 raise InvalidInput(f"{where}.{k}", f"not a gain of {spec.controller} ({', '.join(sorted(names))})")
+    if "phi_b" in spec.fixed and not spec.fixed["phi_b"] > 0:  # as tuner.gains.parse_gains
+        raise InvalidInput("fixed.phi_b", "must be > 0")
     for i, ws in enumerate(spec.warm_start):
         for k, v in ws.items():
             if k not in names:
                 raise InvalidInput(f"warm_start.{i}.{k}", f"not a gain of {spec.controller}")
             if not math.isfinite(v):
                 raise InvalidInput(f"warm_start.{i}.{k}", "must be finite")
+            if k == "phi_b" and not v > 0:
+                raise InvalidInput(f"warm_start.{i}.{k}", "must be > 0")
 
 
 def parse_job(doc: Any, *, allow_files: bool = True) -> JobSpec:
