@@ -24,16 +24,19 @@ YAML_TYPES = ("application/yaml", "application/x-yaml", "text/yaml")
 ACCEPTED_TYPES = JSON_TYPES + YAML_TYPES
 
 
-class _StrictYamlLoader(yaml.SafeLoader):
-    """`yaml.SafeLoader` without aliases."""
+_FAST_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when PyYAML has it
 
-    def compose_node(self, parent: Any, index: Any) -> Any:
-        if self.check_event(yaml.AliasEvent):
-            event = self.peek_event()
-            raise yaml.composer.ComposerError(
-                None, None, "YAML aliases (*name) are not accepted", event.start_mark
-            )
-        return super().compose_node(parent, index)
+
+def _load_yaml(text: str) -> Any:
+    """`yaml.safe_load` through libyaml (~6x faster than pure Python), aliases refused: an alias
+    needs a `*`, so only a document with one is scanned for alias events first."""
+    if "*" in text:
+        for event in yaml.parse(text, Loader=_FAST_LOADER):
+            if isinstance(event, yaml.AliasEvent):
+                raise yaml.composer.ComposerError(
+                    None, None, "YAML aliases (*name) are not accepted", event.start_mark  # type: ignore[arg-type]
+                )
+    return yaml.load(text, Loader=_FAST_LOADER)  # noqa: S506 - a SafeLoader
 
 
 def media_type(request: Request) -> str:
@@ -88,7 +91,7 @@ def parse_document(raw: bytes, kind: str) -> dict[str, Any]:
             ) from None
     else:
         try:
-            doc = yaml.load(text, Loader=_StrictYamlLoader)  # noqa: S506 - a SafeLoader
+            doc = _load_yaml(text)
         except yaml.MarkedYAMLError as exc:
             mark = exc.problem_mark or exc.context_mark
             where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
