@@ -131,10 +131,16 @@ async def read_document(request: Request) -> dict[str, Any]:
     return await to_thread.run_sync(parse_document, raw, parser)  # keep the event loop free
 
 
-def document_request_body(schema: dict[str, Any], description: str) -> dict[str, Any]:
-    """The OpenAPI `requestBody` of a document route: the same schema in every accepted type."""
+def document_request_body(
+    schema: dict[str, Any], description: str, example: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The OpenAPI `requestBody` of a document route: the same schema (and example, a valid
+    document: clients and schemathesis build on it) in every accepted type."""
+    media: dict[str, Any] = {"schema": schema}
+    if example is not None:
+        media["example"] = example
     return {
         "required": True,
         "description": description,
-        "content": {t: {"schema": schema} for t in ACCEPTED_TYPES},
+        "content": {t: dict(media) for t in ACCEPTED_TYPES},
     }

@@ -67,8 +67,10 @@ SettingsDep = Annotated[Settings, Depends(get_settings)]
 JobId = Annotated[str, Path(min_length=1, max_length=200, description="job id")]
 
 JOB_EXAMPLE: dict[str, Any] = {
+    "name": "example",
     "scenarios": ["paper-30m"],
     "controller": "absmc",
+    "bounds": {"k1": {"low": 10.0, "high": 1000.0}},
     "budget": {"max_simulations": 200},
 }
 
@@ -97,7 +99,7 @@ def _status_response(job: Job, status_code: int, headers: dict[str, str] | None 
     },
     openapi_extra={
         "requestBody": document_request_body(
-            {"$ref": "#/components/schemas/JobSpec"}, "the tuning job spec"
+            {"$ref": "#/components/schemas/JobSpec"}, "the tuning job spec", JOB_EXAMPLE
         )
     },
 )

@@ -132,3 +132,16 @@ def test_every_example_job_is_accepted_by_a_default_server(
     asked = yaml.safe_load(path.read_text()).get("budget", {})
     for key, value in asked.items():
         assert r.json()["budget"][key] == value, (path.name, key)
+
+
+def test_the_documented_example_body_is_accepted(client: TestClient) -> None:
+    """The OpenAPI's example of POST /v1/jobs (shown in /docs, the base of schemathesis' body
+    cases) is a job the server takes, in every accepted type."""
+    content = client.get("/openapi.json").json()["paths"]["/v1/jobs"]["post"]["requestBody"]
+    examples = {media: item["example"] for media, item in content["content"].items()}
+    assert set(examples) == set(ACCEPTED_TYPES)
+    for media, example in examples.items():
+        body = yaml.safe_dump(example) if "yaml" in media else None
+        r = (client.post("/v1/jobs", content=body, headers={"content-type": media})
+             if body is not None else client.post("/v1/jobs", json=example))  # fmt: skip
+        assert r.status_code == 202, (media, r.text)

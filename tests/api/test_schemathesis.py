@@ -21,10 +21,10 @@ types get a sample (the live run, `python -m tests.api.live_schemathesis`, sends
 does this test with `TUNER_TEST_ALL_COVERAGE=1`, ~15 min). `pytest -s` prints the cases and
 seconds of each phase and what the coverage phase generated and sent, with the answers.
 
-The coverage phase builds its body cases on the body's example: valid examples of JobSpec and
-CalibrationRequest are added to this copy of the document (`BODY_EXAMPLES`; without, its
-template had search bounds with low == high and every positive case was refused by that one
-rule), and a case's Idempotency-Key is made its own (`schemathesis_hooks.unique_idempotency_key`;
+The coverage phase builds its body cases on the body's example: the OpenAPI's own example of
+JobSpec, and a valid CalibrationRequest added to this copy of the document (`BODY_EXAMPLES`;
+without, its template had search bounds with low == high and every positive case was refused by
+that one rule), and a case's Idempotency-Key is made its own (`schemathesis_hooks.unique_idempotency_key`;
 the template's one key made each accepted body after the first a 409 replay). Schemathesis'
 error feedback is off: it misreads our problem fields (see the config).
 
@@ -166,18 +166,13 @@ def _with_id_examples(doc: dict[str, Any], ids: dict[str, list[str]]) -> None:
                     param["examples"] = {f"{stem}{i}": {"value": v} for i, v in enumerate(values)}
 
 
-BODY_EXAMPLES = {
-    ("/v1/jobs", "post"): {
-        "name": "example", "scenarios": ["paper-30m"], "controller": "absmc",
-        "bounds": {"k1": {"low": 10.0, "high": 1000.0}}, "budget": {"max_simulations": 200},
-    },
-    ("/v1/calibrations", "post"): CALIBRATION,
-}  # fmt: skip
-"""Valid bodies as the examples of the document request bodies (JSON and YAML). The coverage
-phase builds its cases on the body's example when there is one; without, on a generated
-template whose search bounds have `low == high`, which every positive case inherits: all of
-them were refused by that one cross-field rule (`low < high`), so positive data acceptance of
-JobSpec and CalibrationRequest was never really judged."""
+BODY_EXAMPLES = {("/v1/calibrations", "post"): CALIBRATION}
+"""Valid bodies as the examples of the document request bodies (JSON and YAML) where the
+OpenAPI has none (POST /v1/jobs has its own, `api.routes.JOB_EXAMPLE`; a calibration's needs
+recorded runs inline, too big for the document). The coverage phase builds its cases on the
+body's example when there is one; without, on a generated template whose search bounds have
+`low == high`, which every positive case inherits: all of them were refused by that one
+cross-field rule (`low < high`), so positive data acceptance was never really judged."""
 
 
 def _with_body_examples(doc: dict[str, Any]) -> None:
