@@ -5,6 +5,7 @@ import json
 import pytest
 
 from models.errors import InvalidInput
+from models.scenario import preset
 from tuner.jobspec import parse_job
 from tuner.objective import Objective
 from tuner.tune import run_tuning, tuning_scenarios
@@ -116,3 +117,24 @@ def test_stopped_job_resumes_from_its_optuna_study(tmp_path):
     record = optuna.load_study(study_name="job-1", storage=storage)
     assert record.user_attrs["simulations"] == s["simulations"]
     assert len(record.trials) >= 1
+
+
+def test_integration_check_takes_the_fine_runs_it_is_given_scenario_by_scenario():
+    """The check at 4x the substeps reuses the search's fine-pick runs when it has them: the
+    same figures as simulating again, each scenario's own (not another's)."""
+    from tuner.gains import PAPER_EXPERIMENT_GAINS, parse_gains
+    from tuner.simulate import simulate_many
+    from tuner.tune import integration_check
+
+    heavier = preset("paper-ideal").document() | {"name": "paper-ideal-heavier"}
+    heavier["load"][2]["force_n"] = 13300.0  # the same model structure as paper-ideal (compiled once)
+    spec = small_job(scenarios=["paper-ideal", heavier])
+    tuning = tuning_scenarios(spec)
+    g = parse_gains("absmc", PAPER_EXPERIMENT_GAINS)
+    coarse = Objective("absmc", tuning).evaluate([g])[0].metrics
+    fine = Objective("absmc", tuning, substeps=8).evaluate([g])[0].metrics
+    fresh = integration_check(spec, tuning, g, coarse)
+    assert integration_check(spec, tuning, g, coarse, fine) == fresh
+    assert integration_check(spec, tuning, g, coarse, fine[::-1]) != fresh
+    for sc in tuning:
+        assert fresh["scenarios"][sc.name]["rmse_deg_fine"] == simulate_many(sc, [g], substeps=8)[0]["rmse_deg"]
