@@ -3,7 +3,7 @@ synchronous simulation. Kept apart from the routes so they stay thin."""
 
 from __future__ import annotations
 
-import functools
+import asyncio
 import json
 import math
 import threading
@@ -222,6 +222,8 @@ class StatusCache:
         self._size = size
         self._items: OrderedDict[str, tuple[int, bytes]] = OrderedDict()
         self._lock = threading.Lock()
+        # (job id, version, event loop) -> the one read and render of that version under way
+        self.inflight: dict[tuple[str, int, int], asyncio.Future[tuple[str, bytes]]] = {}
 
     def get(self, job_id: str, version: int) -> bytes | None:
         with self._lock:
@@ -287,11 +289,26 @@ async def job_status_body_async(
     tag, matches = _peek_visible(store, job_id, principal, if_none_match)
     if matches:
         return tag, None
-    body = cache.get(job_id, int(tag.strip('"').rpartition(".")[2]))
+    version = int(tag.strip('"').rpartition(".")[2])
+    body = cache.get(job_id, version)
     if body is None:
-        job = await to_thread.run_sync(functools.partial(get_job, store, job_id, principal=principal))
-        tag, body = etag(job), cache.put(job)
+        # single flight: when a running job's version moves, every open poll misses at once; one
+        # full read renders the new version and the others wait for it instead of each taking a
+        # thread for the same read (a burst of ~100 under `wrk -c100`, the p99 with a job running).
+        # Visibility was checked above, by the peek, for each caller.
+        key = (job_id, version, id(asyncio.get_running_loop()))
+        fetch = cache.inflight.get(key)
+        if fetch is None:
+            fetch = asyncio.ensure_future(_render(store, cache, job_id))
+            cache.inflight[key] = fetch
+            fetch.add_done_callback(lambda _: cache.inflight.pop(key, None))
+        tag, body = await asyncio.shield(fetch)
     return tag, body
+
+
+async def _render(store: JobStore, cache: StatusCache, job_id: str) -> tuple[str, bytes]:
+    job = await to_thread.run_sync(store.get, job_id)
+    return etag(job), cache.put(job)
 
 
 def list_jobs(
