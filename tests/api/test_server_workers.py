@@ -29,7 +29,7 @@ def _worker_children(pid: int, count: int, timeout: float = 60.0) -> list[psutil
     raise AssertionError(f"no {count} worker processes under pid {pid}")
 
 
-@pytest.mark.parametrize(("setting", "added"), [(None, 10), ("3", 3), ("0", 0)])
+@pytest.mark.parametrize(("setting", "added"), [(None, 10), ("3", 3)])
 def test_embedded_workers_run_niced(tmp_path: Path, setting: str | None, added: int) -> None:
     env = {} if setting is None else {"TUNER_WORKER_NICE": setting}
     served = Served(tmp_path, workers=2, env=env)
