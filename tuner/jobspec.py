@@ -151,7 +151,12 @@ class MonteCarlo(Strict):
     def _calibration_alone(self) -> MonteCarlo:
         """`from_calibration` sets the base and every range itself (its 95 % intervals)."""
         if self.from_calibration is not None:
-            other = sorted(self.model_fields_set - {"from_calibration", "draws", "seed"})
+            # a field counts when it says something: its default written out (as in a normalised
+            # spec, `model_dump`) is not a range the calibration would override
+            other = sorted(
+                k for k in self.model_fields_set - {"from_calibration", "draws", "seed"}
+                if getattr(self, k) != type(self).model_fields[k].get_default(call_default_factory=True)
+            )  # fmt: skip
             if other:
                 raise ValueError(f"{other[0]}: not used with from_calibration (the draws span the calibration's 95 % intervals)")
         return self

@@ -87,3 +87,18 @@ def test_a_tuning_job_tunes_on_the_calibrated_plant_and_its_uncertainty(calibrat
     assert len(names) == 3 and set(doc["metrics"]) == set(names)
     assert doc["provenance"]["scenarios"][0]["document"] == result["scenario"]
     assert doc["objective"]["value_rmse_deg"] is not None
+
+
+def test_a_normalised_spec_with_from_calibration_parses_again(calibrated: tuple[Path, dict[str, Any]]) -> None:
+    """The defaults written out (`model_dump`, as a stored or printed spec has them) are not
+    ranges that clash with the calibration's; a range that says something still does."""
+    _, result = calibrated
+    spec = parse_job({"scenarios": [{"calibration": result}], "variations": {"from_calibration": result, "draws": 2}},
+                     allow_files=False)
+    dumped = spec.model_dump(mode="json")
+    assert "truth_factors" in dumped["variations"]  # the defaults are there
+    again = parse_job(dumped, allow_files=False)
+    assert again.model_dump(mode="json") == dumped
+    dumped["variations"]["truth_factors"] = {"low": 0.5, "high": 1.5}
+    with pytest.raises(InvalidInput, match=r"^variations.truth_factors: not used with from_calibration"):
+        parse_job(dumped, allow_files=False)
