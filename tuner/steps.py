@@ -198,14 +198,23 @@ def build_time_load(key: ModelKey) -> ca.Function:
     return ca.Function("time_load", [t, p], [load_at(key.plant, plant_p, t, 0, 0, part="time")])
 
 
-def _libm(fn: Callable[[float], float]) -> Callable[[Any], Any]:
+def _libm(fn: Callable[[float], float], edge: Callable[[Any], Any]) -> Callable[[Any], Any]:
     """`fn` from C's libm elementwise (the function CasADi's virtual machine calls, so results are
-    bit for bit its own; NumPy's vectorised transcendentals differ in the last bit)."""
+    bit for bit its own; NumPy's vectorised transcendentals differ in the last bit). Where Python's
+    `math` raises instead of returning C's value (sin(inf), log(0), exp(1000): ValueError or
+    OverflowError), `edge`, NumPy's ufunc, gives C's nan or inf."""
+
+    def one(x: float) -> float:
+        try:
+            return fn(x)
+        except (ValueError, OverflowError):
+            with np.errstate(all="ignore"):
+                return float(edge(x))
 
     def apply(x: Any) -> Any:
         if isinstance(x, np.ndarray):
-            return np.fromiter(map(fn, x.ravel().tolist()), float, x.size).reshape(x.shape)
-        return fn(float(x))
+            return np.fromiter(map(one, x.ravel().tolist()), float, x.size).reshape(x.shape)
+        return one(float(x))
 
     return apply
 
@@ -218,9 +227,10 @@ _UNARY: dict[int, Callable[[Any], Any]] = {
     ca.OP_ASSIGN: lambda x: x, ca.OP_NEG: np.negative, ca.OP_SQRT: np.sqrt, ca.OP_SQ: lambda x: x * x,
     ca.OP_TWICE: lambda x: x + x, ca.OP_FLOOR: np.floor, ca.OP_CEIL: np.ceil, ca.OP_FABS: np.abs,
     ca.OP_SIGN: np.sign, ca.OP_INV: lambda x: 1.0 / x, ca.OP_NOT: lambda x: _as_float(x == 0),
-    ca.OP_EXP: _libm(math.exp), ca.OP_LOG: _libm(math.log), ca.OP_SIN: _libm(math.sin),
-    ca.OP_COS: _libm(math.cos), ca.OP_TAN: _libm(math.tan), ca.OP_TANH: _libm(math.tanh),
-    ca.OP_LOG1P: _libm(math.log1p), ca.OP_EXPM1: _libm(math.expm1),
+    ca.OP_EXP: _libm(math.exp, np.exp), ca.OP_LOG: _libm(math.log, np.log),
+    ca.OP_SIN: _libm(math.sin, np.sin), ca.OP_COS: _libm(math.cos, np.cos),
+    ca.OP_TAN: _libm(math.tan, np.tan), ca.OP_TANH: _libm(math.tanh, np.tanh),
+    ca.OP_LOG1P: _libm(math.log1p, np.log1p), ca.OP_EXPM1: _libm(math.expm1, np.expm1),
 }
 _BINARY: dict[int, Callable[[Any, Any], Any]] = {
     ca.OP_ADD: np.add, ca.OP_SUB: np.subtract, ca.OP_MUL: np.multiply, ca.OP_DIV: np.divide,
@@ -237,6 +247,11 @@ def evaluate_elementwise(f: ca.Function, args: Sequence[Sequence[Any]]) -> list[
     Returns the output nonzeros (floats or arrays), or None when `f` uses an operation this
     interpreter lacks (call CasADi then). The same instructions and the same libm as CasADi's
     virtual machine, so the same values bit for bit, without building a `Function.map`."""
+    with np.errstate(all="ignore"):  # C's arithmetic: inf and nan, no warnings
+        return _run(f, args)
+
+
+def _run(f: ca.Function, args: Sequence[Sequence[Any]]) -> list[Any] | None:
     work: dict[int, Any] = {}
     out: list[Any] = [0.0] * f.nnz_out(0)
     for k in range(f.n_instructions()):

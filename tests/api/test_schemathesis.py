@@ -58,8 +58,7 @@ from tests.api.conftest import gainset_doc, make_settings
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
-MAX_EXAMPLES = 10  # per operation and phase
-SIMULATE_EXAMPLES = 5  # each new scenario structure builds a model
+MAX_EXAMPLES = 100  # per operation and phase, as the live run's --max-examples 100
 SEED = 20261216
 RECORDINGS = Path(__file__).resolve().parents[2] / "examples" / "recordings"
 DOCUMENT_OPERATIONS = ("POST /v1/jobs", "POST /v1/simulate", "POST /v1/calibrations")
@@ -220,9 +219,6 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
                 "fuzzing": {"enabled": True, "error-feedback": {"enabled": False}},
             },
             "generation": {"max-examples": MAX_EXAMPLES, "mode": "all"},
-            "operations": [
-                {"include-path": "/v1/simulate", "generation": {"max-examples": SIMULATE_EXAMPLES}},
-            ],
         }
     )
     schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
