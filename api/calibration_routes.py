@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import functools
 from typing import Annotated, Any
-from urllib.parse import urlencode
 
 from anyio import to_thread
 from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
@@ -16,9 +15,16 @@ from api import calibration_services as cal
 from api import sse
 from api.bodies import ACCEPTED_TYPES, document_request_body, media_type, read_document
 from api.problems import ApiProblem, located, problem_responses
-from api.routes import PrincipalDep, SettingsDep, StoreDep
+from api.routes import (
+    IdempotencyKey,
+    PageCursor,
+    PrincipalDep,
+    SettingsDep,
+    StoreDep,
+    next_page_link,
+)
 from api.schemas import CalibrationDocument, CalibrationPage, CalibrationStatus, JobPageLinks
-from jobs.sqlstore import CURSOR_PATTERN
+from api.services import etag, etag_matches
 from jobs.store import Job, JobState
 
 MULTIPART = "multipart/form-data"
@@ -30,7 +36,7 @@ calibrations = APIRouter(prefix="/v1/calibrations", tags=["calibrations"])
 
 
 def _status_response(job: Job, status_code: int, headers: dict[str, str] | None = None) -> Any:
-    hdrs = {"ETag": cal.etag(job), **(headers or {})}
+    hdrs = {"ETag": etag(job), **(headers or {})}
     return JSONResponse(cal.status_document(job), status_code=status_code, headers=hdrs)
 
 
@@ -96,15 +102,7 @@ async def submit_calibration(
     store: StoreDep,
     settings: SettingsDep,
     principal: PrincipalDep,
-    idempotency_key: Annotated[
-        str | None,
-        Header(
-            alias="Idempotency-Key",
-            min_length=1,
-            max_length=200,
-            description="repeat a submission safely: the same key returns the same job (200)",
-        ),
-    ] = None,
+    idempotency_key: IdempotencyKey = None,
 ) -> Any:
     inp = await read_calibration(request)
     checked = await to_thread.run_sync(cal.check_calibration, inp)
@@ -128,28 +126,16 @@ def list_calibrations(
     principal: PrincipalDep,
     state: Annotated[JobState | None, Query(description="only calibrations in this state")] = None,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
-    cursor: Annotated[
-        str | None,
-        Query(
-            pattern=CURSOR_PATTERN,
-            description="next_cursor of the previous page; a well-formed cursor that no page "
-            "returned is a 404 (no such page)",
-        ),
-    ] = None,
+    cursor: PageCursor = None,
 ) -> CalibrationPage:
     with located("query"):
         items, next_cursor = cal.list_calibrations(
             store, principal=principal, state=state, limit=limit, cursor=cursor
         )
-    next_link = None
-    if next_cursor is not None:
-        params = {"state": state.value} if state is not None else {}
-        query = urlencode({**params, "limit": limit, "cursor": next_cursor})
-        next_link = f"/v1/calibrations?{query}"
     return CalibrationPage(
         items=[cal.calibration_status(j) for j in items],
         next_cursor=next_cursor,
-        links=JobPageLinks(next=next_link),
+        links=JobPageLinks(next=next_page_link("/v1/calibrations", state, limit, next_cursor)),
     )
 
 
@@ -168,10 +154,8 @@ def get_calibration(
     calibration_id: CalibrationId,
     if_none_match: Annotated[str | None, Header(alias="If-None-Match")] = None,
 ) -> Any:
-    from api.services import etag_matches
-
     job = cal.get_calibration(store, calibration_id, principal=principal)
-    tag = cal.etag(job)
+    tag = etag(job)
     if etag_matches(if_none_match, tag):
         return Response(status_code=304, headers={"ETag": tag})
     return _status_response(job, 200)
@@ -185,7 +169,7 @@ def get_calibration(
 )
 def get_result(store: StoreDep, principal: PrincipalDep, calibration_id: CalibrationId) -> Any:
     job, doc = cal.calibration_result(store, calibration_id, principal=principal)
-    return JSONResponse(doc, headers={"ETag": cal.etag(job)})
+    return JSONResponse(doc, headers={"ETag": etag(job)})
 
 
 @calibrations.post(
@@ -266,4 +250,4 @@ def get_plot(
     job, png = cal.calibration_plot(
         store, request.app.state.fit_plots, calibration_id, principal=principal
     )
-    return Response(png, media_type="image/png", headers={"ETag": cal.etag(job)})
+    return Response(png, media_type="image/png", headers={"ETag": etag(job)})

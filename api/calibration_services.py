@@ -36,6 +36,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from api import services
 from api.auth import Principal
 from api.bodies import JSON_TYPES, YAML_TYPES, parse_document
 from api.problems import PointedInput
@@ -45,10 +46,10 @@ from api.schemas import (
     CalibrationStatus,
     RunSummary,
 )
-from api.services import error_text, json_safe, owner_visible, timestamp
+from api.services import error_text, json_safe, owner_visible, timestamp, visible_page
 from api.settings import Settings
 from jobs.store import CALIBRATION_KIND, Job, JobPage, JobState, JobStore
-from models.errors import Conflict, InvalidInput, NotFound
+from models.errors import InvalidInput, NotFound
 
 SPEC_PART = "spec"
 RUN_GROUPS = ("runs", "holdout")
@@ -346,10 +347,8 @@ def list_calibrations(
     limit: int = 50,
     cursor: str | None = None,
 ) -> JobPage:
-    owner = None if principal is None or principal.admin else principal.name
-    return store.list(
-        state=state, limit=limit, cursor=cursor, owner=owner, kind=CALIBRATION_KIND
-    )
+    return visible_page(store, CALIBRATION_KIND, principal=principal, state=state, limit=limit,
+                        cursor=cursor)  # fmt: skip
 
 
 def cancel_calibration(store: JobStore, calibration_id: str, *, principal: Principal | None) -> Job:
@@ -413,15 +412,8 @@ def status_document(job: Job) -> dict[str, Any]:
 
 def require_result(job: Job) -> dict[str, Any]:
     """The calibration/v1 document, or `Conflict` saying why there is none (yet)."""
-    state = JobState(job.state)
-    if state is JobState.SUCCEEDED and job.result is not None:
-        result: dict[str, Any] = json_safe(dict(job.result))
-        return result
-    if state is JobState.FAILED:
-        raise Conflict(f"calibration {job.id} failed, it has no result: {error_text(job.error)}")
-    if state is JobState.CANCELLED:
-        raise Conflict(f"calibration {job.id} was cancelled, it has no result")
-    raise Conflict(f"calibration {job.id} is {state.value}; its result is not ready yet")
+    result: dict[str, Any] = json_safe(services.require_result(job, noun="calibration"))
+    return result
 
 
 def calibration_result(
@@ -429,10 +421,6 @@ def calibration_result(
 ) -> tuple[Job, dict[str, Any]]:
     job = get_calibration(store, calibration_id, principal=principal)
     return job, require_result(job)
-
-
-def etag(job: Job) -> str:
-    return f'"{job.id}.{job.version}"'
 
 
 class FitPlotCache:

@@ -65,6 +65,31 @@ StoreDep = Annotated[JobStore, Depends(get_store)]
 PrincipalDep = Annotated[Principal | None, Depends(get_principal)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 JobId = Annotated[str, Path(min_length=1, max_length=200, description="job id")]
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        alias="Idempotency-Key",
+        min_length=1,
+        max_length=200,
+        description="repeat a submission safely: the same key returns the same job (200)",
+    ),
+]
+PageCursor = Annotated[
+    str | None,
+    Query(
+        pattern=CURSOR_PATTERN,
+        description="next_cursor of the previous page; a well-formed cursor that no page "
+        "returned is a 404 (no such page)",
+    ),
+]
+
+
+def next_page_link(path: str, state: JobState | None, limit: int, cursor: str | None) -> str | None:
+    """The URL of the page after this one (same filter and size), or None on the last page."""
+    if cursor is None:
+        return None
+    params = {"state": state.value} if state is not None else {}
+    return f"{path}?" + urlencode({**params, "limit": limit, "cursor": cursor})
 
 JOB_EXAMPLE: dict[str, Any] = {
     "name": "example",
@@ -108,15 +133,7 @@ async def submit_job(
     store: StoreDep,
     settings: SettingsDep,
     principal: PrincipalDep,
-    idempotency_key: Annotated[
-        str | None,
-        Header(
-            alias="Idempotency-Key",
-            min_length=1,
-            max_length=200,
-            description="repeat a submission safely: the same key returns the same job (200)",
-        ),
-    ] = None,
+    idempotency_key: IdempotencyKey = None,
 ) -> Any:
     spec = await read_document(request)
     job, created = await to_thread.run_sync(
@@ -139,27 +156,16 @@ def list_jobs(
     principal: PrincipalDep,
     state: Annotated[JobState | None, Query(description="only jobs in this state")] = None,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
-    cursor: Annotated[
-        str | None,
-        Query(
-            pattern=CURSOR_PATTERN,
-            description="next_cursor of the previous page; a well-formed cursor that no page "
-            "returned is a 404 (no such page)",
-        ),
-    ] = None,
+    cursor: PageCursor = None,
 ) -> JobPage:
     with located("query"):
         items, next_cursor = services.list_jobs(
             store, principal=principal, state=state, limit=limit, cursor=cursor
         )
-    next_link = None
-    if next_cursor is not None:
-        params = {"state": state.value} if state is not None else {}
-        next_link = "/v1/jobs?" + urlencode({**params, "limit": limit, "cursor": next_cursor})
     return JobPage(
         items=[services.job_status(j) for j in items],
         next_cursor=next_cursor,
-        links=JobPageLinks(next=next_link),
+        links=JobPageLinks(next=next_page_link("/v1/jobs", state, limit, next_cursor)),
     )
 
 

@@ -320,8 +320,23 @@ def list_jobs(
     cursor: str | None = None,
 ) -> JobPage:
     """A page of the tuning jobs `principal` may see, newest first."""
+    return visible_page(store, DEFAULT_KIND, principal=principal, state=state, limit=limit,
+                        cursor=cursor)  # fmt: skip
+
+
+def visible_page(
+    store: JobStore,
+    kind: str,
+    *,
+    principal: Principal | None,
+    state: JobState | None,
+    limit: int,
+    cursor: str | None,
+) -> JobPage:
+    """A page of the jobs of `kind` that `principal` may see (all of them for an admin or with
+    auth off), newest first."""
     owner = None if principal is None or principal.admin else principal.name
-    return store.list(state=state, limit=limit, cursor=cursor, owner=owner, kind=DEFAULT_KIND)
+    return store.list(state=state, limit=limit, cursor=cursor, owner=owner, kind=kind)
 
 
 def cancel_job(store: JobStore, job_id: str, *, principal: Principal | None) -> Job:
@@ -344,16 +359,17 @@ def job_plot(
     return job, plots.get(job)
 
 
-def require_result(job: Job) -> dict[str, Any]:
-    """The job's gain set, or Conflict explaining why there is none (yet)."""
+def require_result(job: Job, noun: str = "job") -> dict[str, Any]:
+    """The job's result (a tuning job's gain set), or Conflict explaining why there is none
+    (yet); `noun` names the job in the message ("calibration")."""
     state = JobState(job.state)
     if state is JobState.SUCCEEDED and job.result is not None:
         return dict(job.result)
     if state is JobState.FAILED:
-        raise Conflict(f"job {job.id} failed, it has no result: {error_text(job.error)}")
+        raise Conflict(f"{noun} {job.id} failed, it has no result: {error_text(job.error)}")
     if state is JobState.CANCELLED:
-        raise Conflict(f"job {job.id} was cancelled, it has no result")
-    raise Conflict(f"job {job.id} is {state.value}; its result is not ready yet")
+        raise Conflict(f"{noun} {job.id} was cancelled, it has no result")
+    raise Conflict(f"{noun} {job.id} is {state.value}; its result is not ready yet")
 
 
 def gainset_document(job: Job) -> dict[str, Any]:
