@@ -7,8 +7,6 @@ from __future__ import annotations
 import os
 import signal
 import socket
-import threading
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -107,24 +105,26 @@ def test_small_calls_stay_in_process(cluster: Any) -> None:
 
 
 def test_a_worker_killed_mid_job_leaves_the_result_unchanged(cluster: Any, local_doc: dict[str, Any]) -> None:
+    # the kill is tied to the job's progress, not to the clock: it lands while the second remote
+    # call's tiles are in flight (how many tiles a call makes depends on the measured speed, so a
+    # task-count threshold could be reached only by the last call)
     with DaskExecutor(cluster.scheduler_address, tile_s=0.02, min_remote_s=0.0) as ex:
         pids = ex.client.run(os.getpid)
         victim = sorted(pids)[0]
-        killed = threading.Event()
+        gather = ex._gather
+        calls = 0
 
-        def kill_after_some_tasks() -> None:
-            deadline = time.monotonic() + 120
-            while ex.tasks < 40 and time.monotonic() < deadline:
-                time.sleep(0.01)
-            os.kill(pids[victim], signal.SIGKILL)
-            killed.set()
+        def gather_killing_a_worker_on_the_second_call(tasks: list[Any]) -> list[Any]:
+            nonlocal calls
+            calls += 1
+            if calls == 2:
+                os.kill(pids[victim], signal.SIGKILL)
+            return gather(tasks)
 
-        threading.Thread(target=kill_after_some_tasks, daemon=True).start()
+        ex._gather = gather_killing_a_worker_on_the_second_call  # type: ignore[method-assign]
         doc = run_tuning(robust_job(), executor=ex)
-        assert killed.is_set()
-        tasks = ex.tasks
     same_result(local_doc, doc)
-    assert tasks > 40
+    assert calls > 2  # the job went on on the cluster after the kill
 
 
 def test_unreachable_scheduler_is_named() -> None:
