@@ -4,7 +4,6 @@ ready), cancel, Server-Sent Events, plot."""
 from __future__ import annotations
 
 import threading
-import time
 
 from api.client import parse_sse
 from jobs.store import JobState
@@ -216,26 +215,41 @@ def test_events_follow_a_running_job_to_done(client, store):
     claimed = store.claim("w", 30.0)
     assert claimed is not None and claimed.lease_token is not None
     token = claimed.lease_token
+    events: list = []
+    seen = threading.Condition()
+
+    def wait_for(sims: int) -> None:  # the worker goes on once the stream has shown its last step
+        with seen:
+            assert seen.wait_for(
+                lambda: any(e.event == "progress" and e.data["progress"].get("simulations") == sims for e in events),
+                timeout=20,
+            ), f"the stream never showed simulations={sims}"
 
     def work() -> None:
+        with seen:
+            seen.wait_for(lambda: bool(events), timeout=20)
         for i in range(1, 4):
-            time.sleep(0.15)
             store.heartbeat(job.id, token, 30.0, {"simulations": 10 * i, "best_objective": 1.0 / i})
-        time.sleep(0.15)
+            wait_for(10 * i)
         store.complete(job.id, token, gainset_doc())
 
     t = threading.Thread(target=work)
     t.start()
     try:
-        events = _events(client, job.id)
+        with client.stream("GET", f"/v1/jobs/{job.id}/events") as r:
+            assert r.status_code == 200
+            for e in parse_sse(r.iter_lines()):
+                with seen:
+                    events.append(e)
+                    seen.notify_all()
     finally:
         t.join()
     kinds = [e.event for e in events]
     assert kinds[-1] == "done" and kinds.count("done") == 1
-    assert kinds.count("progress") >= 3
+    assert kinds.count("progress") >= 4  # the running job, then each of its three steps
     versions = [int(e.id) for e in events if e.event == "progress"]
     assert versions == sorted(set(versions))  # one event per version, increasing
-    sims = [e.data["progress"]["simulations"] for e in events if e.event == "progress"]
+    sims = [e.data["progress"].get("simulations", 0) for e in events if e.event == "progress"]
     assert sims == sorted(sims) and sims[-1] == 30
     assert events[-1].data["state"] == "succeeded"
 
