@@ -47,6 +47,11 @@ CALIBRATION_KIND = "calibration"
 both: same leases, retries, fencing, cancel and quota; each API lists only its own kind."""
 
 
+def study_name(job_id: str) -> str:
+    """The Optuna study that holds a tuning job's trials (kept across its attempts)."""
+    return f"job-{job_id}"
+
+
 @dataclass(frozen=True)
 class Job:
     """A snapshot of one job row. Datetimes are timezone-aware UTC.

@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING, Any
 from uuid import uuid4
 
 from jobs.errors import StoreUnavailable
-from jobs.store import CALIBRATION_KIND, DEFAULT_KIND, Job, JobStore
+from jobs.store import CALIBRATION_KIND, DEFAULT_KIND, Job, JobStore, study_name
 from models.errors import InvalidInput
 
 if TYPE_CHECKING:
@@ -121,7 +121,7 @@ class RunContext:
         """The job's inputs (`JobStore.inputs`: a calibration's CSV texts by run name)."""
         self.optuna_storage = optuna_storage
         self.dask_address = dask_address
-        self.study_name = f"job-{job.id}"
+        self.study_name = study_name(job.id)
         self.job_id = job.id
         self.attempt = job.attempts
         self.worker_id = worker_id

@@ -13,7 +13,7 @@ import math
 import threading
 from typing import Any
 
-STUDY_PREFIX = "job-"  # jobs.worker names a job's study f"job-{job.id}"
+from jobs.store import study_name
 
 
 class StudyHistory:
@@ -45,7 +45,7 @@ class StudyHistory:
         try:
             from optuna.trial import TrialState
 
-            study_id = storage.get_study_id_from_name(f"{STUDY_PREFIX}{job_id}")
+            study_id = storage.get_study_id_from_name(study_name(job_id))
             trials = storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.COMPLETE,))
         except Exception:  # no such study (not started) or its tables do not exist
             return []
