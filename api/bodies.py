@@ -18,13 +18,14 @@ from starlette.requests import Request
 
 from api.problems import ApiProblem
 from models.errors import InvalidInput
+from models.yaml_numbers import YamlLoader
 
 JSON_TYPES = ("application/json",)
 YAML_TYPES = ("application/yaml", "application/x-yaml", "text/yaml")
 ACCEPTED_TYPES = JSON_TYPES + YAML_TYPES
 
 
-_FAST_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when PyYAML has it
+_FAST_LOADER = YamlLoader  # libyaml when PyYAML has it; `1e-3` is a number (YAML 1.2)
 
 
 def _load_yaml(text: str) -> Any:

@@ -25,6 +25,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from models.errors import InvalidInput, NotFound
+from models.yaml_numbers import load_yaml
 
 
 def _no_bool(value: Any) -> Any:
@@ -339,7 +340,7 @@ def read_document(path: Path) -> Any:
     try:
         if path.suffix.lower() == ".json":
             return json.loads(text)
-        return yaml.safe_load(text)
+        return load_yaml(text)
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
         raise InvalidInput(str(path), f"not valid JSON/YAML: {str(exc).splitlines()[0]}") from None
 

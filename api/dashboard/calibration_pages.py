@@ -11,7 +11,6 @@ from dataclasses import dataclass
 from typing import Annotated, Any
 from urllib.parse import urlencode
 
-import yaml
 from fastapi import APIRouter, Form, Query, Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from markupsafe import escape
@@ -22,6 +21,7 @@ from api.dashboard.pages import PAGE_SIZE, _store, check_csrf, not_found, princi
 from api.problems import located
 from jobs.store import Job, JobState
 from models.errors import InvalidInput, NotFound, TunerError
+from models.yaml_numbers import dump_yaml
 
 router = APIRouter(include_in_schema=False)
 ACTIVE = {JobState.QUEUED, JobState.RUNNING}
@@ -91,7 +91,7 @@ def tuning_spec_text(result: dict[str, Any], name: str) -> str:
         f"# A tuning job over calibration {name}: its fitted scenario and 6 draws from the\n"
         "# fitted 95 % intervals, worst case (README: Calibrating from recorded runs).\n"
     )
-    return head + yaml.safe_dump(spec, sort_keys=False, width=100)
+    return head + dump_yaml(spec, sort_keys=False, width=100)
 
 
 def _calibration(request: Request, calibration_id: str) -> Job:
@@ -107,7 +107,7 @@ def _context(job: Job) -> dict[str, Any]:
         "created": views.fmt_time(job.created_at),
         "wall": views.fmt_duration(views.wall_s(job)),
         "result": None,
-        "spec_text": yaml.safe_dump((job.spec or {}).get("calibration"), sort_keys=False),
+        "spec_text": dump_yaml((job.spec or {}).get("calibration"), sort_keys=False),
     }
     if state is JobState.SUCCEEDED and isinstance(job.result, dict):
         r = job.result

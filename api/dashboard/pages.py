@@ -33,6 +33,7 @@ from api.problems import located
 from api.settings import Settings
 from jobs.store import Job, JobState, JobStore
 from models.errors import InvalidInput, NotFound, TunerError
+from models.yaml_numbers import dump_yaml, load_yaml
 
 HERE = Path(__file__).resolve().parent
 templates = Jinja2Templates(directory=str(HERE / "templates"))
@@ -315,7 +316,7 @@ def _job_context(request: Request, job: Job) -> dict[str, Any]:
     ctx["phase"] = progress.get("phase")
     ctx["attempts"] = f"{job.attempts}/{job.max_attempts}"
     ctx["spec_text"] = _memo(request).get(
-        ("spec", job.id), functools.partial(yaml.safe_dump, job.spec, sort_keys=False)
+        ("spec", job.id), functools.partial(dump_yaml, job.spec, sort_keys=False)
     )
     if JobState(job.state) is JobState.SUCCEEDED and job.result is not None:
         memo = _memo(request)
@@ -445,7 +446,7 @@ def examples() -> dict[str, str]:
 def parse_spec(text: str) -> dict[str, Any]:
     """The editor's text (YAML or JSON) as a spec object; `InvalidInput` on field `body`."""
     try:
-        doc = yaml.safe_load(text) if text.strip() else {}
+        doc = load_yaml(text) if text.strip() else {}
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

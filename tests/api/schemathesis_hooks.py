@@ -1,6 +1,10 @@
 """Schemathesis hooks of this API (in-process test, and the CLI: `SCHEMATHESIS_HOOKS=
 tests.api.schemathesis_hooks schemathesis run ...` from the repository root).
 
+A YAML serializer: the server reads YAML numbers as YAML 1.2 does (`1e5` is a number), while
+schemathesis' stock serializer (PyYAML, YAML 1.1) leaves a generated string `1e5` plain; bodies
+are written with `models.yaml_numbers.dump_yaml`, which quotes it.
+
 One hook: a schema-valid body refused with 422 is a failure, unless the server's reason is one
 of the documented cross-field rules (`api.openapi.CROSS_FIELD_RULES`, in the OpenAPI as
 `x-cross-field-rules`): relations between two fields that JSON Schema cannot state. Any other
@@ -16,7 +20,9 @@ from typing import Any
 
 import schemathesis
 
+from api.bodies import YAML_TYPES
 from api.openapi import CROSS_FIELD_RULES
+from models.yaml_numbers import dump_yaml
 
 accepted_reasons: list[str] = []
 """The cross-field 422s let through (the in-process test checks they stay a minority)."""
@@ -36,6 +42,11 @@ def cross_field_reason(status: int, text: str) -> str | None:
             if needle in message:
                 return rule
     return None
+
+
+@schemathesis.serializer(*YAML_TYPES)
+def yaml_body(ctx: Any, value: Any) -> bytes:
+    return value if isinstance(value, bytes) else dump_yaml(value).encode()
 
 
 @schemathesis.hook

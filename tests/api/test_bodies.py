@@ -43,6 +43,15 @@ def test_json_and_yaml_give_the_same_job(client: TestClient) -> None:
     assert a["budget"] == b["budget"] and a["name"] == b["name"]
 
 
+def test_yaml_numbers_with_an_exponent_and_no_dot_are_numbers(client: TestClient) -> None:
+    # YAML 1.1 (PyYAML) reads `4e3` as a string, and the job used to be refused for it
+    text = QUICK.replace(b"max_simulations: 1500", b"max_simulations: 1.5e3")
+    assert text != QUICK
+    r = client.post("/v1/jobs", content=text, headers={"content-type": "application/yaml"})
+    assert r.status_code == 202, r.text
+    assert r.json()["budget"]["max_simulations"] == 1500
+
+
 @pytest.mark.parametrize("ctype", ["text/plain", "application/xml", "multipart/form-data",
                                    "application/x-www-form-urlencoded"])  # fmt: skip
 def test_other_content_types_are_415_naming_the_accepted(client: TestClient, ctype: str) -> None:
