@@ -54,7 +54,6 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, Self
 from uuid import uuid4
 
@@ -103,9 +102,7 @@ def jacobian_kernel(model: CompiledModel, inputs: Inputs, G: Array, threads: int
 def code_id(model: CompiledModel) -> str:
     """Id of a model's generated code: the compiled library's name (`name-<hash of the C and
     flags>`), or `casadi-vm` when it runs on CasADi's virtual machine."""
-    native = getattr(model, "_native", None)
-    dll = getattr(native, "_dll", None)
-    return Path(dll._name).stem if dll is not None else "casadi-vm"
+    return model.library.stem if model.library is not None else "casadi-vm"
 
 
 def load_kernel(name: str) -> Kernel:

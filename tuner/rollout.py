@@ -210,6 +210,9 @@ class CompiledModel:
             lib = compile_library(sim_name, [rollout, summary_fn])
             if lib is not None:
                 record_library(sim_name, self._structure, lib)
+        self.library: Path | None = lib
+        """The compiled simulation library (`name-<hash of the C and flags>.so`), None on CasADi's
+        virtual machine."""
         if lib is None:  # no compiler: the CasADi virtual machine
             self.rollout, self.summary, _ = self._graph
             self._native: NativeFunction | None = None
