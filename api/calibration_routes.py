@@ -16,6 +16,8 @@ from api import sse
 from api.bodies import ACCEPTED_TYPES, document_request_body, media_type, read_document
 from api.problems import ApiProblem, located, problem_responses
 from api.routes import (
+    NOT_MODIFIED,
+    PNG_IMAGE,
     IdempotencyKey,
     PageCursor,
     PrincipalDep,
@@ -143,10 +145,7 @@ def list_calibrations(
     "/{calibration_id}",
     response_model=CalibrationStatus,
     summary="Calibration status and progress (ETag / If-None-Match)",
-    responses={
-        304: {"description": "Not modified (the ETag matches)"},
-        **problem_responses(401, 404, 422, 500, 503),
-    },
+    responses={**NOT_MODIFIED, **problem_responses(401, 404, 422, 500, 503)},
 )
 def get_calibration(
     store: StoreDep,
@@ -204,10 +203,7 @@ def existing_calibration(
     "its id the version. The stream ends after `done`, or after TUNER_SSE_MAX_S; reconnect "
     "with `Last-Event-ID` to continue without repeats.",
     responses={
-        200: {
-            "content": {"text/event-stream": {"schema": sse.event_schema("CalibrationStatus")}},
-            "description": "text/event-stream of `progress` and `done` events",
-        },
+        **sse.events_openapi(sse.event_schema("CalibrationStatus")),
         **problem_responses(401, 404, 422, 500, 503),
     },
 )
@@ -217,18 +213,8 @@ def calibration_events(
     settings: SettingsDep,
     last_event_id: Annotated[str | None, Header(alias="Last-Event-ID", max_length=50)] = None,
 ) -> StreamingResponse:
-    stream = sse.job_events(
-        request,
-        job,
-        request.app.state.job_feed,
-        max_s=settings.sse_max_s,
-        last_version=sse.parse_last_event_id(last_event_id),
-        render=cal.status_document,
-    )
-    return StreamingResponse(
-        stream,
-        media_type="text/event-stream",
-        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    return sse.events_response(
+        request, job, max_s=settings.sse_max_s, last_event_id=last_event_id, render=cal.status_document
     )
 
 
@@ -236,13 +222,7 @@ def calibration_events(
     "/{calibration_id}/plot.png",
     response_class=Response,
     summary="PNG of every run, measured vs replayed on the fitted scenario, with residuals",
-    responses={
-        200: {
-            "content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
-            "description": "PNG image",
-        },
-        **problem_responses(401, 404, 409, 422, 500, 503),
-    },
+    responses={**PNG_IMAGE, **problem_responses(401, 404, 409, 422, 500, 503)},
 )
 def get_plot(
     request: Request, store: StoreDep, principal: PrincipalDep, calibration_id: CalibrationId

@@ -46,7 +46,14 @@ from api.schemas import (
     CalibrationStatus,
     RunSummary,
 )
-from api.services import error_text, json_safe, owner_visible, timestamp, visible_page
+from api.services import (
+    error_text,
+    json_safe,
+    owner_visible,
+    resource_links,
+    timestamp,
+    visible_page,
+)
 from api.settings import Settings
 from jobs.store import CALIBRATION_KIND, Job, JobPage, JobState, JobStore
 from models.errors import InvalidInput, NotFound
@@ -357,14 +364,7 @@ def cancel_calibration(store: JobStore, calibration_id: str, *, principal: Princ
 
 
 def calibration_links(calibration_id: str) -> CalibrationLinks:
-    base = f"/v1/calibrations/{calibration_id}"
-    return CalibrationLinks(
-        self=base,
-        result=f"{base}/result",
-        events=f"{base}/events",
-        plot=f"{base}/plot.png",
-        cancel=f"{base}/cancel",
-    )
+    return resource_links(f"/v1/calibrations/{calibration_id}", CalibrationLinks)
 
 
 def calibration_status(job: Job) -> CalibrationStatus:

@@ -84,6 +84,15 @@ PageCursor = Annotated[
 ]
 
 
+NOT_MODIFIED: dict[int | str, dict[str, Any]] = {304: {"description": "Not modified (the ETag matches)"}}
+"""OpenAPI response of a conditional GET whose ETag matched."""
+
+PNG_IMAGE: dict[int | str, dict[str, Any]] = {
+    200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}}, "description": "PNG image"}
+}
+"""OpenAPI 200 response of a plot route."""
+
+
 def next_page_link(path: str, state: JobState | None, limit: int, cursor: str | None) -> str | None:
     """The URL of the page after this one (same filter and size), or None on the last page."""
     if cursor is None:
@@ -173,10 +182,7 @@ def list_jobs(
     "/{job_id}",
     response_model=JobStatus,
     summary="Job status (ETag / If-None-Match)",
-    responses={
-        304: {"description": "Not modified (the ETag matches)"},
-        **problem_responses(401, 404, 422, 500, 503),
-    },
+    responses={**NOT_MODIFIED, **problem_responses(401, 404, 422, 500, 503)},
 )
 async def get_job(
     request: Request,
@@ -236,13 +242,7 @@ def existing_job(store: StoreDep, principal: PrincipalDep, job_id: JobId) -> Job
     description="Each event's data is the job's status document (JobStatus), its id the job's "
     "version. The stream ends after the `done` event (the job finished), or after "
     "TUNER_SSE_MAX_S; reconnect with `Last-Event-ID` to continue without repeats.",
-    responses={
-        200: {
-            "content": {"text/event-stream": {"schema": sse.EVENT_SCHEMA}},
-            "description": "text/event-stream of `progress` and `done` events",
-        },
-        **problem_responses(401, 404, 422, 500, 503),
-    },
+    responses={**sse.events_openapi(sse.EVENT_SCHEMA), **problem_responses(401, 404, 422, 500, 503)},
 )
 def job_events(
     request: Request,
@@ -250,31 +250,14 @@ def job_events(
     settings: SettingsDep,
     last_event_id: Annotated[str | None, Header(alias="Last-Event-ID", max_length=50)] = None,
 ) -> StreamingResponse:
-    stream = sse.job_events(
-        request,
-        job,
-        request.app.state.job_feed,
-        max_s=settings.sse_max_s,
-        last_version=sse.parse_last_event_id(last_event_id),
-    )
-    return StreamingResponse(
-        stream,
-        media_type="text/event-stream",
-        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
-    )
+    return sse.events_response(request, job, max_s=settings.sse_max_s, last_event_id=last_event_id)
 
 
 @jobs.get(
     "/{job_id}/plot.png",
     response_class=Response,
     summary="PNG of angle, error and control of the gain set on its first scenario",
-    responses={
-        200: {
-            "content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
-            "description": "PNG image",
-        },
-        **problem_responses(401, 404, 409, 422, 500, 503),
-    },
+    responses={**PNG_IMAGE, **problem_responses(401, 404, 409, 422, 500, 503)},
 )
 def get_plot(
     request: Request, store: StoreDep, principal: PrincipalDep, job_id: JobId

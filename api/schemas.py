@@ -196,12 +196,8 @@ class CalibrationProgress(BaseModel):
     phase: str | None = Field(default=None, description="what the fit is doing (screening, ...)")
 
 
-class CalibrationLinks(BaseModel):
-    self: str
-    result: str
-    events: str
-    plot: str
-    cancel: str
+class CalibrationLinks(JobLinks):  # the same links, under a calibration's path
+    pass
 
 
 class RunSummary(BaseModel):

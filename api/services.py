@@ -9,7 +9,7 @@ import math
 import threading
 from collections import OrderedDict
 from datetime import UTC, datetime
-from typing import Any, get_args
+from typing import Any, TypeVar, get_args
 
 from anyio import to_thread
 from fastapi.responses import JSONResponse
@@ -81,15 +81,18 @@ def error_text(error: Any) -> str | None:
 # ---------------------------------------------------------------- job documents
 
 
-def job_links(job_id: str) -> JobLinks:
-    base = f"/v1/jobs/{job_id}"
-    return JobLinks(
-        self=base,
-        result=f"{base}/result",
-        events=f"{base}/events",
-        plot=f"{base}/plot.png",
-        cancel=f"{base}/cancel",
+L = TypeVar("L", bound=JobLinks)
+
+
+def resource_links(base: str, model: type[L]) -> L:
+    """The links of the job or calibration at path `base`."""
+    return model(
+        self=base, result=f"{base}/result", events=f"{base}/events", plot=f"{base}/plot.png", cancel=f"{base}/cancel"
     )
+
+
+def job_links(job_id: str) -> JobLinks:
+    return resource_links(f"/v1/jobs/{job_id}", JobLinks)
 
 
 def job_status(job: Job) -> JobStatus:

@@ -17,6 +17,7 @@ from typing import Any
 import anyio
 from anyio import to_thread
 from starlette.requests import Request
+from starlette.responses import StreamingResponse
 
 from api.services import job_status
 from jobs.store import Job
@@ -177,3 +178,32 @@ async def job_events(
             with anyio.move_on_after(max(wait_s, 0.0)):
                 await waiter.wait()
             current = watch.job
+
+
+def events_response(
+    request: Request,
+    job: Job,
+    *,
+    max_s: float,
+    last_event_id: str | None,
+    render: Callable[[Job], dict[str, Any]] | None = None,
+) -> StreamingResponse:
+    """`job_events` of `job` from the app's feed as a `text/event-stream` response (neither
+    cached nor buffered by proxies); `last_event_id` is the client's `Last-Event-ID` header."""
+    stream = job_events(
+        request, job, request.app.state.job_feed, max_s=max_s,
+        last_version=parse_last_event_id(last_event_id), render=render,
+    )
+    return StreamingResponse(
+        stream, media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
+    )
+
+
+def events_openapi(schema: dict[str, Any]) -> dict[int | str, dict[str, Any]]:
+    """The OpenAPI 200 response of an events route whose events follow `schema`."""
+    return {
+        200: {
+            "content": {"text/event-stream": {"schema": schema}},
+            "description": "text/event-stream of `progress` and `done` events",
+        }
+    }

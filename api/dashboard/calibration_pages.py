@@ -162,23 +162,23 @@ def calibration_list(
     return render(request, "calibrations.html", ctx)
 
 
-@router.get("/calibrations/{calibration_id}", response_class=HTMLResponse)
-def calibration_page(request: Request, calibration_id: str) -> Response:
+def _render_calibration(request: Request, calibration_id: str, template: str) -> Response:
     try:
         job = _calibration(request, calibration_id)
     except NotFound:
         return not_found(request, f"calibration {calibration_id} not found")
-    return render(request, "calibration.html", _context(job))
+    return render(request, template, _context(job))
+
+
+@router.get("/calibrations/{calibration_id}", response_class=HTMLResponse)
+def calibration_page(request: Request, calibration_id: str) -> Response:
+    return _render_calibration(request, calibration_id, "calibration.html")
 
 
 @router.get("/calibrations/{calibration_id}/panel", response_class=HTMLResponse)
 def calibration_panel(request: Request, calibration_id: str) -> Response:
     """The page's main section alone (swapped in when its event stream says `done`)."""
-    try:
-        job = _calibration(request, calibration_id)
-    except NotFound:
-        return not_found(request, f"calibration {calibration_id} not found")
-    return render(request, "_calibration.html", _context(job))
+    return _render_calibration(request, calibration_id, "_calibration.html")
 
 
 @router.get("/calibrations/{calibration_id}/calibrated.json")

@@ -126,6 +126,26 @@ def store(db_url: str, clock: FakeClock) -> Iterator[SqlJobStore]:
     s.close()
 
 
+def sqlite_at_revision(path: Path, revision: str, *statements: str) -> str:
+    """A SQLite database migrated up to Alembic `revision` only, then `statements` run on it
+    (rows as an older release wrote them); returns its URL, for `open_store` to migrate on."""
+    import sqlalchemy as sa
+    from alembic import command
+    from alembic.config import Config
+
+    url = f"sqlite:///{path}"
+    engine = sa.create_engine(url)
+    cfg = Config()
+    cfg.set_main_option("script_location", "jobs:migrations")
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, revision)
+        for sql in statements:
+            conn.exec_driver_sql(sql)
+    engine.dispose()
+    return url
+
+
 def wait_for(
     predicate: Callable[[], Any], timeout: float = 10.0, interval: float = 0.05, what: str = ""
 ) -> Any:

@@ -21,7 +21,7 @@ from jobs.errors import (
 from jobs.sqlstore import SqlJobStore
 from jobs.store import TERMINAL_STATES, Heartbeat, Job, JobState, JobStore, open_store
 from models.errors import Conflict, InvalidInput, NotFound
-from tests.jobs.conftest import FakeClock, backend_url
+from tests.jobs.conftest import FakeClock, backend_url, sqlite_at_revision
 
 ALL_BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres), "memory"]
 
@@ -587,23 +587,12 @@ def test_peek_reads_version_and_owner(store: SqlJobStore) -> None:
 
 def test_migration_0002_leaves_old_jobs_without_owner(tmp_path: Path) -> None:
     """A database made at revision 0001 (before owners) keeps its jobs, owner NULL."""
-    import sqlalchemy as sa
-    from alembic import command
-    from alembic.config import Config
-
-    url = f"sqlite:///{tmp_path / 'old.db'}"
-    engine = sa.create_engine(url)
-    cfg = Config()
-    cfg.set_main_option("script_location", "jobs:migrations")
-    with engine.begin() as conn:
-        cfg.attributes["connection"] = conn
-        command.upgrade(cfg, "0001")
-        conn.exec_driver_sql(
-            "INSERT INTO jobs (id, state, spec, attempts, max_attempts, progress, cancel_requested,"
-            " created_at, updated_at, version) VALUES ('old1', 'queued', '{}', 0, 3, '{}', 0,"
-            " '2026-01-01 00:00:00', '2026-01-01 00:00:00', 1)"
-        )
-    engine.dispose()
+    url = sqlite_at_revision(
+        tmp_path / "old.db", "0001",
+        "INSERT INTO jobs (id, state, spec, attempts, max_attempts, progress, cancel_requested,"
+        " created_at, updated_at, version) VALUES ('old1', 'queued', '{}', 0, 3, '{}', 0,"
+        " '2026-01-01 00:00:00', '2026-01-01 00:00:00', 1)",
+    )
     store = open_store(url)
     try:
         job = store.get("old1")

@@ -13,7 +13,7 @@ from jobs.errors import IdempotencyConflict, JobNotFound, QuotaExceeded
 from jobs.sqlstore import SqlJobStore
 from jobs.store import CALIBRATION_KIND, DEFAULT_KIND, JobState, open_store
 from models.errors import InvalidInput
-from tests.jobs.conftest import FakeClock, backend_url
+from tests.jobs.conftest import FakeClock, backend_url, sqlite_at_revision
 
 ALL_BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres), "memory"]
 RUNS = {"runs": {"fit-a.csv": "t_s,command_m3_per_s,angle_deg\n0,0,0\n"}}
@@ -87,23 +87,12 @@ def test_an_idempotency_key_is_bound_to_its_kind(store: SqlJobStore) -> None:
 
 def test_migration_0003_makes_old_jobs_tuning_jobs(tmp_path: Path) -> None:
     """A database at revision 0002 keeps its jobs; they become tuning jobs without inputs."""
-    import sqlalchemy as sa
-    from alembic import command
-    from alembic.config import Config
-
-    url = f"sqlite:///{tmp_path / 'old.db'}"
-    engine = sa.create_engine(url)
-    cfg = Config()
-    cfg.set_main_option("script_location", "jobs:migrations")
-    with engine.begin() as conn:
-        cfg.attributes["connection"] = conn
-        command.upgrade(cfg, "0002")
-        conn.exec_driver_sql(
-            "INSERT INTO jobs (id, state, spec, attempts, max_attempts, progress, cancel_requested,"
-            " created_at, updated_at, version, owner) VALUES ('old1', 'queued', '{}', 0, 3, '{}',"
-            " 0, '2026-01-01 00:00:00', '2026-01-01 00:00:00', 1, 'alice')"
-        )
-    engine.dispose()
+    url = sqlite_at_revision(
+        tmp_path / "old.db", "0002",
+        "INSERT INTO jobs (id, state, spec, attempts, max_attempts, progress, cancel_requested,"
+        " created_at, updated_at, version, owner) VALUES ('old1', 'queued', '{}', 0, 3, '{}',"
+        " 0, '2026-01-01 00:00:00', '2026-01-01 00:00:00', 1, 'alice')",
+    )
     store = open_store(url)
     try:
         job = store.get("old1")
