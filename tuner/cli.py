@@ -116,6 +116,12 @@ def _calibrate_cli() -> Registrar:
     return calibrate_cli.register
 
 
+def _export_cli() -> Registrar:
+    from tuner import export_cli
+
+    return export_cli.register
+
+
 def _jobs_cli() -> Registrar:
     from jobs import cli as jobs_cli
 
@@ -133,6 +139,7 @@ def _api_cli() -> Registrar:
 REGISTRARS: tuple[tuple[tuple[str, ...], Callable[[], Registrar]], ...] = (
     (("tune", "batch", "compare"), _tune_cli),
     (("replay", "calibrate", "record"), _calibrate_cli),
+    (("export",), _export_cli),
     (("worker",), _jobs_cli),
     (("serve", "submit", "status", "result", "demo"), _api_cli),
 )
