@@ -55,14 +55,33 @@ def arch_flags() -> tuple[str, ...]:
     e.g. `native`), else `x86-64-v3` on an x86-64 Linux CPU that has all of its features."""
     if march := os.environ.get("TUNER_MARCH"):
         return () if march == "none" else (f"-march={march}",)
+    return ("-march=x86-64-v3",) if cpu_flags() >= X86_64_V3 else ()
+
+
+def cpu_flags() -> frozenset[str]:
+    """This CPU's feature flags (`/proc/cpuinfo`; empty when unknown or not x86-64 Linux)."""
     if platform.machine() not in ("x86_64", "AMD64"):
-        return ()
+        return frozenset()
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        return ()
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
-    return ("-march=x86-64-v3",) if set(flags) >= X86_64_V3 else ()
+        return frozenset()
+    return frozenset(next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), []))
+
+
+@functools.lru_cache(maxsize=1)
+def simd_cpu() -> bool:
+    """AVX2 and FMA on this CPU and in the code compiled here (the compiler defines `__AVX2__`
+    and `__FMA__` under `arch_flags`): what the SIMD lanes of `tuner.lanes` need."""
+    cc = compiler()
+    if cc is None or not {"avx2", "fma"} <= cpu_flags():
+        return False
+    try:
+        out = subprocess.run([cc, *arch_flags(), "-dM", "-E", "-x", "c", os.devnull], check=True,
+                             capture_output=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return False
+    return "__AVX2__" in out and "__FMA__" in out
 
 
 def code_flavour() -> str:
@@ -73,13 +92,15 @@ def code_flavour() -> str:
 
 
 def compile_library(
-    name: str, functions: list[ca.Function], extra_flags: tuple[str, ...] = (), extra_source: str = ""
+    name: str, functions: list[ca.Function], extra_flags: tuple[str, ...] = (), extra_source: str = "",
+    libs: tuple[str, ...] = (),
 ) -> Path | None:
     """Generate C for `functions`, compile it once per machine (cached by a hash of the source
     and flags) and return the shared library's path; None when no compiler is available.
     `extra_flags` (e.g. `-ffp-contract=off`: no fused multiply-adds, the virtual machine's
     rounding) are added to the flags and to the cache key; `extra_source` is C appended to the
-    generated code (it may call the generated functions by name)."""
+    generated code (it may call the generated functions by name); `libs` are linked after `-lm`
+    (e.g. `-lmvec`, glibc's vector math)."""
     cc = compiler()
     if cc is None:
         return None
@@ -90,7 +111,7 @@ def compile_library(
             cg.add(f)
         cg.generate(tmp + os.sep)
         source = Path(tmp, f"{name}.c").read_bytes() + extra_source.encode()
-    digest = hashlib.sha256(source + " ".join(flags).encode() + str(ca.CasadiMeta.version()).encode()).hexdigest()[:20]
+    digest = hashlib.sha256(source + " ".join(flags + libs).encode() + str(ca.CasadiMeta.version()).encode()).hexdigest()[:20]
     directory = cache_dir()
     lib = directory / f"{name}-{digest}.so"
     if not lib.exists():
@@ -99,7 +120,7 @@ def compile_library(
         src.write_bytes(source)
         tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
         try:
-            subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"], check=True, capture_output=True)
+            subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm", *libs], check=True, capture_output=True)
         except (OSError, subprocess.CalledProcessError) as exc:
             log.warning("C compilation failed (%s); using the CasADi virtual machine", exc)
             return None
@@ -113,12 +134,12 @@ def compile_library(
 def model_fingerprint() -> str:
     """Hash of everything the generated code of a model depends on besides its `ModelKey`: the
     Python sources that build the graphs (`models/`, `tuner/steps.py`, `tuner/rollout.py`,
-    this module), CasADi's version, the compiler and its flags."""
+    `tuner/lanes.py`, this module), CasADi's version, the compiler and its flags."""
     import models
 
     h = hashlib.sha256()
     here = Path(__file__).resolve().parent
-    files = sorted(Path(models.__file__).resolve().parent.rglob("*.py")) + [here / f for f in ("steps.py", "rollout.py", "compile.py")]
+    files = sorted(Path(models.__file__).resolve().parent.rglob("*.py")) + [here / f for f in ("steps.py", "rollout.py", "compile.py", "lanes.py")]
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
     h.update(" ".join((str(compiler()), *CFLAGS, *arch_flags(), str(ca.CasadiMeta.version()))).encode())

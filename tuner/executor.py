@@ -62,6 +62,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import InvalidInput, TunerError
+from tuner.lanes import LaneModel, lane_summaries, simd_enabled
 from tuner.rollout import BATCH_THREADS, CompiledModel, Inputs, compiled
 from tuner.steps import ModelKey
 
@@ -101,8 +102,42 @@ def jacobian_kernel(model: CompiledModel, inputs: Inputs, G: Array, threads: int
 
 def code_id(model: CompiledModel) -> str:
     """Id of a model's generated code: the compiled library's name (`name-<hash of the C and
-    flags>`), or `casadi-vm` when it runs on CasADi's virtual machine."""
-    return model.library.stem if model.library is not None else "casadi-vm"
+    flags>`), `+` the SIMD lane library's when lanes are on (`tuner.lanes`: their vector math
+    differs from the scalar code's in the last bits), or `casadi-vm` when it runs on CasADi's
+    virtual machine."""
+    if model.library is None:
+        return "casadi-vm"
+    lanes = model.lanes()
+    return model.library.stem + (f"+{lanes.library.stem}" if lanes is not None else "")
+
+
+def summary_lanes(
+    models: Sequence[CompiledModel], inputs: Sequence[Inputs], G: Array, threads: int
+) -> list[list[tuple[Array, ...]]]:
+    """`SUMMARY_KERNEL` over every (candidate, scenario) pair -> out[s][b], the pairs in SIMD
+    lanes (`tuner.lanes`) across candidates and scenarios: the scenarios of one model structure
+    share lanes (a single candidate over many scenarios fills them too); a scenario whose model
+    has no lanes runs its candidates through the scalar kernel. Each pair's result is its own
+    lane's (independent of which pairs share its vector), so it does not depend on the plan."""
+    B, n = G.shape[1], len(models)
+    out: list[list[tuple[Array, ...]]] = [[] for _ in range(n)]
+    structures: dict[int, list[int]] = {}
+    lms: dict[int, LaneModel] = {}
+    for s, m in enumerate(models):
+        lm = m.lanes()
+        if lm is None:
+            out[s] = summary_kernel(m, inputs[s], G, threads)
+        else:
+            lms[s] = lm
+            structures.setdefault(id(lm), []).append(s)
+    order = [(s, b) for group in structures.values() for s in group for b in range(B)]
+    if order:
+        S = lane_summaries([(lms[s], G[:, b], inputs[s]) for s, b in order], threads)
+        for s in {s for s, _ in order}:
+            out[s] = [()] * B
+        for row, (s, b) in enumerate(order):
+            out[s][b] = (S[row],)
+    return out
 
 
 def load_kernel(name: str) -> Kernel:
@@ -175,7 +210,9 @@ class LocalExecutor(Executor):
         fn = load_kernel(kernel)
         self.calls += 1
         B, n = G.shape[1], len(block)
-        if self.threads <= B or n == 1 or self.threads == 1:
+        if kernel == SUMMARY_KERNEL and simd_enabled():  # (candidate, scenario) pairs in SIMD lanes
+            per_sc = summary_lanes(block.models, block.inputs, G, self.threads)
+        elif self.threads <= B or n == 1 or self.threads == 1:
             per_sc = [fn(block.models[s], block.inputs[s], G, self.threads) for s in range(n)]
         else:  # few candidates, several scenarios: the scenarios in parallel
             if self._pool is None:
@@ -255,7 +292,14 @@ def run_tile(kernel: str, payloads: list[_Payload], G: Array) -> tuple[list[list
     """One task: the kernel on every scenario of the tile -> (out[s][b], seconds of kernel work)."""
     fn = load_kernel(kernel)
     busy = 0.0
-    out = []
+    out: list[list[tuple[Array, ...]]] = []
+    if kernel == SUMMARY_KERNEL and simd_enabled():  # the tile's pairs in SIMD lanes
+        models = [worker_model(pl.key, pl.code) for pl in payloads]
+        scenarios = [pl.inputs() for pl in payloads]
+        t0 = time.perf_counter()
+        out = summary_lanes(models, scenarios, G, 1)
+        busy = time.perf_counter() - t0
+        payloads = []
     for pl in payloads:
         model = worker_model(pl.key, pl.code)
         inputs = pl.inputs()

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -37,13 +38,15 @@ from models.reference import quintic_deg
 from models.scenario import Scenario
 from models.sensors import SensorStructure, pressure_noise_mpa, sensor_parameters
 from tuner.compile import NativeFunction, cached_library, compile_library, record_library
-from tuner.steps import ModelKey, build_step, build_time_load, evaluate_elementwise
+from tuner.lanes import LaneModel, lane_model
+from tuner.steps import COLUMN_ROWS, ModelKey, build_step, build_time_load, evaluate_elementwise
 
 SIGNALS = ("rmse_deg", "max_deg", "final_deg")
 DEFAULT_SUBSTEPS = 2
 BATCH_THREADS = 2
 BLOCK = 8  # samples unrolled into one compiled SX block
 MAPACCUM_BASE = 25  # nesting base of the chains of blocks (fewer levels: fewer copies)
+NOISE_ROW = COLUMN_ROWS.index("noise_mpa")  # the row of `cols` whose sample 0 `init` reads
 
 
 def model_key(sc: Scenario, controller: str, substeps: int = DEFAULT_SUBSTEPS) -> ModelKey:
@@ -239,14 +242,13 @@ class CompiledModel:
         p = ca.MX.sym("p", np_)
         cols = ca.MX.sym("cols", ncol, n)
         lim = ca.MX.sym("lim", 2)
-        X0 = st.init(g, p, cols[5, 0])
+        X0 = st.init(g, p, cols[NOISE_ROW, 0])
         d = st.pre(g, p)
         rows = key.outputs
         # The simulation: the loop state carries the summary accumulators (no trajectory pass).
         acc_step = _accumulating(st.fast, rows)
-        r, qr = p[PLANT_FIELDS.index("r")], p[PLANT_FIELDS.index("Qr")]
-        da = ca.vertcat(d, 180 / np.pi / r, qr, lim[0], lim[1])
-        Xa0 = ca.vertcat(X0, *summary_start())
+        r = p[PLANT_FIELDS.index("r")]
+        Xa0, da = loop_start(X0, d, p, lim)
         _, Y, Xa_end = _BlockPlan(acc_step, n).forward(Xa0, cols, da)
         assert Y is not None
         starts, _, Xa_end_only = _BlockPlan(acc_step, n, outputs=False).forward(Xa0, cols, da)
@@ -333,6 +335,11 @@ class CompiledModel:
         f, df = d.native_gradient(g, *inputs.arrays)
         return float(f.ravel()[0]), df.ravel()
 
+    def lanes(self) -> LaneModel | None:
+        """The SIMD lane rollout of this structure (`tuner.lanes`), None when lanes are off
+        (`TUNER_SIMD=0`, no AVX2, no compiler) or the step cannot run in lanes."""
+        return lane_model(self.key) if self._native is not None else None
+
     def _serial_map(self, size: int) -> ca.Function:
         with self._lock:
             if size not in self._maps:
@@ -354,11 +361,20 @@ class CompiledModel:
             return np.array(self.summary(g, inputs.p, inputs.cols, inputs.lim)).ravel()
         return self._native(g, *inputs.arrays)[0].ravel()
 
-    def summaries(self, G: NDArray[np.float64], inputs: Inputs, threads: int = BATCH_THREADS) -> NDArray[np.float64]:
+    def summaries(
+        self, G: NDArray[np.float64], inputs: Inputs, threads: int = BATCH_THREADS, simd: bool | None = None
+    ) -> NDArray[np.float64]:
         """`summary` of every gain column of `G` (ng x B) -> (len(SUMMARY), B) on `threads`
         (at most 2) threads; the compiled code runs without the GIL. The threads take the next
-        column as they finish one, so a core slowed by other work does not hold the batch up."""
+        column (or group of SIMD lanes) as they finish one, so a core slowed by other work does
+        not hold the batch up. `simd`: the lanes of `tuner.lanes` (default: where enabled,
+        `TUNER_SIMD`), else one scalar rollout per column."""
         B = G.shape[1]
+        lanes = self.lanes() if simd is None or simd else None
+        if lanes is not None:
+            return lanes.summaries(G, [inputs] * B, threads)
+        if simd:
+            raise RuntimeError(f"no SIMD lanes for {self.key}")
         n_threads = max(1, min(threads, BATCH_THREADS, B))
         if self._native is None:
             parts = np.array_split(np.arange(B), n_threads)
@@ -425,6 +441,14 @@ class _BlockPlan:
             nd = d_bar.size1()
             d_bar = d_bar + ca.reshape(ca.sum2(ca.reshape(dbs, nd * nsig, self.m)), nd, nsig)
         return lam, d_bar
+
+
+def loop_start(X0: Any, d: Any, p: Any, lim: Any) -> tuple[Any, Any]:
+    """The accumulating loop's start `Xa0 = [X0; summary_start()]` and its per-rollout constants
+    `da = [d; 180/(pi r), Qr, low, high]` (see `_accumulating`), in SX or MX; `X0 = init(g, p,
+    cols[NOISE_ROW, 0])`, `d = pre(g, p)`."""
+    r, qr = p[PLANT_FIELDS.index("r")], p[PLANT_FIELDS.index("Qr")]
+    return ca.vertcat(X0, *summary_start()), ca.vertcat(d, 180 / np.pi / r, qr, lim[0], lim[1])
 
 
 def _accumulating(fast: ca.Function, rows: tuple[str, ...]) -> ca.Function:
