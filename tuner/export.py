@@ -546,7 +546,7 @@ def export(gainset: Any, out_dir: str | Path, scenario: str | None = None, label
         "schema": SCHEMA, "controller": controller, "files": files, "tolerance_relative": TOLERANCE,
         "check_flags": list(CHECK_FLAGS), "gains": gains, "gain_units": GAIN_UNITS[controller],
         "config": config, "scenario": sc.document(), "gainset_sha256": digest,
-        "gainset_metrics": gs.metrics.get(sc.name),
+        "gainset_metrics": gs.metrics.get(sc.name), "substeps": gs.integration.get("substeps"),
     }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return ExportResult(out, files, vectors.count("\n") - 1, sc.name)
@@ -693,18 +693,20 @@ def _plant_functions(sc: Scenario, substeps: int) -> tuple[ca.Function, ca.Funct
     return read, advance, nx + st.delay_samples
 
 
-def closed_loop(directory: str | Path, scenario: Any, substeps: int | None = None) -> dict[str, Any]:
+def closed_loop(directory: str | Path, scenario: Any = None, substeps: int | None = None) -> dict[str, Any]:
     """The section-9 metrics of the exported C step (compiled from `directory`) in closed loop with
-    the project's plant on `scenario` (its valve, delay, RK4 interval, loads and sensors).
+    the project's plant on `scenario` (its valve, delay, RK4 interval, loads and sensors; default:
+    the export's scenario, at the gain set's RK4 substeps).
     Sensor models beyond the encoder step and the pressure noise (section 14) are refused."""
     from tuner.rollout import DEFAULT_SUBSTEPS, input_columns, model_key, parameter_vector
 
     d = Path(directory)
     m = read_manifest(d)
-    sc = load_scenario(scenario)
+    extra = dict(m.model_extra or {})
+    sc = load_scenario(extra["scenario"] if scenario is None else scenario)
     if getattr(sc.sensors, "pressure_lag_s", 0) or getattr(sc.sensors, "encoder_latency_samples", 0):
         raise InvalidInput("sensors", "the closed-loop check does not model the pressure lag or encoder latency")
-    substeps = substeps or DEFAULT_SUBSTEPS
+    substeps = substeps or extra.get("substeps") or DEFAULT_SUBSTEPS
     key = model_key(sc, m.controller, substeps)
     cols = input_columns(sc, key, parameter_vector(sc))  # t, x1d (4 rows), noise, stage loads
     p = np.array(plant_parameters(sc))
@@ -720,7 +722,7 @@ def closed_loop(directory: str | Path, scenario: Any, substeps: int | None = Non
     finish = ca.Function("finish", [acc_sym], [summary_finish(ca.vertsplit(acc_sym))])
     with tempfile.TemporaryDirectory() as tmp:
         step = _Step(d, m, Path(tmp))
-        gains = step.gains_t(**parse_gains(m.controller, dict(m.model_extra or {}).get("gains", {})))
+        gains = step.gains_t(**parse_gains(m.controller, extra.get("gains", {}), field=f"{MANIFEST}.gains"))
         config = step.config_t(**config_values(sc))
         step.start()
         acc = ca.DM(summary_start())
