@@ -50,8 +50,8 @@ def register(subparsers: Any) -> None:
         description="Run the HTTP API (uvicorn) plus N job-worker processes on the same database. "
         "Ctrl-C / SIGTERM stops accepting requests, drains the workers and exits.",
     )
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default %(default)s; 0.0.0.0: every interface)")
+    p.add_argument("--port", type=int, default=8000, help="port to listen on (default %(default)s)")
     p.add_argument(
         "--workers",
         type=int,
@@ -62,7 +62,8 @@ def register(subparsers: Any) -> None:
         "--database-url", default=None, help="job database (default $TUNER_DATABASE_URL or SQLite)"
     )
     p.add_argument(
-        "--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"]
+        "--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"],
+        help="server log level (default %(default)s)",
     )
     p.set_defaults(func=cmd_serve)
 
@@ -73,21 +74,22 @@ def register(subparsers: Any) -> None:
         "with runs and parameters, as `tuner calibrate` reads it) with its run files to POST "
         "/v1/calibrations. `status` and `result` take the id of either.",
     )
-    p.add_argument("spec_file", metavar="SPEC_FILE", type=Path)
+    p.add_argument("spec_file", metavar="SPEC_FILE", type=Path,
+                   help="tuning job spec, or calibration spec (its run files are uploaded with it)")
     p.add_argument("--wait", action="store_true", help="follow the job's progress until it ends")
     p.add_argument("--idempotency-key", default=None, help="submit at most once under this key")
     _add_client_options(p)
     p.set_defaults(func=cmd_submit)
 
     p = subparsers.add_parser("status", help="print a job's (or calibration's) status (JSON)")
-    p.add_argument("job_id", metavar="ID")
+    p.add_argument("job_id", metavar="ID", help="job or calibration id (as printed by submit)")
     _add_client_options(p)
     p.set_defaults(func=cmd_status)
 
     p = subparsers.add_parser(
         "result", help="fetch a job's gain set (or a calibration's calibration/v1 result)"
     )
-    p.add_argument("job_id", metavar="ID")
+    p.add_argument("job_id", metavar="ID", help="job or calibration id (as printed by submit)")
     p.add_argument("-o", "--output", type=Path, default=None, help="write here (default stdout)")
     _add_client_options(p)
     p.set_defaults(func=cmd_result)

@@ -137,15 +137,18 @@ def register(sub: Any) -> None:
 
     p = sub.add_parser("calibrate", help="fit scenario parameters to recorded runs; write calibration/v1")
     p.add_argument("spec", help="calibration job (JSON/YAML)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.json")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.json", help="where to write the calibration/v1 result")
     p.add_argument("--plot", metavar="FIT.png", help="every run: measured vs calibrated replay, residuals")
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("record", help="simulate a closed-loop run and log it as a rig would (CSV)")
     p.add_argument("--scenario", default="paper-30m", help="preset or scenario file (the truth)")
-    p.add_argument("--controller", default="absmc", choices=["absmc", "smc_dob", "smc", "pi"])
-    p.add_argument("--gains", help="FILE or k1=..,k2=.. (default: the paper's experimental gains)")
-    p.add_argument("-o", "--output", required=True, metavar="RUN.csv")
+    p.add_argument("--controller", default="absmc", choices=["absmc", "smc_dob", "smc", "pi"],
+                   help="controller law of the simulated run (default absmc)")
+    p.add_argument("--gains", help="FILE or k1=..,k2=.. (default: the paper's experimental gains, or the "
+                   "documented baseline defaults)")
+    p.add_argument("-o", "--output", required=True, metavar="RUN.csv",
+                   help="where to write the run (t_s, command_m3_per_s, angle_deg, load_pressure_mpa)")
     p.set_defaults(func=cmd_record)
 
 

@@ -82,12 +82,15 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 def build_parser(registrars: Sequence[Registrar] = ()) -> argparse.ArgumentParser:
     from tuner.rollout import DEFAULT_SUBSTEPS
 
-    parser = argparse.ArgumentParser(prog="tuner", description="Gain tuning for the barrel-cover servo controllers.")
+    parser = argparse.ArgumentParser(prog="tuner", description="Gain tuning for the barrel-cover servo controllers. "
+                                     "Exit codes: 0 success; 1 the work failed (tune: the best gain set found "
+                                     "violates a hard constraint); 2 bad input (one line naming the field).")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("simulate", help="simulate one gain set and print the metrics")
     p.add_argument("--scenario", default="paper-30m", help="preset name or JSON/YAML file (default paper-30m)")
-    p.add_argument("--controller", default="absmc", choices=["absmc", "smc_dob", "smc", "pi"])
+    p.add_argument("--controller", default="absmc", choices=["absmc", "smc_dob", "smc", "pi"],
+                   help="controller law (default absmc)")
     p.add_argument("--gains", help="FILE (bare {name: value} or a gain-set document) or k1=...,k2=...; "
                    "default: the paper's experimental gains (absmc) or the documented baseline defaults")
     p.add_argument("--json", action="store_true", help="print one JSON object")

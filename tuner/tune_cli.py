@@ -283,21 +283,28 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("tune", help="tune one job spec (JSON/YAML) and write the gain set")
-    p.add_argument("spec")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.json")
-    p.add_argument("--plot", metavar="OUT.png")
+    p = sub.add_parser(
+        "tune", help="tune one job spec (JSON/YAML) and write the gain set",
+        description="Tune one job spec and write its gain set. Exit codes: 0 a feasible gain set was found; "
+        "1 the best one found violates a hard constraint (it is still written, objective.feasible false); "
+        "2 bad input (one line naming the field).",
+    )
+    p.add_argument("spec", metavar="SPEC", help="tuning job spec (JSON/YAML; {} is ABSMC on paper-30m with every default)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.json", help="where to write the gain set (gainset/v1)")
+    p.add_argument("--plot", metavar="OUT.png", help="re-simulate the gains on the first four tuning scenarios and plot angle, error, control")
     p.add_argument("--dask", metavar="tcp://HOST:PORT",
                    help="run the simulations on this Dask scheduler's workers (same gains as locally)")
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("batch", help="tune many specs; resumable (existing outputs are skipped)")
-    p.add_argument("specs", nargs="+", metavar="SPEC|DIR")
-    p.add_argument("-o", "--output", required=True, metavar="OUTDIR")
+    p.add_argument("specs", nargs="+", metavar="SPEC|DIR", help="job spec files, or folders of them (*.json, *.yaml)")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR",
+                   help="folder of the gain sets (OUTDIR/<spec name>.json; a spec whose output exists is skipped)")
     p.add_argument("--jobs", type=int, default=1, help="specs tuned in parallel (each uses 2 threads)")
     p.set_defaults(func=cmd_batch)
 
     p = sub.add_parser("compare", help="tune all four controllers on the spec's scenarios; table + overlay plot")
-    p.add_argument("spec")
-    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("spec", metavar="SPEC", help="job spec whose scenarios, budget and seed each controller is tuned with")
+    p.add_argument("-o", "--output", required=True, metavar="DIR",
+                   help="folder for compare.md, compare.json, compare.png and one gain set per controller")
     p.set_defaults(func=cmd_compare)
