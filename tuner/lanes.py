@@ -65,7 +65,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-LANES = 4  # rollouts per vector (AVX2: 4 doubles)
+LANES = int(os.environ.get("TUNER_LANES", "4"))  # rollouts per group (AVX2: 4 doubles per vector)
 CHECK_EVERY = 64  # samples between the divergence checks of the lanes
 LANE_FLAGS = ("-fopenmp-simd", "-fno-trapping-math")
 MVEC = "libmvec.so.1"
@@ -91,6 +91,29 @@ _BINARY_C = {
     ca.OP_AND: "(({0}!=0 && {1}!=0) ? 1. : 0.)", ca.OP_OR: "(({0}!=0 || {1}!=0) ? 1. : 0.)",
 }
 _MATH_BINARY = {ca.OP_POW: "pow", ca.OP_CONSTPOW: "pow", ca.OP_ATAN2: "atan2"}
+
+
+# Wrappers keeping libmvec on its fast path: its `exp` falls back to scalar calls for every
+# vector holding an argument outside about [-708, 708] (20x slower; friction's
+# exp(-(v/vs)^2) underflows whenever |v| > 27 vs). Arguments beyond +-704 are shifted by 64 into
+# that range and the result scaled by exp(-+64) (one more rounding: within 2 ULP of glibc's scalar
+# `exp`, measured over [-800, 800]); below -770 the result is 0, above 770 inf, as `exp`'s, with
+# no multiplication that underflows (a denormal result costs a microcode assist, ~150 cycles).
+# The argument is limited by a multiplication, not a select: gcc turns `exp(c ? k : a)` into
+# `c ? exp(k) : exp(a)` and would call `exp` on the unlimited `a`.
+_WRAPPERS = {
+    "exp": """static inline double lane_exp(double x) {
+  const double lo = x < -704.0 ? 64.0 : 0.0, hi = x > 704.0 ? 64.0 : 0.0;
+  const double keep = x >= -770.0 && x <= 770.0 ? 1.0 : 0.0;
+  const double a = ((x + lo) - hi) * keep;
+  double s = x < -704.0 && x >= -770.0 ? 1.603810890548638e-28 : 1.0, r;
+  s = x > 704.0 && x <= 770.0 ? 6.235149080811617e+27 : s;
+  r = exp(a) * s;
+  r = x < -770.0 ? 0.0 : r;
+  return x > 770.0 ? HUGE_VAL : r;
+}
+""",
+}
 
 
 class Unsupported(Exception):
@@ -127,10 +150,13 @@ def _const(x: float) -> str:
     return repr(float(x))
 
 
-def c_statements(f: ca.Function, read: Sequence[str], write: Sequence[str], math_used: set[str]) -> list[str]:
+def c_statements(
+    f: ca.Function, read: Sequence[str], write: Sequence[str], math_used: set[str], vector: bool = False
+) -> list[str]:
     """C statements evaluating the SX function `f`, one per instruction (fresh `const double`
     per result): input j's nonzero i is the C expression `read[j].format(i)`, output j's nonzero
-    i is assigned to `write[j].format(i)`. The math functions called are added to `math_used`."""
+    i is assigned to `write[j].format(i)`. The math functions called are added to `math_used`;
+    `vector`: code of the lane loop (math functions through their `_WRAPPERS`)."""
     lines = []
     producer: dict[int, int] = {}  # work slot -> the instruction that last wrote it
     for k in range(f.n_instructions()):
@@ -148,7 +174,7 @@ def c_statements(f: ca.Function, read: Sequence[str], write: Sequence[str], math
         elif op in _MATH_UNARY:
             name = _MATH_UNARY[op]
             math_used.add(name)
-            expr = f"{name}(v{producer[i[0]]})"
+            expr = f"{'lane_' if vector and name in _WRAPPERS else ''}{name}(v{producer[i[0]]})"
         elif op in _BINARY_C:
             expr = _BINARY_C[op].format(f"v{producer[i[0]]}", f"v{producer[i[1]]}")
         elif op in _MATH_BINARY:
@@ -204,7 +230,7 @@ __attribute__((noinline)) static void finish_one(const double* Xa, double* s) {{
 
 static inline void step_lanes(const double* restrict X, const double* restrict C, const double* restrict D,
                               double* restrict Y) {{
-#pragma omp simd
+#pragma omp simd {simdlen}
   for (long l = 0; l < L; ++l) {{
 {step}
   }}
@@ -217,6 +243,7 @@ long long lanes_summary(long long n, long long active, const double* const* g, c
                         const double* const* cols, const double* const* lim, double* const* out) {{
   double xa[2][NXA * L] __attribute__((aligned(64)));
   double frozen[NXA * L] __attribute__((aligned(64)));
+  double start[NXA * L] __attribute__((aligned(64)));
   double da[ND * L] __attribute__((aligned(64)));
   double col[NCOL * L] __attribute__((aligned(64)));
   double one[NXA > ND ? NXA : ND], two[ND];
@@ -225,7 +252,7 @@ long long lanes_summary(long long n, long long active, const double* const* g, c
   int cur = 0;
   for (l = 0; l < L; ++l) {{
     setup_one(g[l], p[l], lim[l], cols[l][{noise_row}], one, two);
-    for (i = 0; i < NXA; ++i) xa[0][i * L + l] = one[i];
+    for (i = 0; i < NXA; ++i) xa[0][i * L + l] = start[i * L + l] = one[i];
     for (i = 0; i < ND; ++i) da[i * L + l] = two[i];
     dead[l] = l >= active;
   }}
@@ -243,6 +270,10 @@ long long lanes_summary(long long n, long long active, const double* const* g, c
         dead[l] = 1;
         for (i = 0; i < NXA; ++i) frozen[i * L + l] = xa[cur][i * L + l];
       }}
+      /* a masked lane runs on from its start (NaN or inf arguments would send the vector math
+         of the whole vector to its slow scalar path); its results are not used */
+      if (dead[l] && !isfinite(xa[cur][ICHK * L + l]))
+        for (i = 0; i < NXA; ++i) xa[cur][i * L + l] = start[i * L + l];
       alive += !dead[l];
     }}
     if (!alive) break;
@@ -271,7 +302,7 @@ def lane_source(key: ModelKey, lanes: int = LANES) -> str:
     setup_c = c_statements(setup, ["g[{}]", "p[{}]", "lim[{}]", "noise0"], ["Xa0[{}]", "da[{}]"], set())
     finish_c = c_statements(finish, ["Xa[{}]"], ["s[{}]"], set())
     lane = "[{}*L+l]"
-    step_c = c_statements(step, ["X" + lane, "C" + lane, "D" + lane], ["Y" + lane], used)
+    step_c = c_statements(step, ["X" + lane, "C" + lane, "D" + lane], ["Y" + lane], used, vector=True)
     missing = used - _mvec()
     if missing:
         raise Unsupported(f"no libmvec AVX2 variant of {sorted(missing)}")
@@ -279,10 +310,11 @@ def lane_source(key: ModelKey, lanes: int = LANES) -> str:
         f"#pragma omp declare simd notinbranch\nextern double {name}(double{', double' if name in _MATH_BINARY.values() else ''});\n"
         for name in sorted(used)
     )
-    head = "#include <math.h>\n" + decl
+    head = "#include <math.h>\n" + decl + "".join(_WRAPPERS[name] for name in sorted(used) if name in _WRAPPERS)
     return head + _DRIVER.format(
         lanes=lanes, ng=setup.size1_in(0), np=setup.size1_in(1), nxa=step.size1_in(0), nd=step.size1_in(2),
         ncol=step.size1_in(1), ns=finish.size1_out(0), ichk=ichk, check=CHECK_EVERY,
+        simdlen=os.environ.get("TUNER_SIMDLEN", ""),
         noise_row=NOISE_ROW,
         setup=body(setup_c, "  "), finish=body(finish_c, "  "), step=body(step_c, "    "),
     )
