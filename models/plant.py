@@ -1,13 +1,14 @@
 """The truth plant (spec sections 3 and 12) and its fixed-step RK4 integration, pure SI units.
 
-State `x = (xp [m], vp [m/s], PL [Pa], xv [-])`. All functions are pure in explicit parameters
+State `x = (xp [m], vp [m/s], PL [Pa], xv [-])`, then `xv' [1/s]` with a second-order spool
+(spec section 14). All functions are pure in explicit parameters
 and written with CasADi operations (they are evaluated symbolically, then compiled).
 
 The valve path of one sample, shared by the closed loop (`tuner.steps`) and an open-loop replay
 of recorded commands: `i = valve_input(st, p, u)` (clip to [-1, 1], then the dead band),
 `drive, register = delay_shift(register, i)` (the control delay), then
 `rk4_interval(st, p, x, drive, ...)` (spool lag, friction and loads inside `derivative`).
-The rig effects (`friction`, `deadband`, `delay_samples`) are structure: off, the graph is
+The rig effects (`friction`, `deadband`, `delay_samples`, `second_order`) are structure: off, the graph is
 exactly the one without them.
 """
 
@@ -29,6 +30,8 @@ PLANT_FIELDS = ("Ap", "Bp", "be", "Vt", "m", "Ctp", "Ps", "Qr", "tv", "r")
 # on: seal friction `Fc, Fs [N], vs, eps [m/s]`; valve dead band `d, delta` (fractions of Qr).
 FRICTION_FIELDS = ("Fc", "Fs", "vs", "eps")
 DEADBAND_FIELDS = ("d", "delta")
+# Second-order spool (spec section 14): natural frequency [Hz] and damping ratio, after the rest.
+SPOOL_FIELDS = ("fn", "zeta")
 # Floor of the normalised pressure drop under the square root: keeps its derivative finite.
 SQRT_FLOOR = 1e-12
 
@@ -43,24 +46,32 @@ class PlantStructure:
     friction: bool = False  # seal friction (coulomb_n or static_n > 0)
     deadband: bool = False  # valve dead band (deadband_fraction > 0)
     delay_samples: int = 0  # control delay: the length of the command's shift register
+    second_order: bool = False  # second-order spool (natural_frequency_hz given): xv' is a state
 
     @classmethod
     def of(cls, sc: Scenario) -> PlantStructure:
+        second = sc.valve.second_order
         return cls(
-            load_kinds(sc.load), sc.valve.time_constant_s > 0, sc.valve.pressure_flow_nonlinearity,
-            sc.friction.active, sc.valve.deadband_fraction > 0, sc.control_delay_samples,
+            load_kinds(sc.load), second or sc.valve.time_constant_s > 0, sc.valve.pressure_flow_nonlinearity,
+            sc.friction.active, sc.valve.deadband_fraction > 0, sc.control_delay_samples, second,
         )
 
     @property
     def n_parameters(self) -> int:
         """Length of the plant parameter vector (`plant_parameters`)."""
         n_load = sum(len(LOAD_KINDS[k][1]) for k in self.load_kinds)
-        return len(PLANT_FIELDS) + n_load + len(FRICTION_FIELDS) * self.friction + len(DEADBAND_FIELDS) * self.deadband
+        return (len(PLANT_FIELDS) + n_load + len(FRICTION_FIELDS) * self.friction + len(DEADBAND_FIELDS) * self.deadband
+                + len(SPOOL_FIELDS) * self.second_order)
+
+    @property
+    def n_states(self) -> int:
+        """Length of the plant state: `(xp, vp, PL, xv)`, then `xv'` [1/s] for a second-order spool."""
+        return 4 + self.second_order
 
 
 def plant_parameters(sc: Scenario) -> list[float]:
-    """`PLANT_FIELDS` values, the load parameters, then `FRICTION_FIELDS` (friction on) and
-    `DEADBAND_FIELDS` (dead band on)."""
+    """`PLANT_FIELDS` values, the load parameters, then `FRICTION_FIELDS` (friction on),
+    `DEADBAND_FIELDS` (dead band on) and `SPOOL_FIELDS` (second-order spool)."""
     n, f = sc.nominal, sc.truth_factors
     values = {
         "Ap": n.piston_area_m2,
@@ -81,6 +92,8 @@ def plant_parameters(sc: Scenario) -> list[float]:
         out += [fr.coulomb_n, fr.static_n, fr.stribeck_velocity_m_per_s, fr.smoothing_velocity_m_per_s]
     if st.deadband:
         out += [sc.valve.deadband_fraction, sc.valve.deadband_smoothing_fraction]
+    if st.second_order:
+        out += [float(sc.valve.natural_frequency_hz or 0.0), sc.valve.damping_ratio]
     return [float(v) for v in out]
 
 
@@ -92,8 +105,8 @@ def unpack(p: Sequence[Any]) -> tuple[dict[str, Any], Sequence[Any]]:
 
 def rig_values(st: PlantStructure, p: Sequence[Any]) -> dict[str, Any]:
     """The rig-effect parameters present in a plant parameter vector, by `FRICTION_FIELDS` /
-    `DEADBAND_FIELDS` name."""
-    names = FRICTION_FIELDS * st.friction + DEADBAND_FIELDS * st.deadband
+    `DEADBAND_FIELDS` / `SPOOL_FIELDS` name."""
+    names = FRICTION_FIELDS * st.friction + DEADBAND_FIELDS * st.deadband + SPOOL_FIELDS * st.second_order
     tail = list(p[st.n_parameters - len(names) : st.n_parameters])
     return dict(zip(names, tail, strict=True))
 
@@ -143,7 +156,7 @@ def load_at(st: PlantStructure, p: Sequence[Any], t: Any, xp: Any, vp: Any, part
 def initial_state(st: PlantStructure, p: Sequence[Any]) -> list[Any]:
     """The closed cover at rest, its load carried by the pressure: `PL = F_L(0,0,0)/Ap`."""
     P, _ = unpack(p)
-    return [0, 0, load_at(st, p, 0, 0, 0) / P["Ap"], 0]
+    return [0, 0, load_at(st, p, 0, 0, 0) / P["Ap"], 0] + [0] * st.second_order
 
 
 def positive_part(x: Any) -> Any:
@@ -156,7 +169,7 @@ def derivative(st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, f
     """`x'` for spool input `i` in [-1, 1] (after clip, dead band and delay); `f_time` [N] is the
     time-only part of `F_L` now."""
     P, pl = unpack(p)
-    xp, vp, PL, xv = x
+    xp, vp, PL, xv = x[:4]
     spool = xv if st.valve_dynamic else i
     # Both equations are divided through term by term (m for the piston, Vt/(4 be) for the
     # pressure) so that the step's two serial chains, PL -> sqrt -> PL' and
@@ -175,6 +188,11 @@ def derivative(st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, f
     if st.friction:
         fr = rig_values(st, p)
         dvp = dvp - friction_force(vp, fr["Fc"], fr["Fs"], fr["vs"], fr["eps"], inv_m)
+    if st.second_order:  # xv'' = wn^2 (i - xv) - 2 zeta wn xv'
+        sp = rig_values(st, p)
+        wn = (2 * ca.pi) * sp["fn"]
+        xvd = x[4]
+        return [vp, dvp, dPL, xvd, (wn * wn) * (i - xv) - (2 * sp["zeta"] * wn) * xvd]
     dxv = (i - xv) / P["tv"] if st.valve_dynamic else 0
     return [vp, dvp, dPL, dxv]
 

@@ -27,6 +27,8 @@ from pydantic_core import PydanticCustomError
 from models.errors import InvalidInput, NotFound
 from models.yaml_numbers import load_yaml
 
+DEFAULT_DAMPING_RATIO = 0.7
+
 
 def _no_bool(value: Any) -> Any:
     """JSON's `true`/`false` are not numbers (pydantic's lax mode would read them as 1/0)."""
@@ -95,15 +97,25 @@ class TruthFactors(StrictModel):
 
 
 class Valve(StrictModel):
-    """Servo valve (spec sections 3, 12). `deadband_fraction` d: the overlapped spool's dead
+    """Servo valve (spec sections 3, 12, 14). `deadband_fraction` d: the overlapped spool's dead
     band as a fraction of the rated command (0: critically lapped, off), smoothed over
-    `deadband_smoothing_fraction` delta (`i_db = delta (softplus((i-d)/delta) - softplus((-i-d)/delta))`)."""
+    `deadband_smoothing_fraction` delta (`i_db = delta (softplus((i-d)/delta) - softplus((-i-d)/delta))`).
+    `natural_frequency_hz` fn (absent: off): a second-order spool
+    `xv'' = wn^2 (i_db - xv) - 2 zeta wn xv'`, `wn = 2 pi fn`, `zeta = damping_ratio`, in place of
+    the first-order lag `time_constant_s`."""
 
     rated_flow_m3_per_s: PositiveFloat = 6.667e-4
     time_constant_s: NonNegFloat = 0.005
     pressure_flow_nonlinearity: StrictBool = True
     deadband_fraction: Annotated[float, Field(ge=0, le=0.2), NO_BOOL] = 0.0
     deadband_smoothing_fraction: Annotated[float, Field(gt=0, le=0.2), NO_BOOL] = 0.002
+    natural_frequency_hz: Annotated[float, Field(gt=0, le=1e4), NO_BOOL] | None = None
+    damping_ratio: Annotated[float, Field(gt=0, le=10), NO_BOOL] = DEFAULT_DAMPING_RATIO
+
+    @property
+    def second_order(self) -> bool:
+        """The spool is second order (`natural_frequency_hz` given)."""
+        return self.natural_frequency_hz is not None
 
 
 class Friction(StrictModel):
@@ -191,24 +203,33 @@ def _default_loads() -> list[Any]:
     ]
 
 
+MAX_DELAY_SAMPLES = 5
+
+
 class Sensors(StrictModel):
-    """Encoder quantisation, pressure noise (seeded) and the velocity low-pass; 0 switches off."""
+    """Encoder quantisation, pressure noise (seeded) and the velocity low-pass; 0 switches off.
+    Spec section 14: `pressure_lag_s` tp, a discrete first-order lag of the measured pressure
+    (`pf_k = pf_{k-1} + a (PL_k - pf_{k-1})`, `a = Ts/(Ts + tp)`, before the noise), and
+    `encoder_latency_samples` n, the angle read at sample k is the one of sample `max(k - n, 0)`."""
 
     encoder_resolution_deg: NonNegFloat = 0.0027
     pressure_noise_mpa: NonNegFloat = 0.01
     velocity_filter_hz: NonNegFloat = 100.0
     noise_seed: Annotated[int, Field(ge=0), NO_BOOL] = 0
+    pressure_lag_s: Annotated[float, Field(ge=0, le=1.0), NO_BOOL] = 0.0
+    encoder_latency_samples: Annotated[int, Field(strict=True, ge=0, le=MAX_DELAY_SAMPLES)] = 0
 
-
-MAX_DELAY_SAMPLES = 5
-# The rig effects of spec section 12 that are left out of a scenario's document when off (their
-# defaults), so that the documents (and hashes) of scenarios without them stay as they were.
+# The rig effects of spec sections 12 and 14 that are left out of a scenario's document when off
+# (their defaults), so that the documents (and hashes) of scenarios without them stay as they were.
 _RIG_DEFAULTS: dict[str, Any] = {"deadband_fraction": 0.0, "deadband_smoothing_fraction": 0.002}
+_SPOOL_DEFAULTS: dict[str, Any] = {"natural_frequency_hz": None, "damping_ratio": DEFAULT_DAMPING_RATIO}
+_SENSOR_DEFAULTS: dict[str, Any] = {"pressure_lag_s": 0.0, "encoder_latency_samples": 0}
 
 
 class Scenario(StrictModel):
     """One simulated situation: plant truth, valve, loads, sensors, reference, limits, and the
-    optional rig effects (spec section 12: seal friction, valve dead band, control delay)."""
+    optional rig effects (spec section 12: seal friction, valve dead band, control delay) and
+    servo and sensor dynamics (section 14: second-order spool, pressure lag, encoder latency)."""
 
     name: str = "custom"
     duration_s: PositiveFloat = 8.0
@@ -250,6 +271,10 @@ class Scenario(StrictModel):
         if all(doc["valve"][k] == v for k, v in _RIG_DEFAULTS.items()):
             for k in _RIG_DEFAULTS:
                 del doc["valve"][k]
+        for block, defaults in (("valve", _SPOOL_DEFAULTS), ("sensors", _SENSOR_DEFAULTS)):
+            for k, v in defaults.items():
+                if doc[block][k] == v:
+                    del doc[block][k]
         return doc
 
 

@@ -17,7 +17,10 @@ What it covers:
   optional boundary-layer term ``-eta*sat(s/phi_b)/th5`` (``eta = 0`` by default);
 * the metrics of section 9;
 * the rig effects of section 12: seal friction in the piston's force balance, the smooth valve
-  dead band after the clip, and the control delay (a queue of spool commands, zeros first).
+  dead band after the clip, and the control delay (a queue of spool commands, zeros first);
+* the servo and sensor dynamics of section 14: a second-order spool (``natural_frequency_hz``,
+  ``damping_ratio``), the pressure transducer's discrete lag and the encoder latency (a queue of
+  quantised readings, the first one repeated).
 
 It is written plainly on purpose: one Python loop over the samples, scalar ``math`` inside
 it, NumPy only for the recorded arrays and the metrics.
@@ -258,6 +261,10 @@ class _Plant:
         self.deadband = float(valve.get("deadband_fraction", 0.0))
         self.deadband_smoothing = float(valve.get("deadband_smoothing_fraction", 0.002))
         self.delay = int(scenario.get("control_delay_samples", 0))
+        fn = valve.get("natural_frequency_hz")
+        self.wn = 2.0 * math.pi * float(fn) if fn is not None else 0.0  # 0: no second-order spool
+        self.zeta = float(valve.get("damping_ratio", 0.7))
+        self.n_states = 5 if self.wn > 0.0 else 4
 
     def friction(self, vp: float) -> float:
         """Seal friction [N] (spec section 12): Stribeck curve times tanh(vp/eps)."""
@@ -272,14 +279,16 @@ class _Plant:
             return self.qr * xv * math.sqrt(max(self.ps - _sign(xv) * pl, 0.0) / self.ps)
         return self.qr * xv
 
-    def deriv(
-        self, t: float, xp: float, vp: float, pl: float, xv: float, i_cmd: float
-    ) -> tuple[float, float, float, float]:
-        """Time derivative of (xp, vp, PL, xv); dxv = 0 when tv = 0 (xv = i held)."""
+    def deriv(self, t: float, x: tuple[float, ...], i_cmd: float) -> tuple[float, ...]:
+        """Time derivative of (xp, vp, PL, xv[, xv']); dxv = 0 when tv = 0 (xv = i held)."""
+        xp, vp, pl, xv = x[0], x[1], x[2], x[3]
         f_load = load_force(t, xp / self.r, vp / self.r, self.loads, self.r)
         dxp = vp
         dvp = (self.ap * pl - self.bp * vp - f_load - self.friction(vp)) / self.m
         dpl = self.kc * (self.flow(xv, pl) - self.ap * vp - self.ctp * pl)
+        if self.wn > 0.0:  # spec section 14: xv'' = wn^2 (i - xv) - 2 zeta wn xv'
+            xvd = x[4]
+            return dxp, dvp, dpl, xvd, self.wn**2 * (i_cmd - xv) - 2.0 * self.zeta * self.wn * xvd
         dxv = (i_cmd - xv) / self.tv if self.tv > 0.0 else 0.0
         return dxp, dvp, dpl, dxv
 
@@ -343,6 +352,9 @@ def simulate_reference(
     envelope = 10.0 * r * math.pi
 
     q_deg = float(sensors["encoder_resolution_deg"])
+    tp = float(sensors.get("pressure_lag_s", 0.0))
+    a_lag = ts / (ts + tp)
+    latency = int(sensors.get("encoder_latency_samples", 0))
     fc = float(sensors["velocity_filter_hz"])
     a_filt = ts / (ts + 1.0 / (2.0 * math.pi * fc)) if fc > 0.0 else 0.0
     noise = np.random.default_rng(sensors["noise_seed"]).standard_normal(n + 1) * float(
@@ -373,12 +385,17 @@ def simulate_reference(
     u_arr = np.full(n + 1, np.nan)
     xp_arr = np.full(n + 1, np.nan)
     pl_arr = np.full(n + 1, np.nan)
+    angle_meas = np.full(n + 1, np.nan)  # what the controller read [deg] and [MPa]
+    pressure_meas = np.full(n + 1, np.nan)
 
     # --- initial state -------------------------------------------------------------------
     xp = 0.0
     vp = 0.0
     xv = 0.0
+    xvd = 0.0  # spool velocity (second-order spool only)
     pl = load_force(0.0, 0.0, 0.0, plant.loads, r) / plant.ap
+    pf = pl / 1e6  # lagged pressure reading [MPa], pf_0 = PL_0
+    readings: list[float] = []  # quantised angles, for the encoder latency
     h2, h3, h4 = th2, th3, th4
     z = 0.0  # set from the first measurement below
     x1m_prev = 0.0
@@ -403,7 +420,12 @@ def simulate_reference(
         x1m = xp  # ideal encoder
         if q_deg > 0.0:
             x1m = r * (_round_half_away((xp / r * deg) / q_deg) * q_deg) * rad
-        x3m = pl / 1e6 + float(noise[k])
+        readings.append(x1m)
+        x1m = readings[max(k - latency, 0)]  # spec section 14: read `latency` samples late
+        pf = pf + a_lag * (pl / 1e6 - pf)
+        x3m = pf + float(noise[k])
+        angle_meas[k] = x1m / r * deg
+        pressure_meas[k] = x3m
         if fc > 0.0:
             v_raw = 0.0 if k == 0 else (x1m - x1m_prev) / ts
             v_filt = v_filt + a_filt * (v_raw - v_filt)
@@ -460,19 +482,22 @@ def simulate_reference(
         i_cmd = valve_deadband(i_cmd, plant.deadband, plant.deadband_smoothing)
         pending.append(i_cmd)
         i_cmd = pending.pop(0)
-        if plant.tv <= 0.0:
+        if plant.tv <= 0.0 and plant.wn == 0.0:
             xv = i_cmd
+        x_now = (xp, vp, pl, xv, xvd)[: plant.n_states]
         try:
             if integrator == "rk4":
-                state = _rk4_interval(plant, t, ts, substeps, (xp, vp, pl, xv), i_cmd, envelope)
+                state = _rk4_interval(plant, t, ts, substeps, x_now, i_cmd, envelope)
             else:
-                state = _ivp_interval(plant, t, ts, (xp, vp, pl, xv), i_cmd)
+                state = _ivp_interval(plant, t, ts, x_now, i_cmd)
         except (OverflowError, ValueError, ZeroDivisionError, FloatingPointError):
             state = None
         if state is None or not _sane(state, envelope):
             diverged = True
             break
-        xp, vp, pl, xv = state
+        xp, vp, pl, xv = state[:4]
+        if plant.n_states == 5:
+            xvd = state[4]
 
     # --- metrics (spec section 9, docs/simulation.md) -------------------------------------
     err = phi_deg - phi_d_deg
@@ -509,6 +534,8 @@ def simulate_reference(
         "u": u_arr,
         "xp": xp_arr,
         "PL_pa": pl_arr,
+        "angle_meas_deg": angle_meas,
+        "pressure_meas_mpa": pressure_meas,
         "metrics": metrics,
     }
 
@@ -523,41 +550,24 @@ def _rk4_interval(
     t0: float,
     ts: float,
     substeps: int,
-    state: tuple[float, float, float, float],
+    state: tuple[float, ...],
     i_cmd: float,
     envelope: float,
-) -> tuple[float, float, float, float] | None:
+) -> tuple[float, ...] | None:
     """Classic fixed-step RK4 over one sample interval; None as soon as the state is insane."""
     h = ts / substeps
-    xp, vp, pl, xv = state
+    x = tuple(state)
     f = plant.deriv
     for j in range(substeps):
         t = t0 + j * h
-        a1 = f(t, xp, vp, pl, xv, i_cmd)
-        a2 = f(
-            t + 0.5 * h,
-            xp + 0.5 * h * a1[0],
-            vp + 0.5 * h * a1[1],
-            pl + 0.5 * h * a1[2],
-            xv + 0.5 * h * a1[3],
-            i_cmd,
-        )
-        a3 = f(
-            t + 0.5 * h,
-            xp + 0.5 * h * a2[0],
-            vp + 0.5 * h * a2[1],
-            pl + 0.5 * h * a2[2],
-            xv + 0.5 * h * a2[3],
-            i_cmd,
-        )
-        a4 = f(t + h, xp + h * a3[0], vp + h * a3[1], pl + h * a3[2], xv + h * a3[3], i_cmd)
-        xp += h / 6.0 * (a1[0] + 2.0 * a2[0] + 2.0 * a3[0] + a4[0])
-        vp += h / 6.0 * (a1[1] + 2.0 * a2[1] + 2.0 * a3[1] + a4[1])
-        pl += h / 6.0 * (a1[2] + 2.0 * a2[2] + 2.0 * a3[2] + a4[2])
-        xv += h / 6.0 * (a1[3] + 2.0 * a2[3] + 2.0 * a3[3] + a4[3])
-        if not _sane((xp, vp, pl, xv), envelope):
+        a1 = f(t, x, i_cmd)
+        a2 = f(t + 0.5 * h, tuple(xi + 0.5 * h * d for xi, d in zip(x, a1, strict=True)), i_cmd)
+        a3 = f(t + 0.5 * h, tuple(xi + 0.5 * h * d for xi, d in zip(x, a2, strict=True)), i_cmd)
+        a4 = f(t + h, tuple(xi + h * d for xi, d in zip(x, a3, strict=True)), i_cmd)
+        x = tuple(xi + h / 6.0 * (d1 + 2.0 * d2 + 2.0 * d3 + d4) for xi, d1, d2, d3, d4 in zip(x, a1, a2, a3, a4, strict=True))
+        if not _sane(x, envelope):
             return None
-    return xp, vp, pl, xv
+    return x
 
 
 # Absolute tolerances for solve_ivp, per state: xp [m], vp [m/s], PL [Pa], xv [-].
@@ -570,34 +580,27 @@ def _ivp_interval(
     plant: _Plant,
     t0: float,
     ts: float,
-    state: tuple[float, float, float, float],
+    state: tuple[float, ...],
     i_cmd: float,
-) -> tuple[float, float, float, float] | None:
+) -> tuple[float, ...] | None:
     """One sample interval by scipy's RK45 with u held; None if the solver fails."""
-    xp, vp, pl, xv = state
-    if plant.tv > 0.0:
+    if plant.tv > 0.0 or plant.wn > 0.0:
+        n = len(state)
 
-        def rhs4(t: float, y: np.ndarray) -> list[float]:
-            xp_, vp_, pl_, xv_ = (float(v) for v in y)
-            return list(plant.deriv(float(t), xp_, vp_, pl_, xv_, i_cmd))
+        def rhs(t: float, y: np.ndarray) -> list[float]:
+            return list(plant.deriv(float(t), tuple(float(v) for v in y), i_cmd))
 
-        sol = solve_ivp(
-            rhs4,
-            (t0, t0 + ts),
-            [xp, vp, pl, xv],
-            method="RK45",
-            rtol=_IVP_RTOL,
-            atol=list(_IVP_ATOL),
-        )
+        atol = list(_IVP_ATOL) + [1e-6] * (n - 4)
+        sol = solve_ivp(rhs, (t0, t0 + ts), list(state), method="RK45", rtol=_IVP_RTOL, atol=atol)
         if not sol.success:
             return None
-        y = sol.y[:, -1]
-        return float(y[0]), float(y[1]), float(y[2]), float(y[3])
+        return tuple(float(v) for v in sol.y[:, -1])
 
     def rhs3(t: float, y: np.ndarray) -> list[float]:
         xp_, vp_, pl_ = (float(v) for v in y)
-        return list(plant.deriv(float(t), xp_, vp_, pl_, i_cmd, i_cmd)[:3])
+        return list(plant.deriv(float(t), (xp_, vp_, pl_, i_cmd), i_cmd)[:3])
 
+    xp, vp, pl = state[:3]
     sol = solve_ivp(
         rhs3, (t0, t0 + ts), [xp, vp, pl], method="RK45", rtol=_IVP_RTOL, atol=list(_IVP_ATOL[:3])
     )

@@ -8,7 +8,8 @@ function built once: measure -> control law -> valve command -> RK4 over one sam
 into `pre` (evaluated once per rollout, not once per sample), and every division by such a value
 turned into a multiplication by its precomputed reciprocal (the same values up to rounding).
 
-`X = (xp, vp, PL, xv, controller state..., x1m_prev, v_prev, delayed spool inputs...)`; `col` holds the per-sample inputs
+`X = (plant state (xp, vp, PL, xv[, xv']), controller state..., x1m_prev, v_prev, delayed spool
+inputs..., sensor state (lagged pressure, latency register; `models.sensors`)...)`; `col` holds the per-sample inputs
 (`t, x1d` and its derivatives 1-3, pressure noise, then the time-only load at the 2*substeps+1
 RK4 stage times of the interval); `g` the gains in `law.all_gains` order; `p` the numeric
 parameters (plant, sensors, design model, loads).
@@ -36,7 +37,7 @@ from models.plant import (
     unpack,
     valve_input,
 )
-from models.sensors import SENSOR_FIELDS, SensorStructure, measure
+from models.sensors import SensorStructure, initial_sensor_state, measure
 
 COLUMN_ROWS = ("t", "x1d", "x1d_1", "x1d_2", "x1d_3", "noise_mpa")
 THETA_FIELDS = ("th1", "th2", "th3", "th4", "th5")
@@ -60,19 +61,19 @@ class ModelKey:
 
     @property
     def n_params(self) -> int:
-        return self.plant.n_parameters + len(SENSOR_FIELDS) + len(THETA_FIELDS)
+        return self.plant.n_parameters + self.sensors.n_parameters + len(THETA_FIELDS)
 
     @property
     def outputs(self) -> tuple[str, ...]:
         return BASE_OUTPUTS + self.law.diagnostics
 
 
-def _split(key: ModelKey, p: ca.SX) -> tuple[list[ca.SX], tuple[ca.SX, ca.SX], Theta]:
+def _split(key: ModelKey, p: ca.SX) -> tuple[list[ca.SX], tuple[ca.SX, ...], Theta]:
     """Plant parameter list (plant fields + loads), sensor parameters, design model."""
     el = ca.vertsplit(p)
     n_pl = len(PLANT_FIELDS)
-    n_s = len(SENSOR_FIELDS)
-    sens = (el[n_pl], el[n_pl + 1])
+    n_s = key.sensors.n_parameters
+    sens = tuple(el[n_pl : n_pl + n_s])
     th = Theta(*el[n_pl + n_s : n_pl + n_s + 5])
     plant_p = el[:n_pl] + el[n_pl + n_s + 5 :]
     return plant_p, sens, th
@@ -92,7 +93,8 @@ def build_step(key: ModelKey) -> Step:
     """The sample step above, its hoisted form and `init(g, p, noise0) -> X0`."""
     law = key.law
     ng, nc, nd = len(law.all_gains), len(law.state_names), key.plant.delay_samples
-    nx = 4 + nc + 2 + nd
+    npx, ns = key.plant.n_states, key.sensors.n_states
+    nx = npx + nc + 2 + nd + ns
     X = ca.SX.sym("X", nx)
     col = ca.SX.sym("col", len(COLUMN_ROWS) + 2 * key.substeps + 1)
     g_vec = ca.SX.sym("g", ng)
@@ -104,26 +106,32 @@ def build_step(key: ModelKey) -> Step:
 
     t, x1d, d1, d2, d3, noise, *f_stage = ca.vertsplit(col)
     xs = ca.vertsplit(X)
-    plant_x, cstate, x1m_prev, v_prev = xs[:4], xs[4 : 4 + nc], xs[4 + nc], xs[5 + nc]
-    register = xs[6 + nc :]  # the delayed spool inputs, oldest first
-    x1m, x2m, x3m = measure(key.sensors, sens, P["r"], ts, plant_x[0], plant_x[1], plant_x[2], noise, x1m_prev, v_prev)
+    plant_x, cstate, x1m_prev, v_prev = xs[:npx], xs[npx : npx + nc], xs[npx + nc], xs[npx + nc + 1]
+    register = xs[npx + nc + 2 : npx + nc + 2 + nd]  # the delayed spool inputs, oldest first
+    sensor_x = xs[npx + nc + 2 + nd :]
+    x1m, x2m, x3m, sensor_next = measure(
+        key.sensors, sens, P["r"], ts, plant_x[0], plant_x[1], plant_x[2], noise, x1m_prev, v_prev, sensor_x
+    )
     u, c_next, diag = law.step(gains, th, Measurement(x1m, x2m, x3m), Reference(x1d, d1, d2, d3), cstate, ts)
     i_cmd = valve_input(key.plant, plant_p, u)  # clipped to [-1, 1], then the dead band
     i_drive, register_next = delay_shift(register, i_cmd)
     x_next = rk4_interval(key.plant, plant_p, plant_x, i_drive, ts, key.substeps, f_stage)
-    X_next = ca.vertcat(*x_next, *c_next, x1m, x2m, *register_next)
+    X_next = ca.vertcat(*x_next, *c_next, x1m, x2m, *register_next, *sensor_next)
     phi_deg = plant_x[0] / P["r"] * (180 / ca.pi)
-    y = ca.vertcat(phi_deg, u, x1m, x2m, x3m, *plant_x, *(diag[n] for n in law.diagnostics))
+    y = ca.vertcat(phi_deg, u, x1m, x2m, x3m, *plant_x[:4], *(diag[n] for n in law.diagnostics))
     both = ca.cse(ca.vertcat(X_next, y))  # merge repeated parameter-only subexpressions
     X_next, y = both[:nx], both[nx:]
     step = ca.Function("step", [X, col, g_vec, p], [X_next, y], ["X", "col", "g", "p"], ["X_next", "y"])
 
     noise0 = ca.SX.sym("noise0")
     x0 = initial_state(key.plant, plant_p)
-    x1m0, _, x3m0 = measure(key.sensors, sens, P["r"], ts, x0[0], x0[1], x0[2], noise0, 0, 0)
+    s0 = initial_sensor_state(key.sensors, sens, P["r"], x0[0], x0[2])
+    x1m0, _, x3m0, _ = measure(key.sensors, sens, P["r"], ts, x0[0], x0[1], x0[2], noise0, 0, 0, s0)
     # The measured velocity at k = 0 is 0 (v_raw_0 = 0, v_-1 = 0), or the true one (0) unfiltered.
     c0 = law.init(gains, th, Measurement(x1m0, 0, x3m0))
-    X0 = ca.vertcat(*x0, *c0, x1m0, 0, *([0] * nd))  # the delay's first commands are 0
+    # The delay's first commands are 0; the sensor state is the one before sample 0 (the step
+    # of sample 0 reads it again and gives the same x1m0, x3m0).
+    X0 = ca.vertcat(*x0, *c0, x1m0, 0, *([0] * nd), *s0)
     init = ca.Function("init", [g_vec, p, noise0], [X0], ["g", "p", "noise0"], ["X0"])
     fast, pre = hoist_parameters(step, n_varying=2)
     return Step(step, fast, pre, init)

@@ -1,0 +1,128 @@
+"""Acceptance (issue 17, criterion 1): the servo and sensor dynamics of spec section 14 (second-order
+spool, pressure transducer lag, encoder latency) in the compiled rollout agree with the
+independent reference, keep exact gradients exact, are structure, and are refused when bad."""
+
+import json
+
+import numpy as np
+import pytest
+
+import tuner
+from models.errors import InvalidInput
+from models.scenario import Scenario, preset, scenario_from_document
+from tests.reference_model import simulate_reference
+from tuner.cli import main
+from tuner.rollout import model_key
+
+GAINS = tuner.PAPER_EXPERIMENT_GAINS
+FIELDS = {
+    "spool": {"valve": {"natural_frequency_hz": 120.0, "damping_ratio": 0.6}},
+    "lag": {"sensors": {"pressure_lag_s": 0.001}},
+    "latency": {"sensors": {"encoder_latency_samples": 2}},
+    "all": {"valve": {"natural_frequency_hz": 120.0}, "sensors": {"pressure_lag_s": 0.0005, "encoder_latency_samples": 1}},
+}
+
+
+def with_fields(base: str, name: str) -> dict:
+    doc = preset(base).document()
+    for block, values in FIELDS[name].items():
+        doc[block] = {**doc[block], **values}
+    doc["name"] = f"{base}-{name}"
+    return doc
+
+
+@pytest.mark.parametrize("name", list(FIELDS))
+def test_section_14_matches_reference(name, tmp_path, capsys):
+    doc = with_fields("rig-30m", name)
+    path = tmp_path / "scenario.json"
+    path.write_text(json.dumps(doc))
+    assert main(["simulate", "--scenario", str(path), "--json"]) == 0  # the user's command
+    ours = json.loads(capsys.readouterr().out)["metrics"]
+    ref = simulate_reference(doc, GAINS, substeps=8)["metrics"]  # converged
+    assert not ours["diverged"] and not ref["diverged"]
+    assert ours["rmse_deg"] == pytest.approx(ref["rmse_deg"], rel=5e-3)
+    assert abs(ours["max_deg"] - ref["max_deg"]) <= 0.002
+    # Each field really acts: rig-30m without it tracks measurably differently.
+    base = tuner.simulate("rig-30m", GAINS).metrics["rmse_deg"]
+    assert abs(ours["rmse_deg"] / base - 1) > 0.02
+
+
+def test_section_14_trajectories_match_reference_sample_by_sample():
+    doc = with_fields("paper-30m", "all")
+    ours = tuner.simulate(doc, GAINS, substeps=4)
+    ref = simulate_reference(doc, GAINS, substeps=4)
+    # Over the move (k < 6000); at rest a last-bit difference can flip one encoder count later.
+    move = slice(0, 6000)
+    assert np.max(np.abs(ours.phi_deg - ref["phi_deg"])[move]) < 1e-8
+    assert np.max(np.abs(ours.u - ref["u"])[move]) < 1e-10
+    # What the controller read: the latency-shifted encoder angle and the lagged pressure.
+    assert np.max(np.abs(ours.signals["x1m"] / 0.3 * 180 / np.pi - ref["angle_meas_deg"])[move]) < 1e-9
+    assert np.max(np.abs(ours.signals["x3m"] - ref["pressure_meas_mpa"])[move]) < 1e-9
+
+
+def test_absent_fields_are_off_and_out_of_the_document():
+    rig = preset("rig-30m")
+    doc = rig.document()
+    assert "natural_frequency_hz" not in doc["valve"] and "damping_ratio" not in doc["valve"]
+    assert "pressure_lag_s" not in doc["sensors"] and "encoder_latency_samples" not in doc["sensors"]
+    explicit = scenario_from_document({**doc, "valve": {**doc["valve"], "damping_ratio": 0.7},
+                                       "sensors": {**doc["sensors"], "pressure_lag_s": 0, "encoder_latency_samples": 0}})
+    assert explicit.document() == doc
+    assert model_key(explicit, "absmc") == model_key(rig, "absmc")
+
+
+def test_fields_are_structure():
+    keys = {n: model_key(Scenario.model_validate(with_fields("rig-30m", n)), "absmc") for n in FIELDS}
+    assert keys["spool"].plant.second_order and keys["spool"].plant.n_states == 5
+    assert keys["lag"].sensors.pressure_lag and not keys["lag"].plant.second_order
+    assert keys["latency"].sensors.latency_samples == 2
+    assert len(set(keys.values())) == 4 and model_key(preset("rig-30m"), "absmc") not in keys.values()
+
+
+@pytest.mark.parametrize(
+    ("block", "field", "value"),
+    [("valve", "natural_frequency_hz", 0), ("valve", "natural_frequency_hz", -5), ("valve", "damping_ratio", 0),
+     ("valve", "natural_frequency_hz", True), ("sensors", "pressure_lag_s", -1e-3),
+     ("sensors", "encoder_latency_samples", 6), ("sensors", "encoder_latency_samples", 1.5),
+     ("sensors", "encoder_latency_samples", -1)],
+)
+def test_bad_values_are_refused_naming_the_field(block, field, value, tmp_path, capsys):
+    doc = preset("paper-30m").document()
+    doc[block] = {**doc[block], field: value}
+    with pytest.raises(InvalidInput, match=f"{block}.{field}"):
+        scenario_from_document(doc)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    assert main(["simulate", "--scenario", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{block}.{field}" in err
+
+
+def test_section_14_gradients_match_central_differences():
+    """All three fields on, on paper-30m; encoder and pressure noise off: the quantiser is
+    piecewise constant, and with the noise (or with rig-30m's stick-slip) the lag's and the
+    latency's less damped loop makes rmse(g) so rough that differences at h = 1e-4 do not resolve
+    its slope; they approach the exact one as h -> 1e-6 (measured; docs/simulation.md)."""
+    doc = with_fields("paper-30m", "all")
+    doc["sensors"]["encoder_resolution_deg"] = 0.0
+    doc["sensors"]["pressure_noise_mpa"] = 0.0
+    sc = Scenario.model_validate(doc)
+    gains = dict(GAINS, tau2=10.0, tau3=1e4, tau4=0.1)
+    tuned = ("k1", "k2", "k3", "c1", "c2", "tau2", "tau3", "tau4", "b")
+    exact = tuner.gradient(sc, gains)
+    steps = {g: 1e-4 * abs(gains[g]) for g in tuned}
+    sets = [dict(gains, **{g: gains[g] + s * steps[g]}) for g in tuned for s in (1, -1)]
+    runs = tuner.simulate_many(sc, sets)
+    signal_of = {"rmse_deg": lambda m: m["rmse_deg"], "max_deg": lambda m: m["max_deg"],
+                 "final_deg": lambda m: m["final_err_deg"] + 95}
+    checked = 0
+    for signal, row in exact.jacobian.items():
+        scale = max(abs(row[g]) for g in tuned)
+        for j, g in enumerate(tuned):
+            h = steps[g]
+            if abs(row[g]) < 1e-3 * scale or abs(row[g] * h) < 1e-8 * abs(exact.signals[signal]):
+                continue
+            fd = (signal_of[signal](runs[2 * j]) - signal_of[signal](runs[2 * j + 1])) / (2 * h)
+            assert abs(fd - row[g]) <= 1e-4 * abs(row[g]), (signal, g, row[g], fd)
+            checked += 1
+    assert checked >= 6  # rmse and max: the gains that move them (the final angle: ~0 next to 95 deg)
