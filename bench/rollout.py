@@ -16,15 +16,28 @@ the compiled one's (they simulate the same model).
 This machine's speed drifts by +-25 % over minutes (a shared VM), so every ratio is measured in
 pairs: the compiled rollout is timed right before and after each comparator call (`paired`) and
 the ratio is the median over rounds. Run: `.venv/bin/python -m bench.rollout [--rounds N]`.
+
+SIMD lanes (`tuner.lanes`, issue 19): the batch per rollout in lanes against the scalar batch
+(`TUNER_SIMD=0`'s path), on the same 1 and 2 threads, on paper-30m and rig-30m, paired the same
+way (target: >= 2.5x); then the whole `examples/robust.yaml` and `examples/rig.yaml` commands
+(`tuner tune`, fresh processes, the scalar and the SIMD run one after the other, rounds
+interleaved) with their walls, simulations, objective, feasibility and validation fraction.
+`--simd-only` prints just these rows, `--no-examples` leaves the commands out (minutes each).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import TypeVar
 
 import numpy as np
@@ -35,7 +48,7 @@ from models.metrics import SUMMARY
 from models.scenario import Scenario, preset
 from tests.reference_model import simulate_reference
 from tuner.gains import gain_vector, parse_gains
-from tuner.rollout import DEFAULT_SUBSTEPS
+from tuner.rollout import DEFAULT_SUBSTEPS, CompiledModel, Inputs
 from tuner.simulate import Prepared, prepare
 
 R = TypeVar("R")
@@ -94,12 +107,95 @@ def rig_effects_alone() -> list[tuple[str, Scenario]]:
     return out
 
 
+SIMD_TARGET = 2.5
+EXAMPLES = ("examples/robust.yaml", "examples/rig.yaml")
+
+
+def simd_rows(batch: int, rounds: int) -> None:
+    """Batch per rollout, SIMD lanes against the scalar batch, on 1 and 2 threads (paired)."""
+    print(f"batch of {batch} candidates (the paper's experimental gains, scaled), SIMD lanes (tuner.lanes) "
+          f"against the scalar batch (TUNER_SIMD=0), paired, median of {rounds} rounds")
+    print(f"{'what':<52} {'scalar':>10} {'SIMD':>10}  ratio")
+    gains = parse_gains("absmc", tuner.PAPER_EXPERIMENT_GAINS)
+    g = gain_vector("absmc", gains)
+    G = np.column_stack([g * (1 + 0.01 * (k % 16 - 8)) for k in range(batch)])
+    for name in ("paper-30m", "rig-30m"):
+        p = prepare(preset(name), "absmc")
+        m, i = p.model, p.inputs
+        if m.lanes() is None:
+            print(f"{name}: no SIMD lanes on this machine (TUNER_SIMD=0, no AVX2/FMA or no compiler)")
+            continue
+        S_simd, S_scalar = m.summaries(G, i, simd=True), m.summaries(G, i, simd=False)
+        worst = float(np.max(np.abs(S_simd[0] / S_scalar[0] - 1)))
+        for threads in (1, 2):
+
+            def batch(simd: bool, m: CompiledModel = m, i: Inputs = i, threads: int = threads) -> object:
+                return m.summaries(G, i, threads, simd=simd)
+
+            t_scalar, ratio, _ = paired(lambda: batch(False), lambda: batch(True), rounds, 1, 1)
+            ok = "meets" if ratio >= SIMD_TARGET else "MISSES"
+            print(f"{name + f', {threads} thread' + ('s' if threads > 1 else '') + ', per rollout':<52} "
+                  f"{t_scalar / batch * 1e3:>7.3f} ms {t_scalar / ratio / batch * 1e3:>7.3f} ms  "
+                  f"{ratio:.2f}x ({ok} >= {SIMD_TARGET}x)")
+        print(f"{'  rmse_deg, SIMD against scalar, worst over the batch':<52} {worst:>21.1e} relative")
+
+
+def run_example(spec: str, simd: bool, out: Path) -> dict[str, float | int | bool | None]:
+    """One fresh `tuner tune SPEC` process with SIMD on or off: its wall and what it found."""
+    env = dict(os.environ, TUNER_SIMD="1" if simd else "0")
+    exe = Path(sys.executable).with_name("tuner")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "tuner.cli"]
+    t0 = time.perf_counter()
+    proc = subprocess.run([*cmd, "tune", spec, "-o", str(out)], capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    if proc.returncode not in (0, 1):
+        raise SystemExit(f"tuner tune {spec} failed ({proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}")
+    doc = json.loads(out.read_text())
+    val = doc.get("validation") or {}
+    return {
+        "wall_s": wall, "simulations": doc["search"]["simulations"], "rmse_deg": doc["objective"]["value_rmse_deg"],
+        "feasible": doc["objective"]["feasible"], "validation": val.get("hard_constraints_met_fraction"),
+    }
+
+
+def example_rows(rounds: int) -> None:
+    """The example jobs' commands, scalar then SIMD in each round (a fresh process each; the
+    compile cache warmed by a first unmeasured pair)."""
+    print(f"\nwhole `tuner tune` commands, scalar (TUNER_SIMD=0) and SIMD one after the other, {rounds} round(s)")
+    print(f"{'job':<22} {'mode':<7} {'wall':>8} {'sims':>7} {'rmse_deg':>10} {'feasible':>8} {'valid.':>7}  ratio")
+    with tempfile.TemporaryDirectory() as tmp:
+        for spec in EXAMPLES:
+            out = Path(tmp, "gainset.json")
+            runs: dict[bool, list[dict[str, float | int | bool | None]]] = {False: [], True: []}
+            for _ in range(rounds):
+                for simd in (False, True):
+                    runs[simd].append(run_example(spec, simd, out))
+            for simd in (False, True):
+                r = runs[simd][-1]
+                wall = statistics.median(float(x["wall_s"]) for x in runs[simd])  # type: ignore[arg-type]
+                ratio = statistics.median(float(a["wall_s"]) / float(b["wall_s"])  # type: ignore[arg-type]
+                                          for a, b in zip(runs[False], runs[True], strict=True))
+                note = f"scalar/SIMD {ratio:.2f}x" if simd else ""
+                rmse = r["rmse_deg"]
+                print(f"{spec:<22} {'SIMD' if simd else 'scalar':<7} {wall:>7.1f}s {r['simulations']:>7} "
+                      f"{rmse if rmse is None else f'{rmse:.6f}':>10} {r['feasible']!s:>8} {r['validation']!s:>7}  {note}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=20)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--rounds", type=int, default=3, help="paired rounds per per-sample comparator")
+    ap.add_argument("--simd-rounds", type=int, default=7, help="paired rounds of the SIMD batch rows")
+    ap.add_argument("--example-rounds", type=int, default=1, help="rounds of the example commands")
+    ap.add_argument("--simd-only", action="store_true", help="only the SIMD rows")
+    ap.add_argument("--no-examples", action="store_true", help="leave out the example commands")
     args = ap.parse_args()
+    if args.simd_only:
+        simd_rows(args.batch, args.simd_rounds)
+        if not args.no_examples:
+            example_rows(args.example_rounds)
+        return
 
     sc = preset("paper-30m")
     gains = parse_gains("absmc", tuner.PAPER_EXPERIMENT_GAINS)
@@ -133,7 +229,8 @@ def main() -> None:
     t_grad, r_grad, _ = paired(lambda: m.gradient_of(g, i), rollout, 7, slow_repeat=5)
     t_jac, r_jac, _ = paired(lambda: m.jacobian_of(g, i), rollout, 5, slow_repeat=5)
     # 2 threads against 1 thread, paired the same way: throughput = 1 / median(t_2 / t_1).
-    t_b2, q_batch, _ = paired(lambda: m.summaries(G, i, threads=2), lambda: m.summaries(G, i, threads=1), 11, 3, 3)
+    t_b2, q_batch, _ = paired(lambda: m.summaries(G, i, threads=2, simd=False),
+                              lambda: m.summaries(G, i, threads=1, simd=False), 11, 3, 3)
     r_batch = 1 / q_batch
     t_b2 /= args.batch
     t_b1 = t_b2 * r_batch
@@ -159,8 +256,8 @@ def main() -> None:
         *alone,
         ("exact gradient, d rmse / d 11 gains", t_grad, f"{r_grad:.2f}x one rollout (target <= 4)", None),
         ("exact Jacobian, 3 signals x 11 gains", t_jac, f"{r_jac:.2f}x one rollout", None),
-        ("batch, 1 thread, per rollout", t_b1, "", None),
-        ("batch, 2 threads, per rollout", t_b2, f"throughput {r_batch:.2f}x single-core (target >= 1.6)", None),
+        ("batch (scalar), 1 thread, per rollout", t_b1, "", None),
+        ("batch (scalar), 2 threads, per rollout", t_b2, f"throughput {r_batch:.2f}x single-core (target >= 1.6)", None),
         ("NumPy per-sample loop (bench/numpy_loop.py)", t_arr, slower(q_arr, 300), r_arr["metrics"]["rmse_deg"]),
         ("scipy solve_ivp, NumPy RHS (bench/numpy_loop.py)", t_arr_ivp, slower(q_arr_ivp, 1000),
          r_arr_ivp["metrics"]["rmse_deg"]),
@@ -178,6 +275,10 @@ def main() -> None:
             continue
         err = f"{'':>24}" if rmse is None else f"{rmse:>12.9f} {rmse / rmse_c - 1:>+11.1e}"
         print(f"{name:<52} {t * 1e3:>9.3f} ms  {err}  {note}")
+    print()
+    simd_rows(args.batch, args.simd_rounds)
+    if not args.no_examples:
+        example_rows(args.example_rounds)
 
 if __name__ == "__main__":
     main()
