@@ -129,10 +129,10 @@ def simd_rows(batch: int, rounds: int) -> None:
         worst = float(np.max(np.abs(S_simd[0] / S_scalar[0] - 1)))
         for threads in (1, 2):
 
-            def batch(simd: bool, m: CompiledModel = m, i: Inputs = i, threads: int = threads) -> object:
+            def run_batch(simd: bool, m: CompiledModel = m, i: Inputs = i, threads: int = threads) -> object:
                 return m.summaries(G, i, threads, simd=simd)
 
-            t_scalar, ratio, _ = paired(lambda: batch(False), lambda: batch(True), rounds, 1, 1)
+            t_scalar, ratio, _ = paired(lambda: run_batch(False), lambda: run_batch(True), rounds, 1, 1)
             ok = "meets" if ratio >= SIMD_TARGET else "MISSES"
             print(f"{name + f', {threads} thread' + ('s' if threads > 1 else '') + ', per rollout':<52} "
                   f"{t_scalar / batch * 1e3:>7.3f} ms {t_scalar / ratio / batch * 1e3:>7.3f} ms  "

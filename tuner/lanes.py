@@ -416,3 +416,59 @@ def lane_model(key: ModelKey) -> LaneModel | None:
         return None
     with _LOCK:
         return _built(key)
+
+
+# Argument ranges of the ULP probe (`vector_math_ulps`): each function over what the models feed
+# it and beyond (exp: its whole finite range, with the shifted arguments of `_WRAPPERS`).
+ULP_RANGES = {
+    "cos": (-10.0, 10.0), "sin": (-10.0, 10.0), "exp": (-800.0, 800.0), "tanh": (-25.0, 25.0),
+    "log1p": (-0.999, 20.0), "log": (1e-6, 1e6), "expm1": (-40.0, 40.0),
+}
+
+
+def vector_math_ulps(n: int = 1 << 20) -> dict[str, dict[str, float]]:
+    """How far the lanes' vector math is from glibc's scalar functions: for each function of
+    `ULP_RANGES` that libmvec has, `n` points spread over its range, evaluated by the lane code
+    (`omp simd` loop, the same declarations and wrappers) and by the scalar `libm` call ->
+    {"max_ulp", "mean_ulp", "differ" (fraction of points not bit-identical)}."""
+    names = [f for f in ULP_RANGES if f in _mvec()]
+    decl = "".join(f"#pragma omp declare simd notinbranch\nextern double {f}(double);\n" for f in names)
+    wrap = "".join(_WRAPPERS.get(f, "") for f in names)
+    body = "".join(
+        f"""void vec_{f}(const double* restrict x, double* restrict y, long n) {{
+#pragma omp simd
+  for (long i = 0; i < n; ++i) y[i] = {'lane_' if f in _WRAPPERS else ''}{f}(x[i]);
+}}
+__attribute__((optimize("no-tree-vectorize"))) void sc_{f}(const double* x, double* y, long n) {{
+  for (long i = 0; i < n; ++i) y[i] = {f}(x[i]);
+}}
+"""
+        for f in names
+    )
+    lib = compile_library("lanes_ulp", [], LANE_FLAGS, "#include <math.h>\n" + decl + wrap + body, libs=("-lmvec",))
+    if lib is None:
+        return {}
+    dll = ctypes.CDLL(str(lib))
+    out = {}
+    for f in names:
+        lo, hi = ULP_RANGES[f]
+        x = np.linspace(lo, hi, n)
+        y_vec, y_sc = np.empty(n), np.empty(n)
+        for fn, y in ((f"vec_{f}", y_vec), (f"sc_{f}", y_sc)):
+            getattr(dll, fn)(ctypes.c_void_p(x.ctypes.data), ctypes.c_void_p(y.ctypes.data), ctypes.c_long(n))
+        ulps = ulp_distance(y_vec, y_sc)
+        out[f] = {"max_ulp": float(ulps.max()), "mean_ulp": float(ulps.mean()), "differ": float(np.mean(ulps > 0))}
+    return out
+
+
+def ulp_distance(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Units in the last place between a and b elementwise (0 where both are the same NaN or
+    inf; adjacent doubles are 1 apart, +0 and -0 are 0 apart)."""
+    ia, ib = (np.ascontiguousarray(v, dtype=np.float64).view(np.int64) for v in (a, b))
+    # doubles as a monotone integer line: negative values mirrored below zero (-0 onto +0)
+    oa = np.where(ia < 0, np.int64(-0x8000000000000000) - ia, ia)
+    ob = np.where(ib < 0, np.int64(-0x8000000000000000) - ib, ib)
+    with np.errstate(over="ignore"):
+        d = np.abs(oa - ob).astype(np.float64)  # exact below 2^53 ulps
+    same = (a == b) | (np.isnan(a) & np.isnan(b))
+    return np.where(same, 0.0, d)
