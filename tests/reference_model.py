@@ -20,7 +20,11 @@ What it covers:
   dead band after the clip, and the control delay (a queue of spool commands, zeros first);
 * the servo and sensor dynamics of section 14: a second-order spool (``natural_frequency_hz``,
   ``damping_ratio``), the pressure transducer's discrete lag and the encoder latency (a queue of
-  quantised readings, the first one repeated).
+  quantised readings, the first one repeated);
+* for tests and benchmarks only, effects the product does NOT model (``unmodelled``, see
+  ``UNMODELLED_KEYS`` and ``_RigPlant``): supply-pressure sag with the flow drawn, oil-viscosity
+  drift over a run, flow gain and friction that differ by direction, linkage play between the
+  piston and the cover.  Absent (the default), every result is bit for bit what it was.
 
 It is written plainly on purpose: one Python loop over the samples, scalar ``math`` inside
 it, NumPy only for the recorded arrays and the metrics.
@@ -265,6 +269,11 @@ class _Plant:
         self.wn = 2.0 * math.pi * float(fn) if fn is not None else 0.0  # 0: no second-order spool
         self.zeta = float(valve.get("damping_ratio", 0.7))
         self.n_states = 5 if self.wn > 0.0 else 4
+        self.n_extra = 0  # states after the core ones (the unmodelled supply-sag state)
+
+    def cover(self, t: float, xp: float, vp: float) -> float:
+        """Cover position at the piston [m] (what the encoder and the metrics read): the piston's."""
+        return xp
 
     def friction(self, vp: float) -> float:
         """Seal friction [N] (spec section 12): Stribeck curve times tanh(vp/eps)."""
@@ -294,6 +303,152 @@ class _Plant:
 
 
 # ---------------------------------------------------------------------------------------------
+# Effects the product does not model (tests and benchmarks only)
+# ---------------------------------------------------------------------------------------------
+
+# Each key of ``simulate_reference``'s ``unmodelled`` dict switches one effect on:
+#
+# ``supply_sag: {gain: k, time_constant_s: T}`` -- the supply pressure sags with the flow drawn:
+#   T = 0: Ps_eff = Ps*(1 - k*|Q0|/Qr), Q0 the flow at the nominal Ps;
+#   T > 0: a sag state, T*dP' = k*Ps*|Q_L|/Qr - dP, Ps_eff = Ps - dP (dP(0) = 0).
+#   Q_L = Qr*xv*sqrt(max(Ps_eff - sign(xv)*PL, 0)/Ps) (rated at the nominal Ps).  No effect when
+#   the pressure-flow nonlinearity is off (the flow does not see the supply then).
+# ``viscosity_drift: {damping_rate_per_s: a, leakage_rate_per_s: c, form: "linear"|"exp"}`` --
+#   the oil warms over the run: Bp*(t) = Bp*·f_a(t), Ctp*(t) = Ctp*·f_c(t) with
+#   f(t) = 1 + rate*t ("linear", the default; must stay > 0 over the run) or exp(rate*t).
+# ``flow_gain_asymmetry: {opening_factor: fo, closing_factor: fc}`` -- Qr+ = fo*Qr for xv > 0,
+#   Qr- = fc*Qr for xv < 0 (the controller still divides by the nominal Qr).
+# ``friction_asymmetry: {opening_factor: fo, closing_factor: fc}`` -- the seal friction of spec
+#   section 12 scaled by fo while opening (vp > 0) and fc while closing, blended by the same
+#   tanh(vp/eps): F_f*(fo + fc)/2 + F_f*(fo - fc)/2*tanh(vp/eps).  Needs the scenario's friction.
+# ``linkage_play: {gap_deg: g, smoothing_force_n: Fs}`` -- play between piston and cover
+#   (quasi-static: the cover is massless in the gap, the load holds it on one side): the cover
+#   sits at xc = xp - (r*g/2)*tanh(F_L/Fs) [m at the piston], F_L the load force (spec section 4)
+#   evaluated at the piston's angle and rate.  The encoder and the metrics read the cover angle
+#   xc/r; the load keeps acting on the piston.  (The ideal-velocity sensor, fc = 0, still reads
+#   the piston's velocity.)
+UNMODELLED_KEYS: dict[str, tuple[str, ...]] = {
+    "supply_sag": ("gain", "time_constant_s"),
+    "viscosity_drift": ("damping_rate_per_s", "leakage_rate_per_s", "form"),
+    "flow_gain_asymmetry": ("opening_factor", "closing_factor"),
+    "friction_asymmetry": ("opening_factor", "closing_factor"),
+    "linkage_play": ("gap_deg", "smoothing_force_n"),
+}
+
+
+def _checked_unmodelled(unmodelled: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The effects with unknown keys refused, naming them (ValueError)."""
+    out: dict[str, dict[str, Any]] = {}
+    for key, value in unmodelled.items():
+        if key not in UNMODELLED_KEYS:
+            raise ValueError(f"unmodelled.{key}: unknown effect (known: {', '.join(UNMODELLED_KEYS)})")
+        if value is None:
+            continue
+        if not isinstance(value, dict):
+            raise ValueError(f"unmodelled.{key}: expected a dict")
+        for field in value:
+            if field not in UNMODELLED_KEYS[key]:
+                raise ValueError(f"unmodelled.{key}.{field}: unknown field")
+        out[key] = value
+    return out
+
+
+class _RigPlant(_Plant):
+    """The truth plant plus the unmodelled effects (``UNMODELLED_KEYS``); only used when some
+    effect is given, so the plain plant's arithmetic is untouched."""
+
+    def __init__(self, scenario: dict[str, Any], unmodelled: dict[str, Any]) -> None:
+        super().__init__(scenario)
+        eff = _checked_unmodelled(unmodelled)
+        duration = float(scenario["duration_s"])
+
+        sag = eff.get("supply_sag", {})
+        self.sag_gain = float(sag.get("gain", 0.0))
+        self.sag_tau = float(sag.get("time_constant_s", 0.0))
+        if self.sag_gain < 0.0 or self.sag_tau < 0.0:
+            raise ValueError("unmodelled.supply_sag: gain and time_constant_s must be >= 0")
+        self.n_extra = 1 if (self.sag_gain > 0.0 and self.sag_tau > 0.0) else 0
+
+        drift = eff.get("viscosity_drift", {})
+        self.drift_form = str(drift.get("form", "linear"))
+        if self.drift_form not in ("linear", "exp"):
+            raise ValueError("unmodelled.viscosity_drift.form: expected 'linear' or 'exp'")
+        self.bp_rate = float(drift.get("damping_rate_per_s", 0.0))
+        self.ctp_rate = float(drift.get("leakage_rate_per_s", 0.0))
+        for name, rate in (("damping_rate_per_s", self.bp_rate), ("leakage_rate_per_s", self.ctp_rate)):
+            if self.drift_form == "linear" and not 1.0 + rate * duration > 0.0:
+                raise ValueError(f"unmodelled.viscosity_drift.{name}: the factor 1 + rate*t reaches 0 in the run")
+
+        flow = eff.get("flow_gain_asymmetry", {})
+        self.q_open = float(flow.get("opening_factor", 1.0))
+        self.q_close = float(flow.get("closing_factor", 1.0))
+        fric = eff.get("friction_asymmetry", {})
+        self.f_open = float(fric.get("opening_factor", 1.0))
+        self.f_close = float(fric.get("closing_factor", 1.0))
+        if min(self.q_open, self.q_close, self.f_open, self.f_close) < 0.0:
+            raise ValueError("unmodelled: asymmetry factors must be >= 0")
+
+        play = eff.get("linkage_play", {})
+        self.half_gap = 0.5 * self.r * math.radians(float(play.get("gap_deg", 0.0)))
+        self.play_force = float(play.get("smoothing_force_n", 100.0))
+        if self.half_gap < 0.0 or not self.play_force > 0.0:
+            raise ValueError("unmodelled.linkage_play: gap_deg must be >= 0, smoothing_force_n > 0")
+
+    def _drift(self, rate: float, t: float) -> float:
+        if rate == 0.0:
+            return 1.0
+        return 1.0 + rate * t if self.drift_form == "linear" else math.exp(rate * t)
+
+    def cover(self, t: float, xp: float, vp: float) -> float:
+        if self.half_gap == 0.0:
+            return xp
+        f_load = load_force(t, xp / self.r, vp / self.r, self.loads, self.r)
+        return xp - self.half_gap * math.tanh(f_load / self.play_force)
+
+    def friction(self, vp: float) -> float:
+        f = super().friction(vp)
+        if self.f_open == 1.0 and self.f_close == 1.0:
+            return f
+        blend = math.tanh(vp / self.eps)
+        return f * (0.5 * (self.f_open + self.f_close) + 0.5 * (self.f_open - self.f_close) * blend)
+
+    def _flow_at(self, xv: float, pl: float, ps_eff: float) -> float:
+        qr = self.qr * (self.q_open if xv > 0.0 else self.q_close)
+        if self.nonlinear:
+            return qr * xv * math.sqrt(max(ps_eff - _sign(xv) * pl, 0.0) / self.ps)
+        return qr * xv
+
+    def supply(self, xv: float, pl: float, extra: tuple[float, ...]) -> float:
+        """Effective supply pressure [Pa]."""
+        if self.sag_gain == 0.0:
+            return self.ps
+        if self.n_extra:
+            return self.ps - extra[0]
+        q0 = self._flow_at(xv, pl, self.ps)
+        return max(self.ps * (1.0 - self.sag_gain * abs(q0) / self.qr), 0.0)
+
+    def deriv(self, t: float, x: tuple[float, ...], i_cmd: float) -> tuple[float, ...]:
+        xp, vp, pl, xv = x[0], x[1], x[2], x[3]
+        core = x[: self.n_states]
+        extra = tuple(x[self.n_states :])
+        f_load = load_force(t, xp / self.r, vp / self.r, self.loads, self.r)
+        bp = self.bp * self._drift(self.bp_rate, t)
+        ctp = self.ctp * self._drift(self.ctp_rate, t)
+        q = self._flow_at(xv, pl, self.supply(xv, pl, extra))
+        dxp = vp
+        dvp = (self.ap * pl - bp * vp - f_load - self.friction(vp)) / self.m
+        dpl = self.kc * (q - self.ap * vp - ctp * pl)
+        if self.wn > 0.0:
+            xvd = core[4]
+            out: tuple[float, ...] = (dxp, dvp, dpl, xvd, self.wn**2 * (i_cmd - xv) - 2.0 * self.zeta * self.wn * xvd)
+        else:
+            out = (dxp, dvp, dpl, (i_cmd - xv) / self.tv if self.tv > 0.0 else 0.0)
+        if self.n_extra:
+            out = out + ((self.sag_gain * self.ps * abs(q) / self.qr - extra[0]) / self.sag_tau,)
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
 # Simulation
 # ---------------------------------------------------------------------------------------------
 
@@ -318,6 +473,7 @@ def simulate_reference(
     gains: dict[str, float],
     substeps: int = 4,
     integrator: str = "rk4",
+    unmodelled: dict | None = None,
 ) -> dict:
     """Simulate the ABSMC closed loop on ``scenario`` with ``gains``.
 
@@ -330,6 +486,11 @@ def simulate_reference(
     integrator="solve_ivp": scipy.integrate.solve_ivp (RK45, rtol=1e-6, per-state atol) over
     each sample interval with u held (slow; a benchmark).  The valve state xv is in the ODE
     when tv > 0; when tv == 0, xv = i algebraically.
+
+    ``unmodelled``: effects the product does not model, each an optional key (``UNMODELLED_KEYS``;
+    None or {} = off, results bit for bit as without the argument); then the result also holds
+    ``"cover_m"``, the cover position at the piston (``phi_deg`` is the cover's angle) and
+    ``"supply_pa"``, the effective supply pressure at the samples.
 
     Once the state leaves the envelope (|xp| > 10*r*pi) or goes non-finite the integration
     stops, the remaining samples are NaN, ``diverged`` is True and the non-finite metrics are
@@ -346,7 +507,7 @@ def simulate_reference(
     ref = scenario["reference"]
     limits = scenario["limits"]
     sensors = scenario["sensors"]
-    plant = _Plant(scenario)
+    plant = _RigPlant(scenario, unmodelled) if unmodelled else _Plant(scenario)
     r = plant.r
     qr = plant.qr
     envelope = 10.0 * r * math.pi
@@ -387,6 +548,8 @@ def simulate_reference(
     pl_arr = np.full(n + 1, np.nan)
     angle_meas = np.full(n + 1, np.nan)  # what the controller read [deg] and [MPa]
     pressure_meas = np.full(n + 1, np.nan)
+    cover_arr = np.full(n + 1, np.nan) if unmodelled else None
+    supply_arr = np.full(n + 1, np.nan) if unmodelled else None
 
     # --- initial state -------------------------------------------------------------------
     xp = 0.0
@@ -404,6 +567,7 @@ def simulate_reference(
     # Control delay: the spool command computed at sample k drives interval k + delay; the
     # first `delay` intervals are driven by 0.
     pending = [0.0] * plant.delay
+    extra: tuple[float, ...] = (0.0,) * plant.n_extra  # unmodelled states (supply sag), 0 at rest
 
     deg = 180.0 / math.pi
     rad = math.pi / 180.0
@@ -412,14 +576,18 @@ def simulate_reference(
         t = k * ts
         phi_d, dphi_d, ddphi_d, dddphi_d = quintic_reference(t, ref)
         phi_d_deg[k] = phi_d
-        phi_deg[k] = xp / r * deg
+        xc = plant.cover(t, xp, vp)  # the piston's position unless the linkage has play
+        phi_deg[k] = xc / r * deg
         xp_arr[k] = xp
         pl_arr[k] = pl
+        if cover_arr is not None and supply_arr is not None:
+            cover_arr[k] = xc
+            supply_arr[k] = plant.supply(xv, pl, extra)
 
         # ---- measurement (docs/simulation.md) ----
-        x1m = xp  # ideal encoder
+        x1m = xc  # ideal encoder
         if q_deg > 0.0:
-            x1m = r * (_round_half_away((xp / r * deg) / q_deg) * q_deg) * rad
+            x1m = r * (_round_half_away((xc / r * deg) / q_deg) * q_deg) * rad
         readings.append(x1m)
         x1m = readings[max(k - latency, 0)]  # spec section 14: read `latency` samples late
         pf = pf + a_lag * (pl / 1e6 - pf)
@@ -484,7 +652,7 @@ def simulate_reference(
         i_cmd = pending.pop(0)
         if plant.tv <= 0.0 and plant.wn == 0.0:
             xv = i_cmd
-        x_now = (xp, vp, pl, xv, xvd)[: plant.n_states]
+        x_now = (xp, vp, pl, xv, xvd)[: plant.n_states] + extra
         try:
             if integrator == "rk4":
                 state = _rk4_interval(plant, t, ts, substeps, x_now, i_cmd, envelope)
@@ -498,6 +666,7 @@ def simulate_reference(
         xp, vp, pl, xv = state[:4]
         if plant.n_states == 5:
             xvd = state[4]
+        extra = tuple(state[plant.n_states :])
 
     # --- metrics (spec section 9, docs/simulation.md) -------------------------------------
     err = phi_deg - phi_d_deg
@@ -527,7 +696,7 @@ def simulate_reference(
             "sat_frac": _finite_or_none(sat),
             "diverged": bool(diverged),
         }
-    return {
+    result = {
         "t": t_arr,
         "phi_deg": phi_deg,
         "phi_d_deg": phi_d_deg,
@@ -538,6 +707,10 @@ def simulate_reference(
         "pressure_meas_mpa": pressure_meas,
         "metrics": metrics,
     }
+    if cover_arr is not None:
+        result["cover_m"] = cover_arr
+        result["supply_pa"] = supply_arr
+    return result
 
 
 def _sane(state: tuple[float, ...], envelope: float) -> bool:
@@ -584,13 +757,11 @@ def _ivp_interval(
     i_cmd: float,
 ) -> tuple[float, ...] | None:
     """One sample interval by scipy's RK45 with u held; None if the solver fails."""
-    if plant.tv > 0.0 or plant.wn > 0.0:
-        n = len(state)
-
+    if plant.tv > 0.0 or plant.wn > 0.0 or plant.n_extra > 0:
         def rhs(t: float, y: np.ndarray) -> list[float]:
             return list(plant.deriv(float(t), tuple(float(v) for v in y), i_cmd))
 
-        atol = list(_IVP_ATOL) + [1e-6] * (n - 4)
+        atol = list(_IVP_ATOL) + [1e-6] * (plant.n_states - 4) + [1e-2] * plant.n_extra
         sol = solve_ivp(rhs, (t0, t0 + ts), list(state), method="RK45", rtol=_IVP_RTOL, atol=atol)
         if not sol.success:
             return None
