@@ -40,7 +40,7 @@ RUN /opt/venv/bin/pip wheel --no-cache-dir --no-deps --wheel-dir /wheels . \
 # ---------------------------------------------------------------- runtime
 FROM ${PYTHON_IMAGE}
 
-# gcc compiles the CasADi rollout to native code (~5x faster than CasADi's virtual machine, the
+# gcc compiles the CasADi rollout to native code (~10x faster than CasADi's virtual machine, the
 # fallback); build with --build-arg WITH_COMPILER=false for a smaller image without it.
 ARG WITH_COMPILER=true
 # hadolint ignore=DL3008
