@@ -8,7 +8,9 @@ Parameters are named by their path in the scenario document (`truth_factors.bulk
 is affine in every scenario field (values, or a nominal times its factor), so
 `p(theta) = p_ref + B (theta - theta_ref)` holds exactly; `B` is measured once from the models'
 own map and the affinity is checked (a field that multiplies another fitted one is refused).
-The integer `control_delay_samples` is searched over its range (a shift of the commands).
+The integers `control_delay_samples` and `sensors.encoder_latency_samples` are searched over their
+ranges (shifts of the commands and of the replayed angle). `valve.natural_frequency_hz` fitted on a
+base without it turns the spool second order; `sensors.pressure_lag_s` replays the transducer lag.
 
 Fit: `scipy.optimize.least_squares` (trust-region reflective inside the bounds) on the residuals
 `(replayed - measured) / noise` of every fitted run, angle [deg] and load pressure [MPa], with the
@@ -41,7 +43,6 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from models.errors import InvalidInput, TunerError
-from models.plant import PlantStructure, plant_parameters
 from models.scenario import (
     MAX_DELAY_SAMPLES,
     PRESET_NAMES,
@@ -52,10 +53,13 @@ from models.scenario import (
     scenario_from_document,
 )
 from tuner.recordings import Recording, parse_recording
-from tuner.replay import ReplayKey, ReplayTask, evaluate_many
+from tuner.replay import ReplayKey, ReplayTask, evaluate_many, replay_parameters, replay_structure
 
 SCHEMA = "calibration/v1"
 DELAY_PATH = "control_delay_samples"
+LATENCY_PATH = "sensors.encoder_latency_samples"
+INTEGER_PATHS = (DELAY_PATH, LATENCY_PATH)  # searched over their range, not differentiated
+SPOOL_PATH = "valve.natural_frequency_hz"  # absent (null) in a base: fitting it adds the spool's 2nd order
 CORRELATION_WARNING = 0.95
 Z95 = 1.959963984540054
 DIVERGED = 1e9  # weighted residual of a non-finite replayed sample
@@ -213,6 +217,7 @@ class Problem:
     base: Scenario
     params: tuple[Param, ...]
     delays: tuple[int, ...]
+    latencies: tuple[int, ...]
     key: ReplayKey
     p_ref: NDArray[np.float64]
     theta_ref: NDArray[np.float64]
@@ -223,13 +228,20 @@ class Problem:
     def p_of(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
         return self.p_ref + self.B @ (theta - self.theta_ref)
 
-    def document(self, theta: Sequence[float] | NDArray[np.float64], delay: int) -> dict[str, Any]:
+    @property
+    def shifts(self) -> list[tuple[int, int]]:
+        """Every (delay, latency) pair searched."""
+        return [(d, n) for d in self.delays for n in self.latencies]
+
+    def document(self, theta: Sequence[float] | NDArray[np.float64], delay: int, latency: int = 0) -> dict[str, Any]:
         """The scenario document with the fitted values (validated)."""
         doc = self.base_doc
         for prm, v in zip(self.params, theta, strict=True):
             doc = set_path(doc, prm.path, float(v))
         if DELAY_PATH in self.spec.parameters:
             doc = set_path(doc, DELAY_PATH, int(delay))
+        if LATENCY_PATH in self.spec.parameters:
+            doc = set_path(doc, LATENCY_PATH, int(latency))
         doc["name"] = self.spec.name
         try:
             sc = Scenario.model_validate(doc)
@@ -279,18 +291,23 @@ def prepare_problem(
     base = _resolve_base(spec.base, base_dir)
     doc = base.model_dump(mode="json")
     params: list[Param] = []
-    delays: tuple[int, ...] = (base.control_delay_samples,)
+    ranges: dict[str, tuple[int, ...]] = {
+        DELAY_PATH: (base.control_delay_samples,), LATENCY_PATH: (base.sensors.encoder_latency_samples,)}
     for path, b in spec.parameters.items():
         field = f"parameters.{path}"
-        value = numeric_target(doc, path)
-        if path == DELAY_PATH or isinstance(value, int):
-            if path != DELAY_PATH:
+        if path == SPOOL_PATH and get_path(doc, path) is None:
+            # No second-order spool in the base: fitting its frequency adds it, from mid-range.
+            value: float | int = math.sqrt(b.low * b.high) if b.log else 0.5 * (b.low + b.high)
+        else:
+            value = numeric_target(doc, path)
+        if path in INTEGER_PATHS or isinstance(value, int):
+            if path not in INTEGER_PATHS:
                 raise InvalidInput(field, "an integer field that a replay does not depend on")
             if b.low != int(b.low) or b.high != int(b.high):
                 raise InvalidInput(f"{field}.low", "must be whole numbers (an integer field)")
             if b.low < 0 or b.high > MAX_DELAY_SAMPLES:
                 raise InvalidInput(f"{field}.high", f"must lie within 0..{MAX_DELAY_SAMPLES}")
-            delays = tuple(range(int(b.low), int(b.high) + 1))
+            ranges[path] = tuple(range(int(b.low), int(b.high) + 1))
             continue
         init = min(max(float(value), b.low), b.high)
         params.append(Param(path, b.low, b.high, b.log, init))
@@ -300,7 +317,8 @@ def prepare_problem(
     runs = tuple(_recording(run_texts, n, f"runs.{i}", base.sample_time_s) for i, n in enumerate(spec.runs))
     holdout = tuple(_recording(run_texts, n, f"holdout.{i}", base.sample_time_s) for i, n in enumerate(spec.holdout))
     # Runs without the pressure column are fitted on the angle alone.
-    return Problem(spec, doc, base, tuple(params), delays, key, p_ref, theta_ref, B, runs, holdout)
+    return Problem(spec, doc, base, tuple(params), ranges[DELAY_PATH], ranges[LATENCY_PATH], key, p_ref, theta_ref, B,
+                   runs, holdout)
 
 
 def _recording(texts: Mapping[str, str], name: str, field: str, ts: float) -> Recording:
@@ -330,19 +348,19 @@ def _affine_map(
         if isinstance(sc, InvalidInput):
             raise InvalidInput(f"parameters ({label} values)", sc.message)
         scen[label] = sc
-    structs = [PlantStructure.of(s) for s in scen.values()]
-    if len({s.valve_dynamic for s in structs}) > 1:
+    structs = [replay_structure(s) for s in scen.values()]
+    if len({s.valve_dynamic for s, _ in structs}) > 1:
         raise InvalidInput("parameters.valve.time_constant_s.low", "must be above 0 (0 removes the spool state)")
-    st = dataclasses.replace(
-        structs[0], friction=any(s.friction for s in structs), deadband=any(s.deadband for s in structs), delay_samples=0
-    )
+    st0 = structs[0][0]
+    structure = (dataclasses.replace(st0, friction=any(s.friction for s, _ in structs),
+                                     deadband=any(s.deadband for s, _ in structs)), any(lag for _, lag in structs))
     candidates = [*points, ("mid", 0.5 * (lows + highs))]
 
     def vector(theta: NDArray[np.float64]) -> NDArray[np.float64] | None:
         sc = _validated(_with(doc, params, theta), "")
-        if isinstance(sc, InvalidInput) or dataclasses.replace(PlantStructure.of(sc), delay_samples=0) != st:
+        if isinstance(sc, InvalidInput) or replay_structure(sc) != structure:
             return None
-        return np.array(plant_parameters(sc))
+        return np.array(replay_parameters(sc))
 
     ref = next(((t, v) for _, t in candidates if (v := vector(t)) is not None), None)
     if ref is None:
@@ -382,7 +400,7 @@ def _affine_map(
                     f"parameters.{params[j].path}",
                     f"multiplies parameters.{params[i].path} in the plant (only their product is seen): fit one of them",
                 )
-    key = ReplayKey(st, base.sample_time_s, spec.substeps, len(p_ref), n)
+    key = ReplayKey(structure[0], base.sample_time_s, spec.substeps, len(p_ref), n, structure[1])
     return key, p_ref, theta_ref, B
 
 
@@ -397,9 +415,10 @@ class Counter:
 class Residuals:
     """Weighted residuals of a set of runs as functions of scaled coordinates z, one delay."""
 
-    def __init__(self, prob: Problem, runs: Sequence[Recording], delay: int, counter: Counter,
+    def __init__(self, prob: Problem, runs: Sequence[Recording], shift: tuple[int, int], counter: Counter,
                  check: Callable[[], None] = lambda: None) -> None:
-        self.prob, self.runs, self.delay, self.counter, self.check = prob, runs, delay, counter, check
+        self.prob, self.runs, self.counter, self.check = prob, runs, counter, check
+        self.delay, self.latency = shift
         noise = prob.spec.noise
         self.sig_a = noise.angle_deg
         self.sig_p = noise.load_pressure_mpa
@@ -409,7 +428,7 @@ class Residuals:
 
     def _tasks(self, theta: NDArray[np.float64], P: NDArray[np.float64] | None) -> list[ReplayTask]:
         p = self.prob.p_of(theta)
-        return [ReplayTask(self.prob.key, p, P, r.command_m3_per_s, self.delay) for r in self.runs]
+        return [ReplayTask(self.prob.key, p, P, r.command_m3_per_s, self.delay, self.latency) for r in self.runs]
 
     def _stack(self, Ys: Sequence[NDArray[np.float64]]) -> NDArray[np.float64]:
         parts = []
@@ -460,10 +479,18 @@ class FitResult:
     theta: NDArray[np.float64]
     delay: int
     cost: float  # 0.5 sum r^2
-    delay_costs: dict[int, float]
+    shift_costs: dict[tuple[int, int], float]  # (delay, latency) -> best cost found with it
     counter: Counter
     wall_s: float
     iterations: int
+    latency: int = 0
+
+    def costs_of(self, which: int) -> dict[int, float]:
+        """The best cost per delay (`which` 0) or per encoder latency (1)."""
+        out: dict[int, float] = {}
+        for shift, c in self.shift_costs.items():
+            out[shift[which]] = min(out.get(shift[which], math.inf), c)
+        return dict(sorted(out.items()))
 
 
 def fit(
@@ -513,20 +540,20 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
         best[0] = min(best[0], math.sqrt(2 * sol.cost / max(sol.fun.size - len(z0), 1)))
         return sol
 
-    screened: list[tuple[float, int, int, NDArray[np.float64]]] = []
-    delay_costs: dict[int, float] = {}
+    screened: list[tuple[float, tuple[int, int], int, NDArray[np.float64]]] = []
+    shift_costs: dict[tuple[int, int], float] = {}
     n_screen = max(MIN_SCREEN_SAMPLES, round(SCREEN_S / prob.base.sample_time_s) + 1)
     prefix = [_prefix(r, n_screen) for r in prob.runs]
-    for d in prob.delays:
+    for d in prob.shifts:
         res = Residuals(prob, prefix, d, counter, check)
         for k, z0 in enumerate(starts):
-            phase[0] = f"screening delay {d} start {k + 1}/{len(starts)}"
+            phase[0] = f"screening {_shift_label(prob, d)} start {k + 1}/{len(starts)}"
             sol = solve(res, z0, SCREEN_NFEV)
             screened.append((float(sol.cost), d, k, sol.x))
-            delay_costs[d] = min(delay_costs.get(d, math.inf), float(sol.cost))
+            shift_costs[d] = min(shift_costs.get(d, math.inf), float(sol.cost))
     screened.sort(key=lambda s: (s[0], s[1], s[2]))
-    final: tuple[float, int, NDArray[np.float64], int] | None = None
-    polished: set[int] = set()
+    final: tuple[float, tuple[int, int], NDArray[np.float64], int] | None = None
+    polished: set[tuple[int, int]] = set()
     # Run to convergence the best screened fits, and others only if they came close.
     finalists = [s for s in screened[:POLISH] if s[0] <= POLISH_RATIO * screened[0][0]]
     longest = max(len(r.t_s) for r in prob.runs)
@@ -535,11 +562,11 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
         # Continuation over growing prefixes of the runs: the open-loop drift, and with it the
         # number of local minima, grows with the replayed time.
         for n in stages:
-            phase[0] = f"fitting delay {d} start {k + 1} on {n} samples"
+            phase[0] = f"fitting {_shift_label(prob, d)} start {k + 1} on {n} samples"
             res = Residuals(prob, [_prefix(r, n) for r in prob.runs], d, counter, check)
             sol = solve(res, z, spec.max_evaluations)
             z = sol.x
-        delay_costs[d] = float(sol.cost) if d not in polished else min(delay_costs[d], float(sol.cost))
+        shift_costs[d] = float(sol.cost) if d not in polished else min(shift_costs[d], float(sol.cost))
         polished.add(d)
         if final is None or sol.cost < final[0]:
             final = (float(sol.cost), d, sol.x, int(sol.nfev))
@@ -548,7 +575,12 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
     theta = np.array([p.theta(np.array(zj)) for p, zj in zip(prob.params, z, strict=True)], dtype=float)
     if progress is not None:
         progress(counter.replays + counter.jacobians, best[0], phase="done")
-    return FitResult(theta, d, cost, delay_costs, counter, time.monotonic() - t0, nfev)
+    return FitResult(theta, d[0], cost, shift_costs, counter, time.monotonic() - t0, nfev, d[1])
+
+
+def _shift_label(prob: Problem, shift: tuple[int, int]) -> str:
+    label = f"delay {shift[0]}"
+    return label + (f" latency {shift[1]}" if len(prob.latencies) > 1 else "")
 
 
 def _prefix(run: Recording, n: int) -> Recording:
@@ -562,10 +594,11 @@ def _prefix(run: Recording, n: int) -> Recording:
 
 # -- report -----------------------------------------------------------------------------------
 
-def run_metrics(prob: Problem, runs: Sequence[Recording], theta: NDArray[np.float64], delay: int) -> dict[str, Any]:
-    """Per run: angle and pressure RMSE of the replay with theta, delay."""
+def run_metrics(prob: Problem, runs: Sequence[Recording], theta: NDArray[np.float64], delay: int,
+                latency: int = 0) -> dict[str, Any]:
+    """Per run: angle and pressure RMSE of the replay with theta, delay, encoder latency."""
     p = prob.p_of(theta)
-    out = evaluate_many([ReplayTask(prob.key, p, None, r.command_m3_per_s, delay) for r in runs])
+    out = evaluate_many([ReplayTask(prob.key, p, None, r.command_m3_per_s, delay, latency) for r in runs])
     return {r.name: signal_rmse(r, Y) for r, (Y, _) in zip(runs, out, strict=True)}
 
 
@@ -577,9 +610,10 @@ def signal_rmse(run: Recording, Y: NDArray[np.float64]) -> dict[str, Any]:
             "samples": len(run.t_s)}
 
 
-def uncertainty(prob: Problem, theta: NDArray[np.float64], delay: int) -> tuple[NDArray[np.float64], float, int]:
+def uncertainty(prob: Problem, theta: NDArray[np.float64], delay: int,
+                latency: int = 0) -> tuple[NDArray[np.float64], float, int]:
     """(covariance of theta, s^2, degrees of freedom) from the exact Jacobian at the optimum."""
-    res = Residuals(prob, prob.runs, delay, Counter())
+    res = Residuals(prob, prob.runs, (delay, latency), Counter())
     r, J = res.jacobian_theta(theta, np.ones(len(theta)))
     m, n = J.shape
     dof = max(m - n, 1)
@@ -598,7 +632,7 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
 
     from tuner.compile import code_flavour
 
-    cov, s2, dof = uncertainty(prob, fr.theta, fr.delay)
+    cov, s2, dof = uncertainty(prob, fr.theta, fr.delay, fr.latency)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     names = [p.path for p in prob.params]
     parameters: dict[str, Any] = {}
@@ -609,12 +643,15 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
         at_bound = bool(min(est - prm.low, prm.high - est) <= 1e-6 * (prm.high - prm.low))
         parameters[prm.path] = {"estimate": float(est), "std_error": float(s), "ci95": [lo, hi], "initial": prm.initial,
                                 "bounds": [prm.low, prm.high], "at_bound": at_bound}
-    if DELAY_PATH in prob.spec.parameters:
-        parameters[DELAY_PATH] = {
-            "estimate": fr.delay, "std_error": None, "ci95": [fr.delay, fr.delay],
-            "initial": prob.base.control_delay_samples, "bounds": [min(prob.delays), max(prob.delays)],
-            "searched": {str(d): c for d, c in sorted(fr.delay_costs.items())},
-        }
+    for path, est, initial, values, which in (
+        (DELAY_PATH, fr.delay, prob.base.control_delay_samples, prob.delays, 0),
+        (LATENCY_PATH, fr.latency, prob.base.sensors.encoder_latency_samples, prob.latencies, 1),
+    ):
+        if path in prob.spec.parameters:
+            parameters[path] = {
+                "estimate": est, "std_error": None, "ci95": [est, est], "initial": initial,
+                "bounds": [min(values), max(values)], "searched": {str(v): c for v, c in fr.costs_of(which).items()},
+            }
     d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(d, d)
     warnings = []
@@ -625,9 +662,9 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
     for name, v in parameters.items():
         if v.get("at_bound"):
             warnings.append(f"{name} ended at a bound: widen its bounds (its interval is not meaningful)")
-    scenario = prob.document(fr.theta, fr.delay)
-    fit_m = run_metrics(prob, prob.runs, fr.theta, fr.delay)
-    hold_m = run_metrics(prob, prob.holdout, fr.theta, fr.delay) if prob.holdout else {}
+    scenario = prob.document(fr.theta, fr.delay, fr.latency)
+    fit_m = run_metrics(prob, prob.runs, fr.theta, fr.delay, fr.latency)
+    hold_m = run_metrics(prob, prob.holdout, fr.theta, fr.delay, fr.latency) if prob.holdout else {}
     base_doc = prob.base.document()
     return {
         "schema": SCHEMA,
@@ -640,7 +677,7 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
         "statistics": {"cost": fr.cost, "residual_variance": s2, "degrees_of_freedom": dof,
                        "weighted_rms": math.sqrt(s2)},
         "search": {"replays": fr.counter.replays, "jacobians": fr.counter.jacobians, "starts": prob.spec.starts,
-                   "delays": list(prob.delays), "final_evaluations": fr.iterations, "fit_wall_s": round(fr.wall_s, 3)},
+                   "delays": list(prob.delays), "latencies": list(prob.latencies), "final_evaluations": fr.iterations, "fit_wall_s": round(fr.wall_s, 3)},
         "provenance": {
             "spec": prob.spec.model_dump(mode="json"),
             "base": {"name": prob.base.name, "sha256": _sha(base_doc), "document": base_doc},
@@ -720,16 +757,17 @@ class ReplayOutcome:
 
 def replay_key(sc: Scenario, substeps: int = 2, n_dir: int = 0) -> ReplayKey:
     """The replay structure of a scenario (its delay is a shift of the commands)."""
-    st = dataclasses.replace(PlantStructure.of(sc), delay_samples=0)
-    return ReplayKey(st, sc.sample_time_s, substeps, st.n_parameters, n_dir)
+    st, lag = replay_structure(sc)
+    return ReplayKey(st, sc.sample_time_s, substeps, len(replay_parameters(sc)), n_dir, lag)
 
 
 def replay_recording(sc: Scenario, run: Recording, substeps: int = 2) -> ReplayOutcome:
-    """The scenario's truth plant driven by the run's commands (with the scenario's delay)."""
+    """The scenario's truth plant driven by the run's commands (with the scenario's delay), seen
+    through its sensors' lag and latency."""
     from tuner.replay import evaluate
 
-    task = ReplayTask(replay_key(sc, substeps), np.array(plant_parameters(sc)), None, run.command_m3_per_s,
-                      sc.control_delay_samples)
+    task = ReplayTask(replay_key(sc, substeps), np.array(replay_parameters(sc)), None, run.command_m3_per_s,
+                      sc.control_delay_samples, sc.sensors.encoder_latency_samples)
     Y, _ = evaluate(task)
     m = signal_rmse(run, Y)
     m["angle_max_abs_deg"] = float(np.max(np.abs(Y[0] - run.angle_deg)))

@@ -5,7 +5,13 @@ and the load pressure [MPa] at every sample, with exact forward sensitivities.
 The plant is the one definition in `models.plant` (valve command, RK4 interval, loads, initial
 state); this module only wraps it into an open-loop sample step, without a controller:
 
-    step(x[4], col = (t_k [s], u_k [m^3/s]), p[np]) -> (x_{k+1}, y_k = (phi_k [deg], PL_k [MPa]))
+    step(x[nx], col = (t_k [s], u_k [m^3/s]), p[np]) -> (x_{k+1}, y_k = (phi_k [deg], PL_k [MPa]))
+
+`x` is the plant state (`PlantStructure.n_states`: 4, or 5 with a second-order spool), then the
+lagged pressure `pf_{k-1}` [MPa] when the key's `pressure_lag` is on (spec section 14: the
+replayed pressure goes through the transducer's lag before it is compared); `p` is the plant
+vector, then the lag `tp` [s] (`replay_parameters`). The encoder latency, like the delay, is a
+shift: the replayed angle of sample `max(k - n, 0)` is compared with row k (`evaluate`).
 
 compiled as a chunk of `CHUNK` samples (`mapaccum`) that is called along the run, so one compiled
 library serves runs of any length. The sensitivity chunk carries `S = dx/dtheta` (4 x nd) along
@@ -18,6 +24,7 @@ interval starting at sample k + n; zeros before), so it is searched, not differe
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import threading
 from collections.abc import Callable, Sequence
@@ -32,16 +39,18 @@ from models.plant import (
     PlantStructure,
     initial_state,
     load_at,
+    plant_parameters,
     rk4_interval,
     stage_times,
     unpack,
     valve_input,
 )
+from models.scenario import Scenario
+from models.sensors import pressure_lag
 from tuner.compile import NativeFunction, compile_library
 
 CHUNK = 500  # samples per compiled call
 THREADS = 2  # runs replayed in parallel (the compiled code runs without the GIL)
-NX = 4  # xp [m], vp [m/s], PL [Pa], xv [-]
 OUTPUTS = ("phi_deg", "load_pressure_mpa")
 
 
@@ -52,42 +61,65 @@ class ReplayKey:
     plant: PlantStructure  # with delay_samples = 0: the delay is a shift of the commands
     sample_time_s: float
     substeps: int
-    n_params: int  # length of the plant vector p (`models.plant.plant_parameters`)
+    n_params: int  # length of the replay vector p (`replay_parameters`)
     n_dir: int  # sensitivity directions (columns of P); 0: no sensitivity functions
+    pressure_lag: bool = False  # the pressure transducer's lag (spec section 14) is replayed
+
+    @property
+    def n_states(self) -> int:
+        return self.plant.n_states + int(self.pressure_lag)
+
+
+def replay_structure(sc: Scenario) -> tuple[PlantStructure, bool]:
+    """(plant structure without the delay, pressure lag on) of a scenario's replay."""
+    return dataclasses.replace(PlantStructure.of(sc), delay_samples=0), sc.sensors.pressure_lag_s > 0
+
+
+def replay_parameters(sc: Scenario) -> list[float]:
+    """The replay vector: `models.plant.plant_parameters`, then the pressure lag `tp` [s] if on."""
+    return plant_parameters(sc) + ([sc.sensors.pressure_lag_s] if sc.sensors.pressure_lag_s > 0 else [])
 
 
 def _step(key: ReplayKey, x: ca.SX, col: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """One open-loop sample: the command `u_k` through the valve model, RK4 over one sample."""
-    plant_p = ca.vertsplit(p)
+    """One open-loop sample: the command `u_k` through the valve model, RK4 over one sample; the
+    pressure through the transducer lag when it is on."""
+    plant_p = ca.vertsplit(p)[: key.plant.n_parameters]
     P, _ = unpack(plant_p)
     t, u = col[0], col[1]
     ts = key.sample_time_s
     i = valve_input(key.plant, plant_p, u)  # clip to [-1, 1], then the dead band
     f_stage = [load_at(key.plant, plant_p, tm, 0, 0, part="time") for tm in stage_times(t, ts, key.substeps)]
     xs = ca.vertsplit(x)
-    x_next = ca.vertcat(*rk4_interval(key.plant, plant_p, xs, i, ts, key.substeps, f_stage))
-    y = ca.vertcat(xs[0] / P["r"] * (180 / ca.pi), xs[2] / 1e6)
-    return x_next, y
+    npx = key.plant.n_states
+    x_next = rk4_interval(key.plant, plant_p, xs[:npx], i, ts, key.substeps, f_stage)
+    pl_mpa = xs[2] / 1e6
+    if key.pressure_lag:
+        pl_mpa = pressure_lag(xs[npx], pl_mpa, p[key.plant.n_parameters], ts)
+        x_next = [*x_next, pl_mpa]
+    y = ca.vertcat(xs[0] / P["r"] * (180 / ca.pi), pl_mpa)
+    return ca.vertcat(*x_next), y
 
 
 def _functions(key: ReplayKey) -> list[ca.Function]:
     """`init(p) -> x0`, `chunk(x0, cols[2 x CHUNK], p) -> (x_end, Y[2 x CHUNK])` and, with
     directions, `init_s(p, P) -> [x0; vec S0]`, `chunk_s(xs0, cols, p, P) -> (xs_end, Y[2+2nd x CHUNK])`
     (rows: phi, PL, then dphi/dtheta for each direction, then dPL/dtheta)."""
-    x, col, p = ca.SX.sym("x", NX), ca.SX.sym("col", 2), ca.SX.sym("p", key.n_params)
+    nx = key.n_states
+    x, col, p = ca.SX.sym("x", nx), ca.SX.sym("col", 2), ca.SX.sym("p", key.n_params)
     x_next, y = _step(key, x, col, p)
     step = ca.Function("rstep", [x, col, p], [x_next, y])
-    x0 = ca.vertcat(*initial_state(key.plant, ca.vertsplit(p)))
+    x0_plant = initial_state(key.plant, ca.vertsplit(p)[: key.plant.n_parameters])
+    x0 = ca.vertcat(*x0_plant, *([x0_plant[2] / 1e6] if key.pressure_lag else []))  # pf_{-1} = PL_0
     init = ca.Function("replay_init", [p], [ca.densify(x0)], ["p"], ["x0"])
-    fns = [init, _chunked("replay_chunk", step, [NX, key.n_params])]
+    fns = [init, _chunked("replay_chunk", step, [nx, key.n_params])]
     nd = key.n_dir
     if nd:
-        S, Pm = ca.SX.sym("S", NX, nd), ca.SX.sym("P", key.n_params, nd)
+        S, Pm = ca.SX.sym("S", nx, nd), ca.SX.sym("P", key.n_params, nd)
         wrt, seed = ca.vertcat(x, p), ca.vertcat(S, Pm)
         # Forward mode of the same expressions: S_{k+1} = F_x S + F_p P, dy_k = y_x S + y_p P.
         dxn, dy = ca.jtimes(x_next, wrt, seed), ca.jtimes(y, wrt, seed)
         out = ca.cse(ca.densify(ca.vertcat(x_next, ca.vec(dxn), y, ca.vec(dy.T))))
-        nxs = NX * (1 + nd)
+        nxs = nx * (1 + nd)
         xs = ca.vertcat(x, ca.vec(S))
         step_s = ca.Function("rstep_s", [xs, col, p, Pm], [out[:nxs], out[nxs:]])
         dx0 = ca.jtimes(x0, p, Pm)
@@ -177,24 +209,43 @@ def delayed(cmd: NDArray[np.float64], delay_samples: int) -> NDArray[np.float64]
     return np.concatenate([np.zeros(delay_samples), cmd[:-delay_samples]])
 
 
+def late(x: NDArray[np.float64], latency_samples: int) -> NDArray[np.float64]:
+    """A signal read `n` samples late along its last axis: sample `max(k - n, 0)` at k (spec
+    section 14's encoder latency)."""
+    if latency_samples <= 0:
+        return x
+    idx = np.maximum(np.arange(x.shape[-1]) - latency_samples, 0)
+    return x[..., idx]
+
+
 @dataclass(frozen=True)
 class ReplayTask:
-    """One replay to evaluate: plant vector, directions (None: signals only), commands, delay."""
+    """One replay to evaluate: replay vector, directions (None: signals only), commands, delay,
+    encoder latency."""
 
     key: ReplayKey
     p: NDArray[np.float64]
     P: NDArray[np.float64] | None
     command_m3_per_s: NDArray[np.float64]
     delay_samples: int
+    latency_samples: int = 0
 
 
 def evaluate(task: ReplayTask) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
     """(Y, dY or None) of one task: the one place a replay is evaluated (a seam for executors)."""
     r = replayer(task.key)
     cmd = delayed(task.command_m3_per_s, task.delay_samples)
+    n = task.latency_samples
     if task.P is None:
-        return r.replay(task.p, cmd), None
-    return r.sensitivities(task.p, task.P, cmd)
+        Y = r.replay(task.p, cmd)
+        if n:
+            Y = np.vstack([late(Y[0], n), Y[1]])
+        return Y, None
+    Y, dY = r.sensitivities(task.p, task.P, cmd)
+    if n:
+        Y = np.vstack([late(Y[0], n), Y[1]])
+        dY = np.stack([late(dY[0], n), dY[1]])
+    return Y, dY
 
 
 _POOL = ThreadPoolExecutor(THREADS, thread_name_prefix="replay")

@@ -55,7 +55,7 @@ def test_exact_replay_jacobian_agrees_with_central_differences() -> None:
     })
     prob = prepare_problem(spec, _short_runs())
     theta = np.array([0.75, 300.0, 0.012, 8500.0])
-    res = Residuals(prob, prob.runs, 2, Counter())
+    res = Residuals(prob, prob.runs, (2, 0), Counter())
     _, J = res.jacobian_theta(theta, np.ones(4))
     for j, prm in enumerate(prob.params):
         h = 1e-6 * (prm.high - prm.low)

@@ -1,0 +1,93 @@
+"""Acceptance (issue 17, criterion 3): calibration with the spec section-14 paths on runs made
+inside the model family finds the spool's frequency and damping, the pressure lag and the encoder
+latency, and its holdout replays at the encoder floor. (Its wall time is in `bench.calibration`.)"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+from models.scenario import load_scenario, preset
+from tuner.calibrate import replay_recording, run_calibration
+from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
+from tuner.recordings import parse_recording, record_run
+
+
+def truth() -> dict[str, Any]:
+    doc = preset("rig-30m").document()
+    doc["name"] = "truth-14"
+    doc["truth_factors"]["bulk_modulus"] = 0.7
+    doc["friction"]["coulomb_n"] = 350.0
+    doc["valve"].update({"natural_frequency_hz": 80.0, "damping_ratio": 0.6})
+    doc["sensors"].update({"pressure_lag_s": 0.0008, "encoder_latency_samples": 1})
+    doc["control_delay_samples"] = 2
+    return doc
+
+
+HOLDOUT_GAINS = {"k1": 320.0, "k2": 200.0, "k3": 120.0, "c1": 60.0, "c2": 90.0, "tau2": 0.0, "tau3": 0.0,
+                 "tau4": 0.0, "b": 650.0}
+RUNS = {"a.csv": ((95, 6), PAPER_EXPERIMENT_GAINS, 1), "b.csv": ((70, 4), PAPER_EXPERIMENT_GAINS, 2),
+        "c.csv": ((85, 5), PAPER_SIMULATION_GAINS, 3), "h.csv": ((60, 3), HOLDOUT_GAINS, 4)}
+
+
+def logged(name: str) -> str:
+    (target, move), gains, seed = RUNS[name]
+    doc = json.loads(json.dumps(truth()))
+    doc["reference"] = {"kind": "quintic", "start_deg": 0, "target_deg": target, "move_time_s": move}
+    doc["sensors"]["noise_seed"] = seed
+    return record_run(doc, gains)
+
+
+@pytest.fixture(scope="module")
+def texts() -> dict[str, str]:
+    return {n: logged(n) for n in RUNS}
+
+
+SPEC: dict[str, Any] = {
+    "base": "rig-30m", "runs": ["a.csv", "b.csv", "c.csv"], "holdout": ["h.csv"],
+    "parameters": {
+        "truth_factors.bulk_modulus": {"low": 0.4, "high": 2.0},
+        "friction.coulomb_n": {"low": 0, "high": 600},
+        "valve.natural_frequency_hz": {"low": 20, "high": 400, "log": True},
+        "valve.damping_ratio": {"low": 0.2, "high": 1.5},
+        "sensors.pressure_lag_s": {"low": 0, "high": 0.005},
+        "sensors.encoder_latency_samples": {"low": 0, "high": 2},
+        "control_delay_samples": {"low": 1, "high": 3},
+    },
+    "starts": 2,
+}
+
+
+def test_replay_applies_the_sensor_models(texts: dict[str, str]) -> None:
+    """The true scenario replays its own log at the encoder's quantisation floor (q/sqrt(12)),
+    and only with the latency and the lag applied."""
+    sc = load_scenario(truth())
+    run = parse_recording(texts["a.csv"], "a.csv", sc.sample_time_s)
+    m = replay_recording(sc, run).metrics
+    assert m["angle_rmse_deg"] < 0.0027 / np.sqrt(12) * 1.05
+    assert m["load_pressure_rmse_mpa"] < 0.0105  # the noise, 0.01 MPa
+    doc = truth()
+    doc["sensors"]["encoder_latency_samples"] = 0
+    assert replay_recording(load_scenario(doc), run).metrics["angle_rmse_deg"] > 2 * m["angle_rmse_deg"]
+    doc = truth()
+    doc["sensors"]["pressure_lag_s"] = 0.0
+    assert replay_recording(load_scenario(doc), run).metrics["load_pressure_rmse_mpa"] > 1.5 * m["load_pressure_rmse_mpa"]
+
+
+def test_calibration_finds_the_servo_and_sensor_dynamics(texts: dict[str, str]) -> None:
+    out = run_calibration(SPEC, texts)
+    p = out["parameters"]
+    assert p["valve.natural_frequency_hz"]["estimate"] == pytest.approx(80.0, rel=0.05)
+    assert p["valve.damping_ratio"]["estimate"] == pytest.approx(0.6, rel=0.10)
+    assert p["sensors.pressure_lag_s"]["estimate"] == pytest.approx(0.0008, rel=0.10)
+    assert p["sensors.encoder_latency_samples"]["estimate"] == 1
+    assert p["control_delay_samples"]["estimate"] == 2
+    assert set(p["sensors.encoder_latency_samples"]["searched"]) == {"0", "1", "2"}
+    assert out["holdout"]["h.csv"]["angle_rmse_deg"] <= 0.002
+    # The fitted scenario has the second-order spool the base did not have.
+    fitted = load_scenario(out["scenario"])
+    assert fitted.valve.second_order and not preset("rig-30m").valve.second_order
+    assert fitted.sensors.encoder_latency_samples == 1
