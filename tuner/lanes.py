@@ -335,12 +335,12 @@ class LaneModel:
         self.n = key.n_samples + 1
 
     def group(self, g: Sequence[NDArray[np.float64]], inputs: Sequence[Inputs], out: NDArray[np.float64]) -> int:
-        """At most `LANES` rollouts: lane l is (g[l], inputs[l]) (g contiguous float64); their
+        """At most `LANES` rollouts: lane l is (g[l], inputs[l]); their
         summaries into the rows of `out` (len(g) x len(SUMMARY), C order). Returns the samples
         run (fewer than N+1 when every lane diverged)."""
         m = len(g)
         assert 0 < m <= LANES and len(inputs) == m
-        keep = list(g)
+        keep = [np.ascontiguousarray(x, dtype=np.float64) for x in g]
         gp, pp, cp, lp, op = _PTRS(), _PTRS(), _PTRS(), _PTRS(), _PTRS()
         scratch = np.empty((LANES, len(SUMMARY)))
         for lane in range(LANES):
@@ -378,7 +378,7 @@ def lane_summaries(items: Sequence[tuple[LaneModel, NDArray[np.float64], Inputs]
     def run() -> None:
         for a, z in todo:
             part = items[a:z]
-            part[0][0].group([np.ascontiguousarray(g, dtype=np.float64) for _, g, _ in part], [i for _, _, i in part], out[a:z])
+            part[0][0].group([g for _, g, _ in part], [i for _, _, i in part], out[a:z])
 
     n_threads = max(1, min(threads, 2, len(groups)))
     if n_threads == 1:
