@@ -145,11 +145,12 @@ def run_example(spec: str, simd: bool, out: Path) -> dict[str, float | int | boo
     env = dict(os.environ, TUNER_SIMD="1" if simd else "0")
     exe = Path(sys.executable).with_name("tuner")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "tuner.cli"]
+    out.unlink(missing_ok=True)
     t0 = time.perf_counter()
     proc = subprocess.run([*cmd, "tune", spec, "-o", str(out)], capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
-    if proc.returncode not in (0, 1):
-        raise SystemExit(f"tuner tune {spec} failed ({proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}")
+    if proc.returncode not in (0, 1) or not out.exists():  # 1: no feasible gain set (written)
+        raise SystemExit(f"tuner tune {spec} failed ({proc.returncode}): {proc.stderr.strip().splitlines()[-3:]}")
     doc = json.loads(out.read_text())
     val = doc.get("validation") or {}
     return {
