@@ -38,7 +38,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -140,7 +140,7 @@ def simd_rows(batch: int, rounds: int) -> None:
         print(f"{'  rmse_deg, SIMD against scalar, worst over the batch':<52} {worst:>21.1e} relative")
 
 
-def run_example(spec: str, simd: bool, out: Path) -> dict[str, float | int | bool | None]:
+def run_example(spec: str, simd: bool, out: Path) -> dict[str, Any]:
     """One fresh `tuner tune SPEC` process with SIMD on or off: its wall and what it found."""
     env = dict(os.environ, TUNER_SIMD="1" if simd else "0")
     exe = Path(sys.executable).with_name("tuner")
@@ -156,7 +156,37 @@ def run_example(spec: str, simd: bool, out: Path) -> dict[str, float | int | boo
     return {
         "wall_s": wall, "simulations": doc["search"]["simulations"], "rmse_deg": doc["objective"]["value_rmse_deg"],
         "feasible": doc["objective"]["feasible"], "validation": val.get("hard_constraints_met_fraction"),
+        "gains": doc["gains"],
     }
+
+
+def optimum_differences(spec_path: str, gains: dict[str, float]) -> dict[str, float]:
+    """The tuned gains of a job on its tuning and validation scenarios, SIMD against scalar:
+    the worst relative difference of rmse_deg, of the other continuous metrics, the number of
+    runs whose t_in_place moved, and of (run, hard constraint) verdicts that differ."""
+    from models.yaml_numbers import load_yaml
+    from tuner.jobspec import parse_job
+    from tuner.objective import scenario_violations
+    from tuner.tune import tuning_scenarios, validation_scenarios
+
+    spec = parse_job(load_yaml(Path(spec_path).read_text()))
+    g = gain_vector(spec.controller, parse_gains(spec.controller, gains))[:, None]
+    out = {"runs": 0.0, "rmse_deg": 0.0, "other": 0.0, "t_in_place_moved": 0.0, "verdicts_differ": 0.0}
+    for sc in tuning_scenarios(spec) + validation_scenarios(spec):
+        p = prepare(sc, spec.controller, spec.substeps or DEFAULT_SUBSTEPS)
+        a, b = (p.metrics(p.model.summaries(g, p.inputs, simd=simd)[:, 0]) for simd in (True, False))
+        out["runs"] += 1
+        if a["diverged"] or b["diverged"]:
+            out["verdicts_differ"] += a["diverged"] != b["diverged"]
+            continue
+        for k in ("rmse_deg", "max_deg", "final_err_deg", "max_abs_err_deg", "u_tv", "sat_frac"):
+            d = abs(a[k] - b[k]) / max(abs(b[k]), 1e-300)
+            key = "rmse_deg" if k == "rmse_deg" else "other"
+            out[key] = max(out[key], d)
+        out["t_in_place_moved"] += a["t_in_place_s"] != b["t_in_place_s"]
+        va, vb = (scenario_violations(sc, m, spec.constraints) for m in (a, b))
+        out["verdicts_differ"] += sum((va[k] > 0) != (vb[k] > 0) for k in vb)
+    return out
 
 
 def example_rows(rounds: int) -> None:
@@ -167,19 +197,22 @@ def example_rows(rounds: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for spec in EXAMPLES:
             out = Path(tmp, "gainset.json")
-            runs: dict[bool, list[dict[str, float | int | bool | None]]] = {False: [], True: []}
+            runs: dict[bool, list[dict[str, Any]]] = {False: [], True: []}
             for _ in range(rounds):
                 for simd in (False, True):
                     runs[simd].append(run_example(spec, simd, out))
             for simd in (False, True):
                 r = runs[simd][-1]
-                wall = statistics.median(float(x["wall_s"]) for x in runs[simd])  # type: ignore[arg-type]
-                ratio = statistics.median(float(a["wall_s"]) / float(b["wall_s"])  # type: ignore[arg-type]
-                                          for a, b in zip(runs[False], runs[True], strict=True))
+                wall = statistics.median(float(x["wall_s"]) for x in runs[simd])
+                ratio = statistics.median(float(a["wall_s"]) / float(b["wall_s"]) for a, b in zip(runs[False], runs[True], strict=True))
                 note = f"scalar/SIMD {ratio:.2f}x" if simd else ""
                 rmse = r["rmse_deg"]
                 print(f"{spec:<22} {'SIMD' if simd else 'scalar':<7} {wall:>7.1f}s {r['simulations']:>7} "
                       f"{rmse if rmse is None else f'{rmse:.6f}':>10} {r['feasible']!s:>8} {r['validation']!s:>7}  {note}")
+            d = optimum_differences(spec, dict(runs[True][-1]["gains"]))
+            print(f"  the SIMD run's gains on its {d['runs']:.0f} tuning and validation scenarios, SIMD against scalar: "
+                  f"rmse_deg {d['rmse_deg']:.1e}, other metrics {d['other']:.1e} relative at worst; "
+                  f"t_in_place moved in {d['t_in_place_moved']:.0f}, constraint verdicts differ in {d['verdicts_differ']:.0f}")
 
 
 def main() -> None:
@@ -191,7 +224,13 @@ def main() -> None:
     ap.add_argument("--example-rounds", type=int, default=1, help="rounds of the example commands")
     ap.add_argument("--simd-only", action="store_true", help="only the SIMD rows")
     ap.add_argument("--no-examples", action="store_true", help="leave out the example commands")
+    ap.add_argument("--optimum", nargs=2, metavar=("SPEC", "GAINSET"),
+                    help="only: a gain set's metrics on its job's scenarios, SIMD against scalar")
     args = ap.parse_args()
+    if args.optimum:
+        spec, gainset = args.optimum
+        print(optimum_differences(spec, json.loads(Path(gainset).read_text())["gains"]))
+        return
     if args.simd_only:
         simd_rows(args.batch, args.simd_rounds)
         if not args.no_examples:
