@@ -140,6 +140,30 @@ def simd_rows(batch: int, rounds: int) -> None:
         print(f"{'  rmse_deg, SIMD against scalar, worst over the batch':<52} {worst:>21.1e} relative")
 
 
+def agreement_rows(batch: int) -> None:
+    """Per preset, the worst relative difference of each metric, SIMD lane against the scalar
+    rollout of the same gains, over the batch (the paper's experimental gains scaled by up to
+    +-8 %, and the simulation gains)."""
+    names = ("rmse_deg", "max_deg", "final_err_deg", "max_abs_err_deg", "u_tv", "t_in_place_s")
+    g = gain_vector("absmc", parse_gains("absmc", tuner.PAPER_EXPERIMENT_GAINS))
+    cols = [g * (1 + 0.01 * (k % 16 - 8)) for k in range(batch - 1)]
+    G = np.column_stack([*cols, gain_vector("absmc", parse_gains("absmc", tuner.PAPER_SIMULATION_GAINS))])
+    print(f"\nmetrics, SIMD lane against scalar rollout, worst relative difference over {batch} gain sets")
+    print(f"{'preset':<14}" + "".join(f"{n:>16}" for n in names))
+    for name in ("paper-ideal", "paper-30m", "paper-50m", "rig-30m"):
+        p = prepare(preset(name), "absmc")
+        if p.model.lanes() is None:
+            continue
+        A, B = (p.model.summaries(G, p.inputs, simd=simd) for simd in (True, False))
+        worst = dict.fromkeys(names, 0.0)
+        for j in range(batch):
+            a, b = p.metrics(A[:, j]), p.metrics(B[:, j])
+            for n in names:
+                if a[n] is not None and b[n] is not None and a[n] != b[n]:
+                    worst[n] = max(worst[n], abs(a[n] - b[n]) / max(abs(b[n]), 1e-300))
+        print(f"{name:<14}" + "".join(f"{worst[n]:>16.1e}" for n in names))
+
+
 def run_example(spec: str, simd: bool, out: Path) -> dict[str, Any]:
     """One fresh `tuner tune SPEC` process with SIMD on or off: its wall and what it found."""
     env = dict(os.environ, TUNER_SIMD="1" if simd else "0")
@@ -233,6 +257,7 @@ def main() -> None:
         return
     if args.simd_only:
         simd_rows(args.batch, args.simd_rounds)
+        agreement_rows(args.batch)
         if not args.no_examples:
             example_rows(args.example_rounds)
         return
@@ -317,6 +342,7 @@ def main() -> None:
         print(f"{name:<52} {t * 1e3:>9.3f} ms  {err}  {note}")
     print()
     simd_rows(args.batch, args.simd_rounds)
+    agreement_rows(args.batch)
     if not args.no_examples:
         example_rows(args.example_rounds)
 
