@@ -18,7 +18,8 @@ the only C not generated; it holds no arithmetic of the law. No allocation, no m
 only `<math.h>`.
 
 The test vectors are a closed-loop simulation logged in the recorded-run format (spec section 13,
-`tuner.recordings.record_run`): per sample, what the controller read and what it commanded.
+as `tuner.recordings.record_run` logs one, at the gain set's RK4 substeps): per sample, what the
+controller read and what it commanded.
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ from models.plant import (
     valve_input,
 )
 from models.scenario import Scenario, first_error, load_scenario, scenario_from_document
-from models.sensors import SensorStructure, measure, sensor_parameters
+from models.sensors import SensorStructure, initial_sensor_state, measure, sensor_parameters
 from tuner.gains import parse_gains
 
 SCHEMA = "export/v1"
@@ -524,7 +525,9 @@ class ExportResult:
 
 def export(gainset: Any, out_dir: str | Path, scenario: str | None = None, label: str = "gainset") -> ExportResult:
     """Write the C controller of a gain set, its test vectors and the replay harness to `out_dir`."""
-    from tuner.recordings import record_run
+    from tuner.recordings import format_recording
+    from tuner.rollout import DEFAULT_SUBSTEPS
+    from tuner.simulate import simulate
 
     gs = read_gainset(gainset, label)
     controller = gs.controller
@@ -534,7 +537,10 @@ def export(gainset: Any, out_dir: str | Path, scenario: str | None = None, label
     digest = hashlib.sha256(json.dumps(gainset, sort_keys=True).encode()).hexdigest()
     provenance = f"gain set sha256 {digest[:16]}, scenario {sc.name}"
     src = c_sources(controller, gains, config, sc.sample_time_s, provenance)
-    vectors = record_run(sc, gains, controller)
+    substeps = int(gs.integration.get("substeps") or DEFAULT_SUBSTEPS)
+    run = simulate(sc, gains, controller, substeps=substeps)  # logged as record_run logs a run
+    angle_deg = np.asarray(run.signals["x1m"]) / sc.kinematics.lever_arm_m * (180 / np.pi)
+    vectors = format_recording(run.t, np.asarray(run.signals["u"]), angle_deg, np.asarray(run.signals["x3m"]))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = {"header": f"{controller}_controller.h", "source": f"{controller}_controller.c",
@@ -546,7 +552,7 @@ def export(gainset: Any, out_dir: str | Path, scenario: str | None = None, label
         "schema": SCHEMA, "controller": controller, "files": files, "tolerance_relative": TOLERANCE,
         "check_flags": list(CHECK_FLAGS), "gains": gains, "gain_units": GAIN_UNITS[controller],
         "config": config, "scenario": sc.document(), "gainset_sha256": digest,
-        "gainset_metrics": gs.metrics.get(sc.name), "substeps": gs.integration.get("substeps"),
+        "gainset_metrics": gs.metrics.get(sc.name), "substeps": substeps,
     }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return ExportResult(out, files, vectors.count("\n") - 1, sc.name)
@@ -665,54 +671,56 @@ class _Step:
         return float(self.out.flow_m3_per_s)
 
 
-def _plant_functions(sc: Scenario, substeps: int) -> tuple[ca.Function, ca.Function, int]:
+def _plant_functions(sc: Scenario, substeps: int) -> tuple[ca.Function, ca.Function, list[float]]:
     """The plant half of `tuner.steps.build_step` for the closed loop with an outside controller:
-    `read(X, noise, p) -> (x1m [m], x3m [MPa], phi [deg], xp [m])` and
-    `advance(X, u, f_stage, p) -> X_next` (valve, delay, RK4), `X` = plant state + delay register."""
+    `read(X, S, noise, p) -> ((x1m [m], x3m [MPa], phi [deg], xp [m]), S_next)` (the sensors,
+    `S` their state: lagged pressure, latency register) and `advance(X, u, f_stage, p) -> X_next`
+    (valve, delay, RK4), `X` = plant state + delay register; and `X0, S0` flattened."""
     st = PlantStructure.of(sc)
     p = ca.SX.sym("p", len(plant_parameters(sc)))
     plant_p = ca.vertsplit(p)
-    x0 = initial_state(st, plant_p)
-    nx = len(x0)
+    nx = len(initial_state(st, plant_p))
     X = ca.SX.sym("X", nx + st.delay_samples)
     xs = ca.vertsplit(X)
     plant_x, register = xs[:nx], xs[nx:]
     ss = SensorStructure.of(sc)
-    q_deg, _ = sensor_parameters(sc)
+    sens = tuple(sensor_parameters(sc))
     ts = sc.sample_time_s
     r = sc.kinematics.lever_arm_m
+    S = ca.SX.sym("S", ss.n_states)
     noise = ca.SX.sym("noise")
-    reading = measure(ss, (q_deg, 1.0), r, ts, plant_x[0], plant_x[1], plant_x[2], noise, 0, 0)
-    x1m, x3m = reading[0], reading[2]
-    read = ca.Function("read", [X, noise, p], [ca.vertcat(x1m, x3m, plant_x[0] / r * (180 / ca.pi), plant_x[0])])
+    x1m, _, x3m, s_next = measure(ss, sens, r, ts, plant_x[0], plant_x[1], plant_x[2], noise, 0, 0, ca.vertsplit(S))
+    read = ca.Function("read", [X, S, noise, p], [ca.vertcat(x1m, x3m, plant_x[0] / r * (180 / ca.pi), plant_x[0]),
+                                                   ca.vertcat(*s_next)])
     u = ca.SX.sym("u")
     f_stage = ca.SX.sym("f", 2 * substeps + 1)
     i_drive, register_next = delay_shift(register, valve_input(st, plant_p, u))
     x_next = rk4_interval(st, plant_p, plant_x, i_drive, ts, substeps, ca.vertsplit(f_stage))
     advance = ca.Function("advance", [X, u, f_stage, p], [ca.vertcat(*x_next, *register_next)])
-    return read, advance, nx + st.delay_samples
+    p_num = plant_parameters(sc)
+    x0 = initial_state(st, p_num)
+    s0 = initial_sensor_state(ss, sens, r, x0[0], x0[2])
+    start = [float(v) for v in ca.vertsplit(ca.DM(ca.vertcat(*x0, *[0] * st.delay_samples, *s0)))]
+    return read, advance, start
 
 
 def closed_loop(directory: str | Path, scenario: Any = None, substeps: int | None = None) -> dict[str, Any]:
     """The section-9 metrics of the exported C step (compiled from `directory`) in closed loop with
     the project's plant on `scenario` (its valve, delay, RK4 interval, loads and sensors; default:
-    the export's scenario, at the gain set's RK4 substeps).
-    Sensor models beyond the encoder step and the pressure noise (section 14) are refused."""
+    the export's scenario, at the gain set's RK4 substeps)."""
     from tuner.rollout import DEFAULT_SUBSTEPS, input_columns, model_key, parameter_vector
 
     d = Path(directory)
     m = read_manifest(d)
     extra = dict(m.model_extra or {})
     sc = load_scenario(extra["scenario"] if scenario is None else scenario)
-    if getattr(sc.sensors, "pressure_lag_s", 0) or getattr(sc.sensors, "encoder_latency_samples", 0):
-        raise InvalidInput("sensors", "the closed-loop check does not model the pressure lag or encoder latency")
     substeps = substeps or extra.get("substeps") or DEFAULT_SUBSTEPS
     key = model_key(sc, m.controller, substeps)
     cols = input_columns(sc, key, parameter_vector(sc))  # t, x1d (4 rows), noise, stage loads
     p = np.array(plant_parameters(sc))
-    read, advance, _ = _plant_functions(sc, substeps)
-    X = np.array(ca.vertcat(*initial_state(PlantStructure.of(sc), list(p)), *[0] * PlantStructure.of(sc).delay_samples),
-                 dtype=float).ravel()
+    read, advance, start = _plant_functions(sc, substeps)
+    nxr = read.nnz_in(0)
+    X, S = np.array(start[:nxr]), np.array(start[nxr:])
     r = sc.kinematics.lever_arm_m
     lo, hi = sc.limits.in_place_low_deg, sc.limits.in_place_high_deg
     acc_sym = ca.SX.sym("acc", len(summary_start()))
@@ -728,7 +736,9 @@ def closed_loop(directory: str | Path, scenario: Any = None, substeps: int | Non
         acc = ca.DM(summary_start())
         to_deg = 180 / np.pi / r
         for k in range(sc.n_samples + 1):
-            x1m, x3m, phi, xp = np.array(read(X, cols[5, k], p)).ravel()
+            y, s_next = read(X, S, cols[5, k], p)
+            x1m, x3m, phi, xp = np.array(y).ravel()
+            S = np.array(s_next).ravel()
             u = step(gains, config, k, x1m / r * (180 / np.pi), x3m)
             acc = fold(acc, ca.vertcat(cols[0, k], phi, cols[1, k] * to_deg, u, xp))
             X = np.array(advance(X, u, cols[6:, k], p)).ravel()

@@ -161,3 +161,44 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
 def test_a_scenario_without_a_velocity_filter_is_refused():
     with pytest.raises(ex.InvalidInput, match="sensors.velocity_filter_hz"):
         ex.config_values(load_scenario("paper-ideal"))
+
+
+@needs_gcc
+@pytest.mark.slow
+def test_the_four_controllers_link_into_one_program(gainsets, tmp_path):
+    sources, includes, calls = [], [], []
+    for controller, path in gainsets.items():
+        out = tmp_path / controller
+        ex.export(json.loads(path.read_text()), out)
+        sources.append(str(out / f"{controller}_controller.c"))
+        includes += ["-I", str(out)]
+        calls.append(f"  {{ {controller}_state s; {controller}_init(&s); }}")
+    main_c = tmp_path / "main.c"
+    main_c.write_text("".join(f'#include "{c}_controller.h"\n' for c in gainsets)
+                      + "int main(void) {\n" + "\n".join(calls) + "\n  return 0;\n}\n")
+    exe = tmp_path / "all"
+    subprocess.run([GCC, *ex.CHECK_FLAGS, *includes, str(main_c), *sources, "-o", str(exe), "-lm"], check=True)
+    assert subprocess.run([str(exe)]).returncode == 0  # no symbol of one export clashes with another's
+
+
+@needs_gcc
+@pytest.mark.slow
+def test_a_rig_with_servo_and_sensor_dynamics_exports_and_closes_the_loop(gainsets, tmp_path):
+    """The second-order spool, the transducer lag and the encoder latency are the plant's and the
+    sensors': the exported controller is the same law, fed what the lagged sensors read."""
+    from tuner.simulate import simulate
+
+    doc = load_scenario("rig-30m").document() | {"name": "rig-30m-servo"}
+    doc["valve"] = doc["valve"] | {"natural_frequency_hz": 80.0, "damping_ratio": 0.7}
+    doc["sensors"] = doc["sensors"] | {"pressure_lag_s": 0.002, "encoder_latency_samples": 1}
+    scenario = tmp_path / "servo.json"
+    scenario.write_text(json.dumps(doc))
+    gainset = json.loads(gainsets["smc_dob"].read_text())
+    out = tmp_path / "c"
+    assert main(["export", str(gainsets["smc_dob"]), "-o", str(out), "--scenario", str(scenario)]) == 0
+    result = ex.check(out)
+    assert result.passed and result.samples == 8001 and result.relative_difference <= 1e-9
+    metrics = ex.closed_loop(out)
+    want = simulate(doc, gainset["gains"], "smc_dob", substeps=gainset["integration"]["substeps"]).metrics
+    assert metrics["rmse_deg"] == pytest.approx(want["rmse_deg"], rel=1e-6)
+    assert metrics["u_tv"] == pytest.approx(want["u_tv"], rel=1e-6)
