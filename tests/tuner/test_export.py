@@ -126,8 +126,9 @@ def test_check_fails_when_a_command_is_off_and_when_the_c_does_not_compile(gains
     ex.export(json.loads(gainsets["pi"].read_text()), out)
     vectors = out / "vectors.csv"
     rows = vectors.read_text().splitlines()
+    peak = max(abs(float(r.split(",")[1])) for r in rows[1:])
     t, u, angle, p = rows[4000].split(",")
-    rows[4000] = ",".join([t, repr(float(u) * (1 + 1e-6) + 1e-12), angle, p])
+    rows[4000] = ",".join([t, repr(float(u) + 1e-8 * peak), angle, p])  # 1e-8 of the peak: 10x the tolerance
     vectors.write_text("\n".join(rows) + "\n")
     capsys.readouterr()
     assert main(["export", "--check", str(out)]) == 1
