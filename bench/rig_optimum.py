@@ -211,6 +211,24 @@ def optimise(name: str, *, cma_evals: int, nm_evals: int, cma_substeps: int, nm_
     }
 
 
+def table(directory: Path) -> str:
+    """A markdown table of the stored optima against the paper's experimental gains."""
+    lines = ["| rig | kind | paper's gains rmse / max [deg], u_tv, broken | optimum rmse / max [deg] | optimum u_tv | "
+             "ratio | evaluations | wall [s] |", "|---|---|---|---|---|---|---|---|"]
+    for name in RIGS:
+        path = directory / f"{name}.json"
+        if not path.exists():
+            lines.append(f"| {name} | {RIGS[name].kind} | (not computed) | | | | | |")
+            continue
+        d = json.loads(path.read_text())
+        m, p = d["metrics"], d["paper_experimental"]["metrics"]
+        broken = ", ".join(k for k, ok in p["constraints"].items() if not ok) or "none"
+        lines.append(f"| {name} | {d['kind']} | {p['rmse_deg']:.4f} / {p['max_deg']:.3f}, {p['u_tv']:.3f}, {broken} | "
+                     f"{m['rmse_deg']:.4f} / {m['max_deg']:.3f} | {m['u_tv']:.3f} | "
+                     f"{p['rmse_deg'] / m['rmse_deg']:.1f}x | {d['evaluations']} | {d['wall_time_s']:.0f} |")
+    return "\n".join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rig", action="append", choices=list(RIGS), help="a rig (repeatable; default: all)")
@@ -222,7 +240,11 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="CMA-ES seed")
     ap.add_argument("--sigma", type=float, default=0.12, help="CMA-ES step (in the [0, 1] scaled space)")
     ap.add_argument("--out", type=Path, default=RIGS_DIR, help="where to store <rig>.json (default tests/rigs)")
+    ap.add_argument("--table", action="store_true", help="print the stored optima as a table, compute nothing")
     args = ap.parse_args()
+    if args.table:
+        print(table(args.out))
+        return 0
     names = args.rig or [*IN_FAMILY, *OUTSIDE, *UNSEEN]
     args.out.mkdir(parents=True, exist_ok=True)
     failures = 0
