@@ -65,7 +65,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-LANES = int(os.environ.get("TUNER_LANES", "4"))  # rollouts per group (AVX2: 4 doubles per vector)
+# Rollouts per group: 4, one AVX2 vector of doubles (`TUNER_LANES=8`: two vectors per step
+# instruction stream; measured no faster, the step's spills double).
+LANES = 8 if os.environ.get("TUNER_LANES") == "8" else 4
 CHECK_EVERY = 64  # samples between the divergence checks of the lanes
 LANE_FLAGS = ("-fopenmp-simd", "-fno-trapping-math")
 MVEC = "libmvec.so.1"
@@ -230,7 +232,7 @@ __attribute__((noinline)) static void finish_one(const double* Xa, double* s) {{
 
 static inline void step_lanes(const double* restrict X, const double* restrict C, const double* restrict D,
                               double* restrict Y) {{
-#pragma omp simd {simdlen}
+#pragma omp simd
   for (long l = 0; l < L; ++l) {{
 {step}
   }}
@@ -314,7 +316,6 @@ def lane_source(key: ModelKey, lanes: int = LANES) -> str:
     return head + _DRIVER.format(
         lanes=lanes, ng=setup.size1_in(0), np=setup.size1_in(1), nxa=step.size1_in(0), nd=step.size1_in(2),
         ncol=step.size1_in(1), ns=finish.size1_out(0), ichk=ichk, check=CHECK_EVERY,
-        simdlen=os.environ.get("TUNER_SIMDLEN", ""),
         noise_row=NOISE_ROW,
         setup=body(setup_c, "  "), finish=body(finish_c, "  "), step=body(step_c, "    "),
     )
