@@ -213,25 +213,39 @@ def optimum_differences(spec_path: str, gains: dict[str, float]) -> dict[str, fl
     return out
 
 
-def example_rows(rounds: int) -> None:
-    """The example jobs' commands, scalar then SIMD in each round (a fresh process each; the
-    compile cache warmed by a first unmeasured pair)."""
-    print(f"\nwhole `tuner tune` commands, scalar (TUNER_SIMD=0) and SIMD one after the other, {rounds} round(s)")
+def example_rows(rounds: int, wall_cap: bool = True, keep: Path | None = None) -> None:
+    """The example jobs' commands, scalar then SIMD in each round (a fresh process each).
+    `wall_cap=False`: the jobs with their `budget.max_wall_s` raised to an hour, so that both
+    modes run the whole simulation budget (on a loaded machine the scalar run otherwise stops at
+    the wall cap with fewer simulations). `keep`: a directory for the gain sets."""
+    from models.yaml_numbers import dump_yaml, load_yaml
+
+    cap = "" if wall_cap else " (budget.max_wall_s raised to 3600 s)"
+    print(f"\nwhole `tuner tune` commands{cap}, scalar (TUNER_SIMD=0) and SIMD one after the other, {rounds} round(s)")
     print(f"{'job':<22} {'mode':<7} {'wall':>8} {'sims':>7} {'rmse_deg':>10} {'feasible':>8} {'valid.':>7}  ratio")
     with tempfile.TemporaryDirectory() as tmp:
-        for spec in EXAMPLES:
+        for example in EXAMPLES:
+            spec = example
+            if not wall_cap:
+                doc = load_yaml(Path(example).read_text())
+                doc["budget"] = {**doc.get("budget", {}), "max_wall_s": 3600}
+                spec = str(Path(tmp, Path(example).name))
+                Path(spec).write_text(dump_yaml(doc))
             out = Path(tmp, "gainset.json")
             runs: dict[bool, list[dict[str, Any]]] = {False: [], True: []}
             for _ in range(rounds):
                 for simd in (False, True):
                     runs[simd].append(run_example(spec, simd, out))
+                    if keep is not None:
+                        keep.mkdir(parents=True, exist_ok=True)
+                        (keep / f"{Path(example).stem}-{'simd' if simd else 'scalar'}.json").write_text(out.read_text())
             for simd in (False, True):
                 r = runs[simd][-1]
                 wall = statistics.median(float(x["wall_s"]) for x in runs[simd])
                 ratio = statistics.median(float(a["wall_s"]) / float(b["wall_s"]) for a, b in zip(runs[False], runs[True], strict=True))
                 note = f"scalar/SIMD {ratio:.2f}x" if simd else ""
                 rmse = r["rmse_deg"]
-                print(f"{spec:<22} {'SIMD' if simd else 'scalar':<7} {wall:>7.1f}s {r['simulations']:>7} "
+                print(f"{example:<22} {'SIMD' if simd else 'scalar':<7} {wall:>7.1f}s {r['simulations']:>7} "
                       f"{rmse if rmse is None else f'{rmse:.6f}':>10} {r['feasible']!s:>8} {r['validation']!s:>7}  {note}")
             d = optimum_differences(spec, dict(runs[True][-1]["gains"]))
             print(f"  the SIMD run's gains on its {d['runs']:.0f} tuning and validation scenarios, SIMD against scalar: "
@@ -248,6 +262,9 @@ def main() -> None:
     ap.add_argument("--example-rounds", type=int, default=1, help="rounds of the example commands")
     ap.add_argument("--simd-only", action="store_true", help="only the SIMD rows")
     ap.add_argument("--no-examples", action="store_true", help="leave out the example commands")
+    ap.add_argument("--no-wall-cap", action="store_true", help="the example jobs without their wall cap (3600 s)")
+    ap.add_argument("--keep", type=Path, help="keep the example runs' gain sets in this directory")
+    ap.add_argument("--examples-only", action="store_true", help="only the example commands")
     ap.add_argument("--optimum", nargs=2, metavar=("SPEC", "GAINSET"),
                     help="only: a gain set's metrics on its job's scenarios, SIMD against scalar")
     args = ap.parse_args()
@@ -255,11 +272,14 @@ def main() -> None:
         spec, gainset = args.optimum
         print(optimum_differences(spec, json.loads(Path(gainset).read_text())["gains"]))
         return
+    if args.examples_only:
+        example_rows(args.example_rounds, not args.no_wall_cap, args.keep)
+        return
     if args.simd_only:
         simd_rows(args.batch, args.simd_rounds)
         agreement_rows(args.batch)
         if not args.no_examples:
-            example_rows(args.example_rounds)
+            example_rows(args.example_rounds, not args.no_wall_cap, args.keep)
         return
 
     sc = preset("paper-30m")
@@ -344,7 +364,7 @@ def main() -> None:
     simd_rows(args.batch, args.simd_rounds)
     agreement_rows(args.batch)
     if not args.no_examples:
-        example_rows(args.example_rounds)
+        example_rows(args.example_rounds, not args.no_wall_cap, args.keep)
 
 if __name__ == "__main__":
     main()
