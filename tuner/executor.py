@@ -20,6 +20,12 @@ share its call: then the result does not depend on the tile plan. `SUMMARY_KERNE
 the Jacobian of other outputs) in its own module and calls `ex.run("tuner.calibrate:replay", ...)`
 with `cost` = its price in rollouts per pair (a rollout = 1, a gradient = `GRADIENT_COST`).
 
+SIMD lanes: with `tuner.lanes` on (the default on AVX2 CPUs; `TUNER_SIMD=0` off), a call of
+`SUMMARY_KERNEL` runs all its (candidate, scenario) pairs in vector lanes, four rollouts per
+instruction stream, across candidates and across the scenarios of one model structure
+(`summary_lanes`: locally on the executor's threads, in a Dask tile on the worker's one). A
+lane's result is its own, whichever pairs share its vector. Other kernels run as written.
+
 Determinism: the driver keeps every random stream; executors return results in (candidate,
 scenario) order and the caller reduces them in that order, so gains and metrics are
 bit-identical for local threads, any number of Dask workers, any tile size and any completion
