@@ -133,12 +133,29 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
+def start_points(starts: str, directory: Path) -> dict[str, dict[str, float]]:
+    """The candidate starts: the paper's experimental gains, and with ``starts="stored"`` also
+    every optimum stored in ``directory`` (of this rig and of the others)."""
+    out = {"paper": START}
+    if starts == "stored":
+        for other in RIGS:
+            path = directory / f"{other}.json"
+            if path.exists():
+                gains = json.loads(path.read_text())["gains"]
+                out[f"stored:{other}"] = {p: min(max(gains.get(p, START[p]), lo), hi) for p, lo, hi in PARAMS}
+    return out
+
+
 def optimise(name: str, *, cma_evals: int, nm_evals: int, cma_substeps: int, nm_substeps: int,
-             seed: int, sigma: float) -> dict[str, Any]:
+             seed: int, sigma: float, starts: dict[str, dict[str, float]] | None = None) -> dict[str, Any]:
     rig = get_rig(name)
     t0 = time.time()
     search = Search(name)
-    x0 = to_x(START)
+    starts = starts or {"paper": START}
+    scored = {label: search(to_x(g), cma_substeps) for label, g in starts.items()}
+    start_label = min(scored, key=lambda k: scored[k])
+    log(f"{name}: starts {', '.join(f'{k} {v:.5f}' for k, v in scored.items())}; from {start_label}")
+    x0 = to_x(starts[start_label])
     opt = CMA(mean=x0, sigma=sigma, bounds=np.array([[0.0, 1.0]] * len(PARAMS)), seed=seed)
     generation = 0
     while search.evaluations < cma_evals:
@@ -201,7 +218,8 @@ def optimise(name: str, *, cma_evals: int, nm_evals: int, cma_substeps: int, nm_
             "cma_evaluations": cma_done, "cma_substeps": cma_substeps, "cma_best": f_cma,
             "cma_sigma": sigma, "seed": seed,
             "nm_evaluations": search.evaluations - cma_done, "nm_substeps": nm_substeps,
-            "bounds": {p: [lo, hi] for p, lo, hi in PARAMS}, "start": START,
+            "bounds": {p: [lo, hi] for p, lo, hi in PARAMS}, "start": starts[start_label],
+            "start_from": start_label, "starts_scored": scored,
             "margin_deg": MARGIN_DEG, "u_tv_search": U_TV_SEARCH, "u_tv_max": U_TV_MAX,
             "judged_candidates": judged,
         },
@@ -240,6 +258,10 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="CMA-ES seed")
     ap.add_argument("--sigma", type=float, default=0.12, help="CMA-ES step (in the [0, 1] scaled space)")
     ap.add_argument("--out", type=Path, default=RIGS_DIR, help="where to store <rig>.json (default tests/rigs)")
+    ap.add_argument("--starts", choices=("paper", "stored"), default="paper",
+                    help="CMA-ES from the paper's gains, or from the best of them and every stored optimum")
+    ap.add_argument("--keep-better", action="store_true",
+                    help="replace a stored optimum only by a better one (lower rmse on the rig)")
     ap.add_argument("--table", action="store_true", help="print the stored optima as a table, compute nothing")
     args = ap.parse_args()
     if args.table:
@@ -254,7 +276,17 @@ def main() -> int:
             log(f"{name}: stored, skipped")
             continue
         res = optimise(name, cma_evals=args.cma_evals, nm_evals=args.nm_evals, cma_substeps=args.cma_substeps,
-                       nm_substeps=args.nm_substeps, seed=args.seed, sigma=args.sigma)
+                       nm_substeps=args.nm_substeps, seed=args.seed, sigma=args.sigma,
+                       starts=start_points(args.starts, args.out))
+        if args.starts != "paper":
+            res["command"] += f" --starts {args.starts}"
+        if path.exists():
+            before = json.loads(path.read_text())
+            res["previous"] = {k: before.get(k) for k in ("gains", "metrics", "evaluations", "wall_time_s", "command")}
+            if args.keep_better and res["gains"] is not None and res["metrics"]["rmse_deg"] >= before["metrics"]["rmse_deg"]:
+                log(f"{name}: {res['metrics']['rmse_deg']:.5f} deg does not beat the stored "
+                    f"{before['metrics']['rmse_deg']:.5f}; kept")
+                continue
         if res["gains"] is None:
             log(f"{name}: no candidate kept every constraint at converged substeps; nothing stored")
             failures += 1

@@ -106,9 +106,12 @@ def _rigs() -> dict[str, Rig]:
         ),
         Rig(
             "spool55-latency-sag-drift", "outside",
-            "in-family + ~55 Hz spool (zeta 0.6), 1 ms pressure lag, 1-sample encoder latency; "
-            "more supply sag (0.35, 30 ms), damping -7 %/s and leakage +12 %/s drift",
-            _with(_base("spool55-latency-sag-drift"), valve={"natural_frequency_hz": 55.0, "damping_ratio": 0.6},
+            "in-family with the 2 samples of loop delay split into a 1-sample control delay and a "
+            "1-sample encoder latency, + ~55 Hz spool (zeta 0.6, near the ~54 Hz hydraulic mode), "
+            "1 ms pressure lag; more supply sag (0.35, 30 ms), damping -7 %/s and leakage +12 %/s drift",
+            # (With a 2-sample control delay on top, no gain set searched here kept u_tv <= 0.3.)
+            _with(_base("spool55-latency-sag-drift", delay=1),
+                  valve={"natural_frequency_hz": 55.0, "damping_ratio": 0.6},
                   sensors={"pressure_lag_s": 1e-3, "encoder_latency_samples": 1}),
             {"supply_sag": {"gain": 0.35, "time_constant_s": 0.03},
              "viscosity_drift": {"damping_rate_per_s": -0.07, "leakage_rate_per_s": 0.12}},
