@@ -213,22 +213,28 @@ def optimum_differences(spec_path: str, gains: dict[str, float]) -> dict[str, fl
     return out
 
 
-def example_rows(rounds: int, wall_cap: bool = True, keep: Path | None = None) -> None:
+def example_rows(
+    rounds: int, wall_cap: bool = True, keep: Path | None = None, seed: int | None = None, only: str | None = None
+) -> None:
     """The example jobs' commands, scalar then SIMD in each round (a fresh process each).
     `wall_cap=False`: the jobs with their `budget.max_wall_s` raised to an hour, so that both
     modes run the whole simulation budget (on a loaded machine the scalar run otherwise stops at
-    the wall cap with fewer simulations). `keep`: a directory for the gain sets."""
+    the wall cap with fewer simulations). `keep`: a directory for the gain sets; `seed`: the jobs'
+    `seed` replaced (the search's own spread against SIMD's last-bit changes); `only`: one job."""
     from models.yaml_numbers import dump_yaml, load_yaml
 
-    cap = "" if wall_cap else " (budget.max_wall_s raised to 3600 s)"
+    cap = ("" if wall_cap else " (budget.max_wall_s raised to 3600 s)") + ("" if seed is None else f" (seed {seed})")
     print(f"\nwhole `tuner tune` commands{cap}, scalar (TUNER_SIMD=0) and SIMD one after the other, {rounds} round(s)")
     print(f"{'job':<22} {'mode':<7} {'wall':>8} {'sims':>7} {'rmse_deg':>10} {'feasible':>8} {'valid.':>7}  ratio")
     with tempfile.TemporaryDirectory() as tmp:
-        for example in EXAMPLES:
+        for example in EXAMPLES if only is None else (only,):
             spec = example
-            if not wall_cap:
+            if not wall_cap or seed is not None:
                 doc = load_yaml(Path(example).read_text())
-                doc["budget"] = {**doc.get("budget", {}), "max_wall_s": 3600}
+                if not wall_cap:
+                    doc["budget"] = {**doc.get("budget", {}), "max_wall_s": 3600}
+                if seed is not None:
+                    doc["seed"] = seed
                 spec = str(Path(tmp, Path(example).name))
                 Path(spec).write_text(dump_yaml(doc))
             out = Path(tmp, "gainset.json")
@@ -238,7 +244,8 @@ def example_rows(rounds: int, wall_cap: bool = True, keep: Path | None = None) -
                     runs[simd].append(run_example(spec, simd, out))
                     if keep is not None:
                         keep.mkdir(parents=True, exist_ok=True)
-                        (keep / f"{Path(example).stem}-{'simd' if simd else 'scalar'}.json").write_text(out.read_text())
+                        tag = f"{Path(example).stem}{'' if seed is None else f'-seed{seed}'}-{'simd' if simd else 'scalar'}"
+                        (keep / f"{tag}.json").write_text(out.read_text())
             for simd in (False, True):
                 r = runs[simd][-1]
                 wall = statistics.median(float(x["wall_s"]) for x in runs[simd])
@@ -265,6 +272,8 @@ def main() -> None:
     ap.add_argument("--no-wall-cap", action="store_true", help="the example jobs without their wall cap (3600 s)")
     ap.add_argument("--keep", type=Path, help="keep the example runs' gain sets in this directory")
     ap.add_argument("--examples-only", action="store_true", help="only the example commands")
+    ap.add_argument("--seed", type=int, help="the example jobs with this seed instead of theirs")
+    ap.add_argument("--example", choices=EXAMPLES, help="only this example job")
     ap.add_argument("--optimum", nargs=2, metavar=("SPEC", "GAINSET"),
                     help="only: a gain set's metrics on its job's scenarios, SIMD against scalar")
     args = ap.parse_args()
@@ -273,13 +282,13 @@ def main() -> None:
         print(optimum_differences(spec, json.loads(Path(gainset).read_text())["gains"]))
         return
     if args.examples_only:
-        example_rows(args.example_rounds, not args.no_wall_cap, args.keep)
+        example_rows(args.example_rounds, not args.no_wall_cap, args.keep, args.seed, args.example)
         return
     if args.simd_only:
         simd_rows(args.batch, args.simd_rounds)
         agreement_rows(args.batch)
         if not args.no_examples:
-            example_rows(args.example_rounds, not args.no_wall_cap, args.keep)
+            example_rows(args.example_rounds, not args.no_wall_cap, args.keep, args.seed, args.example)
         return
 
     sc = preset("paper-30m")
@@ -364,7 +373,7 @@ def main() -> None:
     simd_rows(args.batch, args.simd_rounds)
     agreement_rows(args.batch)
     if not args.no_examples:
-        example_rows(args.example_rounds, not args.no_wall_cap, args.keep)
+        example_rows(args.example_rounds, not args.no_wall_cap, args.keep, args.seed, args.example)
 
 if __name__ == "__main__":
     main()
