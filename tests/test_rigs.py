@@ -235,6 +235,7 @@ def test_optima_are_stored_for_every_rig() -> None:
     assert not missing, f"no stored optimum for {missing}: python -m bench.rig_optimum --rig NAME"
 
 
+@pytest.mark.slow  # 2 runs of the rig at its converged substeps: 3-20 s a rig
 @pytest.mark.parametrize("name", STORED)
 def test_stored_optimum_holds_on_its_rig_and_beats_the_paper(name: str) -> None:
     opt = rigs.rig_optimum(name)
