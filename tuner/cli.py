@@ -49,6 +49,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from tuner.simulate import simulate
 
     gains = _read_gains(args.gains) if args.gains else DEFAULT_GAINS[args.controller]
+    if args.substeps is not None and not 1 <= args.substeps <= 64:
+        raise InvalidInput("--substeps", "must be an integer in 1..64")
     result = simulate(args.scenario, gains, args.controller, substeps=args.substeps)
     if args.plot:
         plot_result(result, args.plot)
@@ -56,7 +58,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(json.dumps(result.to_dict()))
         return 0
     cert = result.certificate
-    print(f"scenario {result.scenario.name}   controller {result.controller}")
+    print(f"scenario {result.scenario.name}   controller {result.controller}   "
+          f"RK4 substeps {result.substeps}{'' if result.converged else ' (NOT converged: metrics may be off by more than 0.5 %)'}")
     print("gains    " + " ".join(f"{k}={_fmt(v)}" for k, v in result.gains.items()))
     for name, value in result.metrics.items():
         print(f"  {name:<16} {_fmt(value)}")
@@ -95,7 +98,9 @@ def build_parser(registrars: Sequence[Registrar] = ()) -> argparse.ArgumentParse
                    "default: the paper's experimental gains (absmc) or the documented baseline defaults")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", metavar="OUT.png", help="write angle / error / control plot")
-    p.add_argument("--substeps", type=int, default=DEFAULT_SUBSTEPS, help="RK4 steps per sample")
+    p.add_argument("--substeps", type=int, default=None,
+                   help="RK4 steps per sample (default: doubled from "
+                        f"{DEFAULT_SUBSTEPS} until rmse agrees within 0.25 %%; the output names the substeps used)")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("scenarios", help="list the presets, or print one as JSON")

@@ -200,15 +200,17 @@ class CompiledModel:
     is accumulated on the gain-dependent entries of `d` and mapped to `g` once at the end.
     """
 
-    def __init__(self, key: ModelKey) -> None:
+    def __init__(self, key: ModelKey, compile_missing: bool = True) -> None:
+        """`compile_missing=False`: CasADi's virtual machine, nothing compiled or loaded (for a
+        few runs, e.g. a convergence check at finer substeps: see `for_runs`)."""
         self.key = key
         name = f"loop_{key.controller}"
         # Simulation first (seconds to compile); the derivatives, whose code is several times
         # larger, in a second library compiled on first use or in the background (`prefetch`).
         # A structure compiled before is loaded from the cache index without building its graphs.
         sim_name, self._structure = f"{name}_sim", repr(key)
-        lib = cached_library(sim_name, self._structure)
-        if lib is None:
+        lib = cached_library(sim_name, self._structure) if compile_missing else None
+        if lib is None and compile_missing:
             rollout, summary_fn, _ = self._graph
             lib = compile_library(sim_name, [rollout, summary_fn])
             if lib is not None:
@@ -514,3 +516,26 @@ def _block_adjoint(fast: ca.Function, k: int, nsig: int, row: int, d_rows: list[
 def compiled(key: ModelKey) -> CompiledModel:
     """The compiled model of a structure (built once per process, compiled once per machine)."""
     return CompiledModel(key)
+
+
+def for_runs(key: ModelKey, runs: int) -> CompiledModel:
+    """The model of a structure for `runs` rollouts: compiled at the default substeps or when
+    compiling pays (more than `INTERPRET_RUNS` runs), else CasADi's virtual machine (~0.1-0.3 s
+    per 8 s run, against 10-60 s to compile a structure with 4-32 substeps; used by the
+    convergence checks of `tuner.converge`). The choice depends on the call alone, never on
+    what the cache holds, so a result does not change with the cache's state (the machine code
+    and the virtual machine differ in the last bits where the compiler fuses multiply-adds)."""
+    return _interpreted(key) if interprets(key, runs) else compiled(key)
+
+
+def interprets(key: ModelKey, runs: int | None) -> bool:
+    """Whether `for_runs(key, runs)` is the virtual machine (`runs` None: compiled)."""
+    return runs is not None and key.substeps != DEFAULT_SUBSTEPS and runs <= INTERPRET_RUNS
+
+
+INTERPRET_RUNS = 16
+
+
+@functools.lru_cache(maxsize=16)
+def _interpreted(key: ModelKey) -> CompiledModel:
+    return CompiledModel(key, compile_missing=False)

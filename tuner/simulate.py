@@ -4,6 +4,9 @@
     >>> r = tuner.simulate("paper-30m", tuner.PAPER_EXPERIMENT_GAINS)
     >>> r.metrics["rmse_deg"]
     >>> tuner.gradient("paper-ideal", tuner.PAPER_EXPERIMENT_GAINS).jacobian["rmse_deg"]["k1"]
+
+`simulate` and `simulate_many` choose the RK4 substeps per scenario and gains unless told
+(`tuner.converge`: doubled from 2 until the metrics agree), and say which they used.
 """
 
 from __future__ import annotations
@@ -21,8 +24,18 @@ from models.certificate import Certificate, certify
 from models.design import DesignModel
 from models.metrics import metrics_from_summary
 from models.scenario import Scenario, load_scenario
+from tuner.converge import converged
 from tuner.gains import gain_vector, law, parse_gains
-from tuner.rollout import DEFAULT_SUBSTEPS, SIGNALS, CompiledModel, Inputs, compiled, model_key
+from tuner.rollout import (
+    DEFAULT_SUBSTEPS,
+    SIGNALS,
+    CompiledModel,
+    Inputs,
+    compiled,
+    for_runs,
+    interprets,
+    model_key,
+)
 
 ScenarioLike = str | Path | Mapping[str, Any] | Scenario
 
@@ -44,21 +57,26 @@ class Prepared:
         return metrics_from_summary(self.scenario, np.asarray(summary).ravel(), self.inputs.t_ref_s)
 
 
-_PREPARED: dict[tuple[str, str, int], Prepared] = {}
+_PREPARED: dict[tuple[str, str, int, bool], Prepared] = {}
 _PREPARED_MAX = 64
 
 
-def prepare(scenario: ScenarioLike, controller: str = "absmc", substeps: int = DEFAULT_SUBSTEPS) -> Prepared:
-    """Validate, build (once) and cache everything one scenario x controller needs."""
+def prepare(
+    scenario: ScenarioLike, controller: str = "absmc", substeps: int = DEFAULT_SUBSTEPS, runs: int | None = None
+) -> Prepared:
+    """Validate, build (once) and cache everything one scenario x controller needs. `runs`: how
+    many rollouts the caller will make (`tuner.rollout.for_runs` then picks compiled code or the
+    virtual machine); None: compiled."""
     law(controller)
     sc = load_scenario(scenario if not isinstance(scenario, Mapping) else dict(scenario))
-    cache_key = (json.dumps(sc.document(), sort_keys=True), controller, substeps)
+    key = model_key(sc, controller, substeps)
+    vm = interprets(key, runs)
+    cache_key = (json.dumps(sc.document(), sort_keys=True), controller, substeps, vm)
     if (hit := _PREPARED.get(cache_key)) is not None:
         return hit
     if len(_PREPARED) >= _PREPARED_MAX:
         _PREPARED.pop(next(iter(_PREPARED)))
-    key = model_key(sc, controller, substeps)
-    prep = Prepared(sc, controller, compiled(key), Inputs.of(sc, key))
+    prep = Prepared(sc, controller, for_runs(key, runs or 0) if vm else compiled(key), Inputs.of(sc, key))
     _PREPARED[cache_key] = prep
     return prep
 
@@ -73,6 +91,8 @@ class SimulationResult:
     metrics: dict[str, Any]
     certificate: Certificate
     signals: dict[str, str | NDArray[np.float64]] = field(repr=False)
+    substeps: int = DEFAULT_SUBSTEPS  # RK4 steps per sample the run was made with
+    converged: bool = True  # False: chosen substeps hit `tuner.converge.MAX_SUBSTEPS` undecided
 
     @property
     def t(self) -> NDArray[np.float64]:
@@ -97,6 +117,8 @@ class SimulationResult:
             "gains": self.gains,
             "metrics": self.metrics,
             "certificate": self.certificate.document(),
+            "substeps": self.substeps,
+            "substeps_converged": self.converged,
         }
         if trajectories:
             out["trajectories"] = {k: np.asarray(v).tolist() for k, v in self.signals.items()}
@@ -111,31 +133,56 @@ def simulate(
     scenario: ScenarioLike,
     gains: Mapping[str, Any],
     controller: str = "absmc",
-    substeps: int = DEFAULT_SUBSTEPS,
+    substeps: int | None = None,
 ) -> SimulationResult:
-    """Simulate one gain set on one scenario (preset name, file, document or `Scenario`)."""
-    prep = prepare(scenario, controller, substeps)
+    """Simulate one gain set on one scenario (preset name, file, document or `Scenario`) at
+    `substeps` RK4 steps per sample, or (None) at the substeps where its metrics converged."""
     g = parse_gains(controller, gains)
+    ok, runs = True, None
+    if substeps is None:
+        _, substeps, ok = _converged(scenario, [g], controller)[0]
+        runs = 1  # the model the check ran on (the same numbers, bit for bit)
+    prep = prepare(scenario, controller, substeps, runs)
     summary, Y = prep.model.rollout_of(gain_vector(controller, g), prep.inputs)
     rows = dict(zip(prep.model.key.outputs, Y, strict=True))
     signals = {"t_s": prep.inputs.t_s, "phi_d_deg": prep.inputs.phi_d_deg, **rows}
-    return SimulationResult(prep.scenario, controller, g, prep.metrics(summary), _certificate(prep, g), signals)
+    return SimulationResult(prep.scenario, controller, g, prep.metrics(summary), _certificate(prep, g), signals,
+                            substeps, ok)
 
 
 def simulate_many(
     scenario: ScenarioLike,
     gain_sets: Sequence[Mapping[str, Any]],
     controller: str = "absmc",
-    substeps: int = DEFAULT_SUBSTEPS,
+    substeps: int | None = None,
 ) -> list[dict[str, Any]]:
-    """Metrics of many gain sets on one scenario (no trajectories), evaluated on 2 cores."""
-    prep = prepare(scenario, controller, substeps)
+    """Metrics of many gain sets on one scenario (no trajectories), evaluated on 2 cores, at
+    `substeps`, or (None) each at the substeps where its metrics converged (then each dict
+    also holds `substeps`)."""
     parsed = [parse_gains(controller, g, field=f"gains.{i}") for i, g in enumerate(gain_sets)]
     if not parsed:
         return []
+    if substeps is None:
+        return [m | {"substeps": n} for m, n, _ in _converged(scenario, parsed, controller)]
+    return _metrics_at(scenario, parsed, controller, substeps)
+
+
+def _metrics_at(scenario: ScenarioLike, parsed: Sequence[dict[str, float]], controller: str,
+                substeps: int, runs: int | None = None) -> list[dict[str, Any]]:
+    prep = prepare(scenario, controller, substeps, runs)
     G = np.column_stack([gain_vector(controller, g) for g in parsed])
     S = prep.model.summaries(G, prep.inputs)
     return [prep.metrics(S[:, i]) for i in range(len(parsed))]
+
+
+def _converged(scenario: ScenarioLike, parsed: Sequence[dict[str, float]],
+               controller: str) -> list[tuple[dict[str, Any], int, bool]]:
+    sc = prepare(scenario, controller, DEFAULT_SUBSTEPS).scenario
+
+    def evaluate(n: int, idx: Sequence[int]) -> list[dict[str, Any]]:
+        return _metrics_at(sc, [parsed[i] for i in idx], controller, n, len(idx))
+
+    return converged(evaluate, len(parsed), DEFAULT_SUBSTEPS)
 
 
 @dataclass(frozen=True)
