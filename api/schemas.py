@@ -160,6 +160,10 @@ class SimulateResponse(BaseModel):
     controller: ControllerName
     gains: dict[str, float]
     metrics: Metrics
+    substeps: int = Field(description="RK4 steps per sample the metrics were computed at: doubled "
+                                      "from 2 until three counts agree (rmse within 0.25 %)")
+    substeps_converged: bool = Field(description="false: the metrics did not settle by 32 substeps "
+                                                 "(a chaotic trajectory); they may be off by more than 0.5 %")
     trajectories: Trajectories | None = None
 
 

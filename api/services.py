@@ -497,5 +497,7 @@ def simulate(req: SimulateRequest, checked: SimulationInput | None = None) -> Si
         controller=controller,  # type: ignore[arg-type]
         gains=gains,
         metrics=Metrics.model_validate(json_safe(dict(result.metrics))),
+        substeps=result.substeps,
+        substeps_converged=result.converged,
         trajectories=trajectories,
     )

@@ -103,6 +103,11 @@ def test_simulate_preset_with_bare_gains(client):
     assert 0 < m["rmse_deg"] < 0.1
     assert m["max_deg"] <= 95.2
     assert body["trajectories"] is None
+    # Accurate by default: the substeps where the metrics converged, named.
+    assert body["substeps"] >= 8 and body["substeps_converged"] is True
+    import tuner
+
+    assert m["rmse_deg"] == tuner.simulate("paper-30m", PAPER_EXPERIMENT_GAINS).metrics["rmse_deg"]
 
 
 def test_simulate_document_with_gainset_and_trajectories(client):
