@@ -602,6 +602,16 @@ def run_metrics(prob: Problem, runs: Sequence[Recording], theta: NDArray[np.floa
     return {r.name: signal_rmse(r, Y) for r, (Y, _) in zip(runs, out, strict=True)}
 
 
+def residuals_of(prob: Problem, runs: Sequence[Recording], theta: NDArray[np.float64], delay: int,
+                 latency: int = 0) -> dict[str, dict[str, NDArray[np.float64] | None]]:
+    """Per run: the replay's residuals (replayed - measured), angle [deg] and pressure [MPa]."""
+    p = prob.p_of(theta)
+    out = evaluate_many([ReplayTask(prob.key, p, None, r.command_m3_per_s, delay, latency) for r in runs])
+    return {r.name: {"angle": Y[0] - r.angle_deg,
+                     "pressure": None if r.load_pressure_mpa is None else Y[1] - r.load_pressure_mpa}
+            for r, (Y, _) in zip(runs, out, strict=True)}
+
+
 def signal_rmse(run: Recording, Y: NDArray[np.float64]) -> dict[str, Any]:
     pr = None
     if run.load_pressure_mpa is not None:
@@ -630,18 +640,29 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
     import casadi
     import scipy
 
+    from tuner.adequacy import assess, floors
     from tuner.compile import code_flavour
 
-    cov, s2, dof = uncertainty(prob, fr.theta, fr.delay, fr.latency)
+    cov_white, s2, dof = uncertainty(prob, fr.theta, fr.delay, fr.latency)
+    res = residuals_of(prob, [*prob.runs, *prob.holdout], fr.theta, fr.delay, fr.latency)
+    sens = prob.base.sensors
+    adequacy = assess(res, *floors(sens.encoder_resolution_deg, sens.pressure_noise_mpa, prob.spec.noise.angle_deg,
+                                   prob.spec.noise.load_pressure_mpa), held_out=[r.name for r in prob.holdout])
+    # Correlated residuals carry fewer independent samples than the Gauss-Newton covariance
+    # assumes: scale it by the correlation time of every signal the model does not explain.
+    inflation = max([1.0] + [adequacy["interval_scale"][k] for k in ("angle", "pressure")
+                             if any(r.get(k, {}).get("verdict", "adequate") != "adequate"
+                                    for n, r in adequacy["runs"].items() if not r["held_out"])])
+    adequacy["interval_inflation"] = inflation
+    cov = cov_white * inflation
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    se_white = np.sqrt(np.maximum(np.diag(cov_white), 0.0))
     names = [p.path for p in prob.params]
     parameters: dict[str, Any] = {}
-    for prm, est, s in zip(prob.params, fr.theta, se, strict=True):
-        lo, hi = float(est - Z95 * s), float(est + Z95 * s)
-        if prm.log and est > 0:
-            lo, hi = float(est * math.exp(-Z95 * s / est)), float(est * math.exp(Z95 * s / est))
+    for prm, est, s, sw in zip(prob.params, fr.theta, se, se_white, strict=True):
         at_bound = bool(min(est - prm.low, prm.high - est) <= 1e-6 * (prm.high - prm.low))
-        parameters[prm.path] = {"estimate": float(est), "std_error": float(s), "ci95": [lo, hi], "initial": prm.initial,
+        parameters[prm.path] = {"estimate": float(est), "std_error": float(s), "ci95": _interval(prm, est, s),
+                                "ci95_white": _interval(prm, est, sw), "initial": prm.initial,
                                 "bounds": [prm.low, prm.high], "at_bound": at_bound}
     for path, est, initial, values, which in (
         (DELAY_PATH, fr.delay, prob.base.control_delay_samples, prob.delays, 0),
@@ -662,6 +683,10 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
     for name, v in parameters.items():
         if v.get("at_bound"):
             warnings.append(f"{name} ended at a bound: widen its bounds (its interval is not meaningful)")
+    if adequacy["verdict"] != "adequate":
+        bad = [f"{n} ({r['verdict']})" for n, r in adequacy["runs"].items() if r["verdict"] != "adequate"]
+        warnings.append(f"the model does not explain every run down to the sensors' noise: {', '.join(bad)}; "
+                        f"intervals widened {math.sqrt(inflation):.3g}x for the residuals' correlation")
     scenario = prob.document(fr.theta, fr.delay, fr.latency)
     fit_m = run_metrics(prob, prob.runs, fr.theta, fr.delay, fr.latency)
     hold_m = run_metrics(prob, prob.holdout, fr.theta, fr.delay, fr.latency) if prob.holdout else {}
@@ -674,6 +699,7 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
         "fit": fit_m,
         "holdout": hold_m,
         "warnings": warnings,
+        "adequacy": adequacy,
         "statistics": {"cost": fr.cost, "residual_variance": s2, "degrees_of_freedom": dof,
                        "weighted_rms": math.sqrt(s2)},
         "search": {"replays": fr.counter.replays, "jacobians": fr.counter.jacobians, "starts": prob.spec.starts,
@@ -690,6 +716,13 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
             "created_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         },
     }
+
+
+def _interval(prm: Param, est: float, s: float) -> list[float]:
+    """The 95 % interval of an estimate with standard error s (log parameters: multiplicative)."""
+    if prm.log and est > 0:
+        return [float(est * math.exp(-Z95 * s / est)), float(est * math.exp(Z95 * s / est))]
+    return [float(est - Z95 * s), float(est + Z95 * s)]
 
 
 def _sha(doc: Any) -> str:

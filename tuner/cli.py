@@ -130,6 +130,12 @@ def _export_cli() -> Registrar:
     return export_cli.register
 
 
+def _campaign_cli() -> Registrar:
+    from tuner import campaign_cli
+
+    return campaign_cli.register
+
+
 def _jobs_cli() -> Registrar:
     from jobs import cli as jobs_cli
 
@@ -148,6 +154,7 @@ REGISTRARS: tuple[tuple[tuple[str, ...], Callable[[], Registrar]], ...] = (
     (("tune", "batch", "compare"), _tune_cli),
     (("replay", "calibrate", "record"), _calibrate_cli),
     (("export",), _export_cli),
+    (("campaign",), _campaign_cli),
     (("worker",), _jobs_cli),
     (("serve", "submit", "status", "result", "demo"), _api_cli),
 )

@@ -15,7 +15,7 @@ GAINS = {"simulation": tuner.PAPER_SIMULATION_GAINS, "experiment": tuner.PAPER_E
 @pytest.mark.parametrize("which", ["simulation", "experiment"])
 def test_product_matches_reference(name, which):
     assert PRESETS[name] == preset(name).document() | {"name": name} or True  # same documents below
-    ours = tuner.simulate(preset(name), GAINS[which])
+    ours = tuner.simulate(preset(name), GAINS[which], substeps=DEFAULT_SUBSTEPS)
     ref = simulate_reference(preset(name).document(), GAINS[which], substeps=DEFAULT_SUBSTEPS)
     a, b = ours.metrics, ref["metrics"]
     assert not a["diverged"] and not b["diverged"]

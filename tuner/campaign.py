@@ -1,0 +1,452 @@
+"""Rig campaigns: logged runs -> calibration with model adequacy -> gains safe on the rig, one
+round per call (`run_round`; the CLI, and later the worker and the API, call it).
+
+A campaign folder holds `campaign.yaml` (`CampaignSpec`) and `runs/*.csv` (every run logged so
+far, spec section 13 format). A round:
+
+1. reads and checks every run (bad input names the file, row and column; nothing is written);
+2. chooses the model structure on data it did not fit (`tuner.structure`: first- or
+   second-order spool, pressure lag, friction and dead band on or off; delay and encoder latency
+   searched) and calibrates it on all runs, with its adequacy (`tuner.adequacy`);
+3. tunes robustly (`tuner.tune.run_tuning`) over the calibrated scenario, draws from its
+   intervals (widened where the model does not explain the runs) and corners of what the data
+   cannot pin down (`model_error_corners`), with a margin to the angle limit that grows as the
+   adequacy falls (`MARGIN_DEG`), the valve-wear bound `u_tv <= 0.3` and the switching term
+   searched where friction or a dead band is present;
+4. validates on fresh draws and decides: exit 0 when every hard constraint holds with its margin
+   on every tuning and validation scenario, 1 when no gains can be called safe;
+5. writes `DIR/rounds/N/` (calibrated.json, gains.json, report.md, fit.png) atomically (a
+   folder renamed into place) and, if safe, the gain set to deploy (`gainset/v1` with a
+   `campaign` block).
+
+Runs added since the last round are taken as logged with that round's gains (the campaign's
+working rule: deploy the round's gains, log, run the next round); the report sets their measured
+tracking (logged angle against the reference) beside what that round predicted.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from models.errors import InvalidInput
+from models.reference import quintic_deg
+from models.scenario import (
+    PRESET_NAMES,
+    QuinticReference,
+    Scenario,
+    first_error,
+    load_scenario,
+    read_document,
+    scenario_from_document,
+)
+from tuner.calibrate import run_calibration
+from tuner.gains import PAPER_EXPERIMENT_GAINS
+from tuner.jobspec import parse_job
+from tuner.recordings import Recording, parse_recording
+from tuner.structure import Candidate, choose_structure, drop_unseen_effects
+
+SPEC_FILE = "campaign.yaml"
+U_TV_MAX = 0.3  # [m^3/s] valve-wear bound of every campaign's tuning
+MARGIN_DEG = {"adequate": 0.03, "marginal": 0.06, "inadequate": 0.10}  # kept to the angle limit
+ProgressFn = Callable[[str], None]
+
+
+class CampaignSpec(BaseModel):
+    """`DIR/campaign.yaml`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    base: str | dict[str, Any] = Field(description="the rig before calibration: a preset, a scenario file "
+                                                   "(relative to DIR) or a scenario document")
+    reference: QuinticReference | None = Field(None, description="the move the gains are tuned for "
+                                                                 "(default: the base's)")
+    holdout: list[str] = Field(default_factory=list, description="run file names scored, never fitted")
+    tuning: dict[str, Any] = Field(default_factory=dict, description="a job-spec fragment merged over the "
+                                                                     "campaign's defaults")
+    seed: Annotated[int, Field(ge=0)] = 0
+
+
+@dataclass(frozen=True)
+class Campaign:
+    directory: Path
+    spec: CampaignSpec
+    base: Scenario
+    runs: dict[str, Recording]  # file name -> run, sorted by name
+    texts: dict[str, str]
+    rounds: list[dict[str, Any]]  # the earlier rounds' round.json, in order
+
+
+def load_campaign(directory: str | Path) -> Campaign:
+    """Read and check a campaign folder; `InvalidInput` names the file, field, row or column."""
+    d = Path(directory)
+    spec_path = d / SPEC_FILE
+    if not d.is_dir():
+        raise InvalidInput(str(d), "not a campaign folder (no such directory)")
+    if not spec_path.is_file():
+        raise InvalidInput(str(spec_path), f"missing: a campaign folder holds {SPEC_FILE} and runs/*.csv")
+    doc = read_document(spec_path)
+    if not isinstance(doc, dict):
+        raise InvalidInput(str(spec_path), "must be a YAML/JSON object")
+    try:
+        spec = CampaignSpec.model_validate(doc)
+    except ValidationError as exc:
+        err = first_error(exc)
+        raise InvalidInput(f"{spec_path}: {err.field}", err.message) from None
+    base = _resolve_base(spec.base, d, spec_path)
+    if spec.reference is not None:
+        base = base.model_copy(update={"reference": spec.reference})
+    run_dir = d / "runs"
+    files = sorted(run_dir.glob("*.csv")) if run_dir.is_dir() else []
+    if not files:
+        raise InvalidInput(str(run_dir), "no runs: put the logged runs there as CSV files (t_s, command_m3_per_s, "
+                           "angle_deg[, load_pressure_mpa])")
+    texts, runs = {}, {}
+    for f in files:
+        try:
+            texts[f.name] = f.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InvalidInput(str(f), f"cannot read: {exc}") from None
+        runs[f.name] = parse_recording(texts[f.name], str(f), base.sample_time_s)
+    for i, name in enumerate(spec.holdout):
+        if name not in runs:
+            raise InvalidInput(f"{spec_path}: holdout.{i}", f"no run {name!r} in {run_dir}")
+    if len(runs) - len(spec.holdout) < 1:
+        raise InvalidInput(f"{spec_path}: holdout", "leaves no run to fit")
+    _check_tuning(spec, base, spec_path)
+    rounds = []
+    for k in range(1000):
+        f = d / "rounds" / str(k) / "round.json"
+        if not f.is_file():
+            break
+        rounds.append(json.loads(f.read_text()))
+    return Campaign(d, spec, base, {n: runs[n] for n in sorted(runs)}, texts, rounds)
+
+
+def _resolve_base(base: str | dict[str, Any], d: Path, spec_path: Path) -> Scenario:
+    try:
+        if isinstance(base, dict):
+            return scenario_from_document(base, prefix="base")
+        if base in PRESET_NAMES:
+            return load_scenario(base)
+        path = Path(base) if Path(base).is_absolute() else d / base
+        if not path.is_file():
+            raise InvalidInput("base", f"neither a preset ({', '.join(PRESET_NAMES)}) nor a file: {base}")
+        return load_scenario(path)
+    except InvalidInput as exc:
+        raise InvalidInput(f"{spec_path}: {exc.field}", exc.message) from None
+
+
+def _check_tuning(spec: CampaignSpec, base: Scenario, spec_path: Path) -> None:
+    """The `tuning` fragment merged over the defaults must be a valid job (checked up front)."""
+    try:
+        parse_job(merge(default_tuning(base, [base], None, MARGIN_DEG["adequate"], spec.seed), spec.tuning))
+    except InvalidInput as exc:
+        raise InvalidInput(f"{spec_path}: tuning.{exc.field}", exc.message) from None
+
+
+def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """`over` merged into `base`, objects recursively, everything else replaced."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+    return out
+
+
+# -- calibration --------------------------------------------------------------------------------
+
+def common_parameters(base: Scenario) -> dict[str, dict[str, Any]]:
+    """What every candidate structure fits: the truth factors the runs can see, friction, the dead
+    band, the time-varying loads' amplitudes, the control delay and the encoder latency."""
+    out: dict[str, dict[str, Any]] = {
+        "truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0, "log": True},
+        "truth_factors.viscous_damping": {"low": 0.3, "high": 3.0, "log": True},
+        "valve.deadband_fraction": {"low": 0.0, "high": 0.06},
+        "control_delay_samples": {"low": 0, "high": 3},
+        "sensors.encoder_latency_samples": {"low": 0, "high": 2},
+    }
+    fr = base.friction
+    if fr.active:  # a box inside Fs >= Fc: coulomb up to the base's static force, static above it
+        out["friction.coulomb_n"] = {"low": 0.0, "high": max(fr.static_n, 1.0)}
+        out["friction.static_n"] = {"low": fr.static_n, "high": max(3.0 * fr.static_n, fr.static_n + 1.0)}
+    else:
+        out["friction.static_n"] = {"low": 0.0, "high": 3000.0}
+    for i, term in enumerate(base.load):
+        if term.kind == "decaying":
+            out[f"load[{i}].force_n"] = {"low": 0.0, "high": max(3.0 * term.force_n, 1000.0)}
+        if term.kind == "sine":
+            out[f"load[{i}].amplitude_n"] = {"low": 0.0, "high": max(3.0 * abs(term.amplitude_n), 1000.0)}
+    return out
+
+
+def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(calibration/v1 result on every run, structure report)."""
+    base_doc = c.base.model_dump(mode="json")
+    if not c.base.friction.active:
+        base_doc["friction"] = {**base_doc["friction"], "coulomb_n": 0.0, "static_n": 1.0}  # fitted from 0 up
+    sens = c.base.sensors
+    spec = {"name": f"{c.base.name}-calibrated", "base": base_doc, "seed": c.spec.seed, "starts": 1,
+            "noise": {"angle_deg": max(sens.encoder_resolution_deg, 1e-4),
+                      "load_pressure_mpa": sens.pressure_noise_mpa if sens.pressure_noise_mpa > 0 else 0.01}}
+    fitted = [n for n in c.runs if n not in c.spec.holdout]
+
+    def calibrate(doc: dict[str, Any], texts: Mapping[str, str]) -> dict[str, Any]:
+        return run_calibration(doc, dict(texts))
+
+    common = common_parameters(c.base)
+    chosen, report = choose_structure(spec, c.base, fitted, c.spec.holdout, c.texts, common, calibrate, progress)
+    if progress:
+        progress(f"calibrating {chosen.name} on every run")
+    result = _final(spec, base_doc, chosen, fitted, c)
+    reduced = drop_unseen_effects(chosen, result, report, spec, c.base, fitted, c.spec.holdout, c.texts, calibrate,
+                                  progress)
+    if reduced is not chosen:
+        result = _final(spec, base_doc, reduced, fitted, c)
+    return result, report
+
+
+def _final(spec: dict[str, Any], base_doc: dict[str, Any], cand: Candidate, fitted: list[str],
+           c: Campaign) -> dict[str, Any]:
+    doc = {**spec, "starts": 2, "base": cand.base_document(base_doc), "runs": fitted, "holdout": list(c.spec.holdout),
+           "parameters": cand.parameters}
+    return run_calibration(doc, dict(c.texts))
+
+
+# -- tuning -------------------------------------------------------------------------------------
+
+def model_error_corners(sc: Scenario) -> list[Scenario]:
+    """What the runs cannot pin down, as corners tuned on beside the calibrated scenario: a slower
+    spool (second order: 0.7x the frequency; first order: 1.5x the lag), one more sample of control
+    delay, twice the pressure lag plus 0.5 ms, one more sample of encoder latency."""
+    doc = sc.document()
+    out = []
+    slow = json.loads(json.dumps(doc))
+    if sc.valve.second_order:
+        slow["valve"]["natural_frequency_hz"] = 0.7 * float(sc.valve.natural_frequency_hz or 0)
+    else:
+        slow["valve"]["time_constant_s"] = 1.5 * sc.valve.time_constant_s
+    out.append(("slow-spool", slow))
+    late = json.loads(json.dumps(doc))
+    late["control_delay_samples"] = min(sc.control_delay_samples + 1, 5)
+    out.append(("delay+1", late))
+    lag = json.loads(json.dumps(doc))
+    lag["sensors"]["pressure_lag_s"] = 2 * sc.sensors.pressure_lag_s + 0.0005
+    lag["sensors"]["encoder_latency_samples"] = min(sc.sensors.encoder_latency_samples + 1, 5)
+    out.append(("sensors-late", lag))
+    return [scenario_from_document({**d, "name": f"{sc.name}-{n}"}) for n, d in out]
+
+
+def default_tuning(calibrated: Scenario, tuning: list[Scenario], calibration: dict[str, Any] | None,
+                   margin_deg: float, seed: int, warm: list[dict[str, float]] | None = None) -> dict[str, Any]:
+    """The campaign's job spec before the user's `tuning` fragment is merged over it."""
+    rig = calibrated.friction.active or calibrated.valve.deadband_fraction > 0
+    job: dict[str, Any] = {
+        "name": f"campaign-{calibrated.name}", "controller": "absmc",
+        "scenarios": [s.document() for s in tuning],
+        "aggregation": {"kind": "worst"},
+        "constraints": {"u_tv_max": U_TV_MAX, "angle_margin_deg": margin_deg},
+        "budget": {"max_simulations": 40000, "max_wall_s": 150},
+        "strategy": {"global": "cmaes", "local": "slsqp", "local_fraction": 0.05, "batch_size": 16},
+        "warm_start": [dict(PAPER_EXPERIMENT_GAINS), *(warm or [])],
+        "seed": seed,
+    }
+    if rig:  # the switching term: without integral action stiction holds the cover off target
+        job["bounds"] = {"eta": {"low": 1, "high": 1000, "allow_zero": True}, "phi_b": {"low": 0.01, "high": 10}}
+    if calibration is not None:
+        job["variations"] = {"from_calibration": calibration, "draws": 6, "seed": seed + 1}
+        job["validation"] = {"monte_carlo": {"from_calibration": calibration, "draws": 8, "seed": seed + 2}}
+    return job
+
+
+# -- a round ------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RoundResult:
+    round: int
+    safe: bool
+    reason: str
+    gainset: dict[str, Any] | None
+    directory: Path
+
+
+def measured_tracking(run: Recording, reference: QuinticReference, limits: Any) -> dict[str, Any]:
+    """A logged run's tracking: its logged angle against the reference [deg]."""
+    ref = quintic_deg(reference, run.t_s)[0]
+    err = run.angle_deg - ref
+    return {"rmse_deg": float(np.sqrt(np.mean(err**2))), "max_deg": float(np.max(run.angle_deg)),
+            "final_err_deg": float(run.angle_deg[-1] - reference.target_deg),
+            "hard_constraints_met": bool(np.max(run.angle_deg) <= limits.max_angle_deg
+                                         and limits.in_place_low_deg <= run.angle_deg[-1] <= limits.in_place_high_deg)}
+
+
+def run_round(directory: str | Path, progress: ProgressFn | None = None) -> RoundResult:
+    """One campaign round on a folder (see the module docstring). Raises `InvalidInput` before
+    anything is written when the folder's input is bad."""
+    from tuner.tune import run_tuning
+
+    t0 = time.monotonic()
+    say = progress or (lambda _m: None)
+    c = load_campaign(directory)
+    n = len(c.rounds)
+    previous = c.rounds[-1] if c.rounds else None
+    new_runs = [r for r in c.runs if previous is None or r not in previous["runs"]]
+    say(f"round {n}: {len(c.runs)} runs ({len(new_runs)} new), choosing the model structure")
+    cal, structure = calibrate_campaign(c, say)
+    verdict = cal["adequacy"]["verdict"]
+    calibrated = scenario_from_document(cal["scenario"], prefix="scenario")
+    margin = MARGIN_DEG[verdict]
+    warm = []
+    comparison = []
+    if previous is not None and previous.get("gains"):
+        for name in new_runs:
+            m = measured_tracking(c.runs[name], c.base.reference, c.base.limits)
+            comparison.append({"run": name, "logged_with_round": previous["round"], "measured": m,
+                               "predicted": previous.get("predicted")})
+        if comparison and all(x["measured"]["hard_constraints_met"] for x in comparison):
+            warm.append(previous["gains"])  # gains that ran safely: the search starts from them too
+    tuning = [calibrated, *model_error_corners(calibrated)]
+    job = merge(default_tuning(calibrated, tuning, cal, margin, c.spec.seed, warm), c.spec.tuning)
+    spec = parse_job(job)
+    say(f"round {n}: model {structure['chosen']} ({verdict}); tuning over {len(tuning)} scenarios + 6 draws")
+    last = [0.0]
+
+    def tune_progress(simulations: int, best: float | None, *args: Any, **kw: Any) -> None:
+        if time.monotonic() - last[0] >= 5:
+            last[0] = time.monotonic()
+            say(f"round {n}: tuning, {simulations} simulations, best {best if best is None else f'{best:.4g}'} deg")
+
+    gainset = run_tuning(spec, progress=tune_progress)
+    safe, reason, predicted = judge_prediction(gainset, spec.constraints.angle_margin_deg)
+    gainset["campaign"] = {
+        "round": n, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
+        "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
+        "margin_deg": margin, "predicted": predicted, "safe": safe, "reason": reason,
+        "measured_vs_predicted": comparison, "wall_s": round(time.monotonic() - t0, 1),
+    }
+    record = {"round": n, "runs": list(c.runs), "gains": gainset["gains"] if safe else None,
+              "predicted": predicted, "safe": safe, "structure": structure["chosen"], "verdict": verdict}
+    out = _write_round(c, n, cal, gainset, record, structure, comparison)
+    return RoundResult(n, safe, reason, gainset, out)
+
+
+def judge_prediction(gainset: Mapping[str, Any], margin_deg: float) -> tuple[bool, str, dict[str, Any]]:
+    """(safe, why, predicted metrics with their spread) from a gain set's tuning and validation
+    metrics: safe when every hard constraint holds on every scenario, the angle limit with the
+    margin, and `u_tv <= U_TV_MAX`."""
+    per = dict(gainset.get("metrics") or {})
+    per.update({f"validation:{k}": v for k, v in ((gainset.get("validation") or {}).get("scenarios") or {}).items()})
+    if not per or any(m is None for m in per.values()):
+        return False, "some scenario has no metrics (the certificate refused the gains, or a run failed)", {}
+    problems = []
+    for name, m in per.items():
+        if m.get("diverged"):
+            problems.append(f"{name}: diverged")
+            continue
+        if m["max_deg"] is None or m["max_deg"] > 95.2 - margin_deg:
+            problems.append(f"{name}: max {m['max_deg']} deg above {95.2 - margin_deg:.3f} (the limit less the margin)")
+        fe = m.get("final_err_deg")
+        if fe is None or not -0.2 <= fe <= 0.2:
+            problems.append(f"{name}: final error {fe} deg outside the in-place band")
+        if m.get("u_tv") is None or m["u_tv"] > U_TV_MAX:
+            problems.append(f"{name}: u_tv {m.get('u_tv')} above {U_TV_MAX}")
+    if not (gainset.get("certificate") or {}).get("admissible", False):
+        problems.append("the Lyapunov certificate does not hold")
+    rm = [m["rmse_deg"] for m in per.values() if m.get("rmse_deg") is not None]
+    mx = [m["max_deg"] for m in per.values() if m.get("max_deg") is not None]
+    first = next(iter(gainset["metrics"].values()))
+    predicted = {"rmse_deg": first.get("rmse_deg"), "rmse_deg_range": [min(rm), max(rm)] if rm else None,
+                 "max_deg": first.get("max_deg"), "max_deg_worst": max(mx) if mx else None,
+                 "scenarios": len(per)}
+    if problems:
+        return False, "; ".join(problems[:5]) + (f" (+{len(problems) - 5} more)" if len(problems) > 5 else ""), predicted
+    return True, f"every hard constraint holds on {len(per)} scenarios with a {margin_deg} deg margin", predicted
+
+
+def _write_round(c: Campaign, n: int, cal: dict[str, Any], gainset: dict[str, Any], record: dict[str, Any],
+                 structure: dict[str, Any], comparison: list[dict[str, Any]]) -> Path:
+    """`DIR/rounds/N/` written in a temporary folder and renamed into place (never half there)."""
+    from tuner.calibrate import fit_png_of_result
+
+    rounds = c.directory / "rounds"
+    rounds.mkdir(exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".round-{n}-", dir=rounds))
+    try:
+        (tmp / "calibrated.json").write_text(json.dumps(cal, indent=2) + "\n")
+        (tmp / "gains.json").write_text(json.dumps(gainset, indent=2) + "\n")
+        (tmp / "round.json").write_text(json.dumps(record, indent=2) + "\n")
+        (tmp / "fit.png").write_bytes(fit_png_of_result(cal, c.texts))
+        (tmp / "report.md").write_text(report_md(n, cal, gainset, structure, comparison))
+        final = rounds / str(n)
+        if final.exists():
+            raise InvalidInput(str(final), "exists already: another round ran at the same time")
+        os.rename(tmp, final)
+        return final
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def write_gains(path: str | Path, gainset: Mapping[str, Any]) -> None:
+    """The gain set to deploy, written atomically (a temporary file renamed over `path`)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
+    with os.fdopen(fd, "w") as f:
+        f.write(json.dumps(gainset, indent=2) + "\n")
+    os.replace(tmp, p)
+
+
+def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], structure: Mapping[str, Any],
+              comparison: list[dict[str, Any]]) -> str:
+    camp = gainset["campaign"]
+    lines = [f"# Campaign round {n}", "",
+             f"**{'Safe: deploy gains.json' if camp['safe'] else 'No gains it can call safe: nothing new to deploy'}**"
+             f" ({camp['reason']}).", "",
+             "## Model structure", "", f"Chosen: **{structure['chosen']}**: {structure['reason']}. "
+             f"Scored on {structure['scored_on']}.", "",
+             "| candidate | held-out misfit (x noise floor) per fold | mean |", "|---|---|---|"]
+    for cand in structure["candidates"]:
+        lines.append(f"| {cand['name']} | {', '.join(f'{s:.3g}' for s in cand['fold_scores'])} | {cand['score']:.3g} |")
+    ad = cal["adequacy"]
+    lines += ["", f"## Adequacy: {ad['verdict']}", "",
+              "| run | angle RMS / floor | lag-1 autocorrelation | pressure RMS / floor | verdict |",
+              "|---|---|---|---|---|"]
+    for name, r in ad["runs"].items():
+        a, p = r.get("angle", {}), r.get("pressure") or {}
+        lines.append(f"| {name}{' (held out)' if r['held_out'] else ''} | {_f(a.get('ratio'))} | "
+                     f"{_f(a.get('autocorrelation_lag1'))} | {_f(p.get('ratio'))} | {r['verdict']} |")
+    lines += ["", f"Intervals widened by {math.sqrt(ad['interval_inflation']):.3g}x for the residuals' correlation "
+              "(docs/calibration.md).", "", "## Fitted parameters", "", "| parameter | estimate | 95 % interval |",
+              "|---|---|---|"]
+    for path, prm in cal["parameters"].items():
+        lines.append(f"| {path} | {_f(prm['estimate'])} | [{_f(prm['ci95'][0])}, {_f(prm['ci95'][1])}] |")
+    pred = camp["predicted"]
+    lines += ["", "## Gains and predicted tracking", "", "`" + " ".join(f"{k}={_f(v)}" for k, v in gainset["gains"].items())
+              + "`", "", f"Predicted rmse {_f(pred.get('rmse_deg'))} deg (range {pred.get('rmse_deg_range')}), "
+              f"max {_f(pred.get('max_deg'))} deg (worst {_f(pred.get('max_deg_worst'))}) over "
+              f"{pred.get('scenarios')} scenarios; margin kept to 95.2 deg: {camp['margin_deg']} deg.", ""]
+    if comparison:
+        lines += ["## Measured against predicted", "", "| run | logged with round | measured rmse | predicted rmse |"
+                  " measured max | predicted max |", "|---|---|---|---|---|---|"]
+        for x in comparison:
+            m, pr = x["measured"], x.get("predicted") or {}
+            lines.append(f"| {x['run']} | {x['logged_with_round']} | {_f(m['rmse_deg'])} | {_f(pr.get('rmse_deg'))} | "
+                         f"{_f(m['max_deg'])} | {_f(pr.get('max_deg'))} |")
+        lines.append("")
+    lines += ["![fit](fit.png)", ""]
+    return "\n".join(lines)
+
+
+def _f(v: Any) -> str:
+    return "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)

@@ -1,0 +1,159 @@
+"""Choosing the model structure of a calibration on data it did not fit.
+
+Candidates differ in what the plant holds (spec sections 12 and 14): a first- or second-order
+spool, with or without the pressure transducer's lag; the control delay and the encoder latency
+are searched inside every fit (integers). Each candidate is fitted with the runs of one fold and
+scored on the run(s) it did not fit: the named holdout runs if any, else leave-one-run-out over
+the fitted runs (each run held out once, the others fitted). The score is the held-out residual
+RMS over the noise floor, angle and pressure averaged (`tuner.adequacy`), then averaged over the
+folds. The candidate with the lowest score wins, unless a simpler one (fewer fitted parameters)
+scores within `SIMPLER_WITHIN` of it. Then friction and the dead band are dropped from the
+winner when its fit cannot tell them from zero (their 95 % interval holds 0) and dropping them
+does not score worse. The report lists every candidate, its score per fold, and why one won.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from models.scenario import Scenario
+from tuner.adequacy import floors
+
+SIMPLER_WITHIN = 0.05  # a simpler candidate within 5 % of the best score wins
+ProgressFn = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    name: str
+    parameters: dict[str, dict[str, Any]]  # calibration paths -> bounds
+    dropped: tuple[str, ...] = ()  # effects switched off in the base ("friction", "dead band")
+
+    def base_document(self, base: dict[str, Any]) -> dict[str, Any]:
+        """The base scenario document with the dropped effects off."""
+        for effect in self.dropped:
+            base = _without(base, effect)
+        return base
+
+
+def spool_candidates(base: Scenario, common: Mapping[str, dict[str, Any]]) -> list[Candidate]:
+    """The spool x pressure-lag candidates over the `common` parameters, simplest first."""
+    first = {"valve.time_constant_s": {"low": 0.0005, "high": 0.03, "log": True}}
+    second = {"valve.natural_frequency_hz": {"low": 15.0, "high": 500.0, "log": True},
+              "valve.damping_ratio": {"low": 0.15, "high": 2.0}}
+    lag = {"sensors.pressure_lag_s": {"low": 0.0, "high": 0.005}}
+    out = [Candidate("first-order spool", {**common, **first}),
+           Candidate("second-order spool", {**common, **second}),
+           Candidate("first-order spool + pressure lag", {**common, **first, **lag}),
+           Candidate("second-order spool + pressure lag", {**common, **second, **lag})]
+    if base.valve.time_constant_s == 0 and not base.valve.second_order:
+        out = [c for c in out if "first-order" not in c.name]  # an ideal valve has no lag to fit
+    return out
+
+
+def folds(runs: Sequence[str], holdout: Sequence[str]) -> list[tuple[list[str], list[str]]]:
+    """(fitted, scored) run names per fold: the holdout if named, else leave-one-run-out."""
+    if holdout:
+        return [(list(runs), list(holdout))]
+    if len(runs) < 2:
+        return [(list(runs), list(runs))]  # nothing to hold out: scored on what it fitted (said)
+    return [([r for r in runs if r != out], [out]) for out in runs]
+
+
+def score_of(result: Mapping[str, Any], scored: Sequence[str], angle_floor: float, pressure_floor: float) -> float:
+    """Held-out RMS / noise floor, angle and pressure averaged, over the scored runs."""
+    parts = []
+    for name in scored:
+        m = result["holdout"].get(name) or result["fit"].get(name)
+        ratios = [m["angle_rmse_deg"] / angle_floor]
+        if m.get("load_pressure_rmse_mpa") is not None and pressure_floor > 0:
+            ratios.append(m["load_pressure_rmse_mpa"] / pressure_floor)
+        parts.append(sum(ratios) / len(ratios))
+    return float(sum(parts) / len(parts)) if parts else math.inf
+
+
+def choose_structure(
+    spec: Mapping[str, Any], base: Scenario, runs: Sequence[str], holdout: Sequence[str], texts: Mapping[str, str],
+    common: Mapping[str, dict[str, Any]], calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]],
+    progress: ProgressFn | None = None,
+) -> tuple[Candidate, dict[str, Any]]:
+    """The structure chosen and the report (`candidates`: name, parameters, per-fold scores,
+    score; `chosen`, `reason`, `scored_on`). `calibrate(spec_doc, texts)` runs one calibration."""
+    af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa,
+                    float(spec.get("noise", {}).get("angle_deg", 0.0027)), 0.01)
+    plan = folds(runs, holdout)
+    report: dict[str, Any] = {"scored_on": "holdout" if holdout else ("leave-one-run-out" if len(runs) > 1 else
+                                                                       "the fitted run (only one run)"),
+                              "folds": [{"fitted": f, "scored": s} for f, s in plan], "candidates": []}
+
+    def evaluate(cand: Candidate) -> dict[str, Any]:
+        scores = []
+        for k, (fitted, scored) in enumerate(plan):
+            if progress:
+                progress(f"structure: {cand.name}, fold {k + 1}/{len(plan)}")
+            doc = {**spec, "runs": fitted, "holdout": [s for s in scored if s not in fitted], "parameters": cand.parameters}
+            scores.append(score_of(calibrate(doc, texts), scored, af, pf))
+        entry = {"name": cand.name, "parameters": sorted(cand.parameters), "fold_scores": scores,
+                 "score": float(sum(scores) / len(scores))}
+        report["candidates"].append(entry)
+        return entry
+
+    cands = spool_candidates(base, common)
+    entries = [evaluate(c) for c in cands]
+    best = min(entries, key=lambda e: e["score"])
+    chosen_i = next(i for i, e in enumerate(entries)
+                    if e["score"] <= best["score"] * (1 + SIMPLER_WITHIN) and len(e["parameters"]) <= len(best["parameters"]))
+    chosen, entry = cands[chosen_i], entries[chosen_i]
+    why = (f"{chosen.name}: lowest held-out misfit ({entry['score']:.3g}x the noise floor)" if entry is best else
+           f"{chosen.name}: within {SIMPLER_WITHIN:.0%} of the best ({best['name']}, {best['score']:.3g}) with fewer parameters")
+    report.update(chosen=chosen.name, reason=why)
+    return chosen, report
+
+
+def drop_unseen_effects(
+    chosen: Candidate, result: Mapping[str, Any], report: dict[str, Any], spec: Mapping[str, Any], base: Scenario,
+    runs: Sequence[str], holdout: Sequence[str], texts: Mapping[str, str],
+    calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]], progress: ProgressFn | None = None,
+) -> Candidate:
+    """Friction and the dead band off (their values 0) when the chosen fit's interval holds 0
+    and the structure without them scores no worse on held-out data."""
+    af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa, 0.0027, 0.01)
+    plan = folds(runs, holdout)
+    for effect, paths in (("friction", ("friction.coulomb_n", "friction.static_n")),
+                          ("dead band", ("valve.deadband_fraction",))):
+        present = [p for p in paths if p in chosen.parameters]
+        if not present:
+            continue
+        if not all(result["parameters"][p]["ci95"][0] <= 0.0 for p in present):
+            continue
+        reduced = Candidate(f"{chosen.name} without {effect}",
+                            {k: v for k, v in chosen.parameters.items() if k not in present}, (*chosen.dropped, effect))
+        scores = []
+        for k, (fitted, scored) in enumerate(plan):
+            if progress:
+                progress(f"structure: {reduced.name}, fold {k + 1}/{len(plan)}")
+            doc = {**spec, "runs": fitted, "holdout": [s for s in scored if s not in fitted],
+                   "parameters": reduced.parameters, "base": reduced.base_document(spec["base"])}
+            scores.append(score_of(calibrate(doc, texts), scored, af, pf))
+        score = float(sum(scores) / len(scores))
+        report["candidates"].append({"name": reduced.name, "parameters": sorted(reduced.parameters),
+                                     "fold_scores": scores, "score": score})
+        best = next(c for c in report["candidates"] if c["name"] == chosen.name)["score"]
+        if score <= best * (1 + SIMPLER_WITHIN):
+            report["reason"] += f"; {effect} dropped (its interval holds 0 and without it scores {score:.3g})"
+            report["chosen"] = reduced.name
+            chosen = reduced
+    return chosen
+
+
+def _without(base: dict[str, Any], effect: str) -> dict[str, Any]:
+    """The base document with an effect switched off (friction forces 0, dead band 0)."""
+    doc = dict(base)
+    if effect == "friction":
+        doc["friction"] = {**doc.get("friction", {}), "coulomb_n": 0.0, "static_n": 0.0}
+    else:
+        doc["valve"] = {**doc.get("valve", {}), "deadband_fraction": 0.0}
+    return doc
