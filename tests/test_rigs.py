@@ -201,8 +201,9 @@ def test_judge_agrees_with_the_reference_at_converged_substeps() -> None:
     assert {k: m[k] for k in ref} == ref
     half = simulate_reference(rig.document(), PAPER_EXP_GAINS, substeps=n // 2)["metrics"]
     assert abs(half["rmse_deg"] - ref["rmse_deg"]) <= 0.005 * ref["rmse_deg"]
-    # The paper's experimental gains chatter on this rig (2-sample delay): u_tv over 0.3.
     assert m["constraints"] == rigs.hard_constraints(ref)
+    # The paper's experimental gains chatter on this rig (2-sample delay): u_tv over 0.3.
+    assert m["u_tv"] > rigs.U_TV_MAX and not m["constraints"]["u_tv"] and not m["ok"]
     assert m["ok"] == all(m["constraints"].values())
 
 
