@@ -22,7 +22,12 @@ SIMD lanes (`tuner.lanes`, issue 19): the batch per rollout in lanes against the
 way (target: >= 2.5x); then the whole `examples/robust.yaml` and `examples/rig.yaml` commands
 (`tuner tune`, fresh processes, the scalar and the SIMD run one after the other, rounds
 interleaved) with their walls, simulations, objective, feasibility and validation fraction.
-`--simd-only` prints just these rows, `--no-examples` leaves the commands out (minutes each).
+`--simd-only` prints just these rows (and the per-preset agreement of the metrics),
+`--no-examples` leaves the commands out (minutes each), `--examples-only` runs only them;
+`--no-wall-cap` lifts the jobs' `max_wall_s` (both modes then run the whole simulation budget),
+`--seed N` replaces the jobs' seed, `--example SPEC` runs one job, `--keep DIR` keeps the gain
+sets; each job's rows end with the SIMD run's tuned gains on the job's tuning and validation
+scenarios, SIMD against scalar (`--optimum SPEC GAINSET` alone does that for any gain set).
 """
 
 from __future__ import annotations
