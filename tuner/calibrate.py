@@ -113,7 +113,8 @@ class CalibrationSpec(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
     starts: Annotated[int, Field(ge=1, le=32)] = 4
     max_evaluations: Annotated[int, Field(ge=10, le=5000)] = 200
-    substeps: Annotated[int, Field(ge=1, le=16)] = 2
+    # RK4 steps per sample of the replays; None: chosen (`replay_substeps`)
+    substeps: Annotated[int, Field(ge=1, le=16)] | None = None
 
     @model_validator(mode="after")
     def _distinct_runs(self) -> CalibrationSpec:
@@ -316,9 +317,46 @@ def prepare_problem(
     key, p_ref, theta_ref, B = _affine_map(spec, doc, params, base)
     runs = tuple(_recording(run_texts, n, f"runs.{i}", base.sample_time_s) for i, n in enumerate(spec.runs))
     holdout = tuple(_recording(run_texts, n, f"holdout.{i}", base.sample_time_s) for i, n in enumerate(spec.holdout))
+    if spec.substeps is None:
+        n = replay_substeps(key, p_ref, [*runs, *holdout], ranges[DELAY_PATH][0], ranges[LATENCY_PATH][0], base,
+                            spec.noise)
+        key = dataclasses.replace(key, substeps=n)
     # Runs without the pressure column are fitted on the angle alone.
     return Problem(spec, doc, base, tuple(params), ranges[DELAY_PATH], ranges[LATENCY_PATH], key, p_ref, theta_ref, B,
                    runs, holdout)
+
+
+REPLAY_TOLERANCE = 0.25  # of the noise floor: the RMS change of a replay between n and 2n substeps accepted
+MAX_REPLAY_SUBSTEPS = 16
+
+
+def replay_substeps(key: ReplayKey, p: NDArray[np.float64], runs: Sequence[Recording], delay: int, latency: int,
+                    base: Scenario, noise: Noise) -> int:
+    """The RK4 substeps of a calibration's replays: doubled from 2 until replaying every run at n
+    and at 2n differs by at most `REPLAY_TOLERANCE` of the noise floor in RMS, angle and pressure
+    (at the reference point of the fit, every fitted effect on). An open-loop replay integrates its
+    error over the run: with a stiff second-order spool and stick-slip, 2 substeps can be off by
+    several encoder counts, which a fit would otherwise absorb into wrong parameters."""
+    from tuner.adequacy import floors
+
+    af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa, noise.angle_deg,
+                    noise.load_pressure_mpa)
+
+    def replays(n: int) -> list[NDArray[np.float64]]:
+        k = dataclasses.replace(key, substeps=n, n_dir=0)
+        return [Y for Y, _ in evaluate_many([ReplayTask(k, p, None, r.command_m3_per_s, delay, latency) for r in runs])]
+
+    n, prev = 2, replays(2)
+    while n < MAX_REPLAY_SUBSTEPS:
+        cur = replays(2 * n)
+        da = max(float(np.sqrt(np.mean((a[0] - b[0]) ** 2))) for a, b in zip(prev, cur, strict=True))
+        dp = max(float(np.sqrt(np.mean((a[1] - b[1]) ** 2))) for a, b in zip(prev, cur, strict=True))
+        if not (np.isfinite(da) and np.isfinite(dp)):
+            return max(n, 4)  # the reference point diverges open loop: no evidence; a safe middle
+        if da <= REPLAY_TOLERANCE * af and (pf <= 0 or dp <= REPLAY_TOLERANCE * pf):
+            return n
+        n, prev = 2 * n, cur
+    return n
 
 
 def _recording(texts: Mapping[str, str], name: str, field: str, ts: float) -> Recording:
@@ -400,7 +438,7 @@ def _affine_map(
                     f"parameters.{params[j].path}",
                     f"multiplies parameters.{params[i].path} in the plant (only their product is seen): fit one of them",
                 )
-    key = ReplayKey(structure[0], base.sample_time_s, spec.substeps, len(p_ref), n, structure[1])
+    key = ReplayKey(structure[0], base.sample_time_s, spec.substeps or 2, len(p_ref), n, structure[1])
     return key, p_ref, theta_ref, B
 
 
@@ -703,7 +741,8 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
         "statistics": {"cost": fr.cost, "residual_variance": s2, "degrees_of_freedom": dof,
                        "weighted_rms": math.sqrt(s2)},
         "search": {"replays": fr.counter.replays, "jacobians": fr.counter.jacobians, "starts": prob.spec.starts,
-                   "delays": list(prob.delays), "latencies": list(prob.latencies), "final_evaluations": fr.iterations, "fit_wall_s": round(fr.wall_s, 3)},
+                   "delays": list(prob.delays), "latencies": list(prob.latencies), "substeps": prob.key.substeps,
+                   "final_evaluations": fr.iterations, "fit_wall_s": round(fr.wall_s, 3)},
         "provenance": {
             "spec": prob.spec.model_dump(mode="json"),
             "base": {"name": prob.base.name, "sha256": _sha(base_doc), "document": base_doc},
@@ -746,7 +785,37 @@ def run_calibration(
     spec = parse_spec(spec_doc)
     prob = prepare_problem(spec, runs, base_dir)
     fr = fit(prob, progress=progress, should_stop=should_stop)
+    if spec.substeps is None:  # the substeps chosen at the fit's start point, checked at its end
+        n = replay_substeps(prob.key, prob.p_of(fr.theta), [*prob.runs, *prob.holdout], fr.delay, fr.latency,
+                            prob.base, spec.noise)
+        if n > prob.key.substeps:
+            prob = dataclasses.replace(prob, key=dataclasses.replace(prob.key, substeps=n))
+            fr = polish(prob, fr, should_stop)
     return build_result(prob, fr, time.monotonic() - t0)
+
+
+def polish(prob: Problem, fr: FitResult, should_stop: StopFn | None = None) -> FitResult:
+    """The fit run on to convergence again from its solution (its delay and latency kept), e.g.
+    after the replays' substeps were raised."""
+    from scipy.optimize import least_squares
+    from threadpoolctl import threadpool_limits
+
+    t0 = time.monotonic()
+    stop = should_stop or (lambda: False)
+
+    def check() -> None:
+        if stop():
+            raise Stopped("calibration stopped")
+
+    res = Residuals(prob, prob.runs, (fr.delay, fr.latency), fr.counter, check)
+    z0 = np.clip([p.z(float(t)) for p, t in zip(prob.params, fr.theta, strict=True)], 0.0, 1.0)
+    with threadpool_limits(1, user_api="blas"):
+        sol = least_squares(res.residual, z0, jac=res.jacobian, bounds=(0.0, 1.0), method="trf", tr_solver="exact",
+                            ftol=1e-12, xtol=1e-10, gtol=1e-10, max_nfev=prob.spec.max_evaluations)
+    theta = np.array([p.theta(np.array(zj)) for p, zj in zip(prob.params, sol.x, strict=True)], dtype=float)
+    costs = dict(fr.shift_costs) | {(fr.delay, fr.latency): float(sol.cost)}
+    return dataclasses.replace(fr, theta=theta, cost=float(sol.cost), shift_costs=costs,
+                               wall_s=fr.wall_s + time.monotonic() - t0, iterations=fr.iterations + int(sol.nfev))
 
 
 def read_spec_file(path: str | Path) -> tuple[dict[str, Any], dict[str, str], Path]:
@@ -794,18 +863,23 @@ def replay_key(sc: Scenario, substeps: int = 2, n_dir: int = 0) -> ReplayKey:
     return ReplayKey(st, sc.sample_time_s, substeps, len(replay_parameters(sc)), n_dir, lag)
 
 
-def replay_recording(sc: Scenario, run: Recording, substeps: int = 2) -> ReplayOutcome:
+def replay_recording(sc: Scenario, run: Recording, substeps: int | None = None) -> ReplayOutcome:
     """The scenario's truth plant driven by the run's commands (with the scenario's delay), seen
-    through its sensors' lag and latency."""
+    through its sensors' lag and latency; at `substeps`, or (None) at those `replay_substeps`
+    chooses for this run (`metrics["substeps"]` says which)."""
     from tuner.replay import evaluate
 
-    task = ReplayTask(replay_key(sc, substeps), np.array(replay_parameters(sc)), None, run.command_m3_per_s,
-                      sc.control_delay_samples, sc.sensors.encoder_latency_samples)
+    p = np.array(replay_parameters(sc))
+    delay, latency = sc.control_delay_samples, sc.sensors.encoder_latency_samples
+    if substeps is None:
+        substeps = replay_substeps(replay_key(sc, 2), p, [run], delay, latency, sc, Noise())
+    task = ReplayTask(replay_key(sc, substeps), p, None, run.command_m3_per_s, delay, latency)
     Y, _ = evaluate(task)
     m = signal_rmse(run, Y)
     m["angle_max_abs_deg"] = float(np.max(np.abs(Y[0] - run.angle_deg)))
     m["load_pressure_max_abs_mpa"] = (None if run.load_pressure_mpa is None
                                       else float(np.max(np.abs(Y[1] - run.load_pressure_mpa))))
+    m["substeps"] = substeps
     return ReplayOutcome(Y, m)
 
 
@@ -852,7 +926,8 @@ def fit_png_of_result(result: Mapping[str, Any], runs: Mapping[str, str]) -> byt
     """The fit plot of a calibration result: every fitted and held-out run (CSV texts by name)
     replayed on the fitted scenario."""
     sc = scenario_from_document(result["scenario"], prefix="scenario")
-    substeps = int(result.get("provenance", {}).get("spec", {}).get("substeps", 2))
+    substeps = int(result.get("search", {}).get("substeps") or result.get("provenance", {}).get("spec", {}).get("substeps")
+                   or 2)
     items = []
     for label, part in (("fitted", result.get("fit", {})), ("held out", result.get("holdout", {}))):
         for name in part:

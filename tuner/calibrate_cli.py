@@ -33,7 +33,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(json.dumps({"scenario": sc.name, "run": args.run, **rep.metrics}))
         return 0
     m = rep.metrics
-    print(f"replay of {args.run} on scenario {sc.name} ({m['samples']} samples, delay {sc.control_delay_samples})")
+    print(f"replay of {args.run} on scenario {sc.name} ({m['samples']} samples, delay {sc.control_delay_samples}, "
+          f"RK4 substeps {m['substeps']})")
     print(f"  angle RMSE          {_fmt(m['angle_rmse_deg'])} deg   (max |error| {_fmt(m['angle_max_abs_deg'])} deg)")
     if m["load_pressure_rmse_mpa"] is not None:
         print(f"  load pressure RMSE  {_fmt(m['load_pressure_rmse_mpa'])} MPa   (max |error| {_fmt(m['load_pressure_max_abs_mpa'])} MPa)")
@@ -125,14 +126,15 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from tuner.rollout import DEFAULT_SUBSTEPS
 
     p = sub.add_parser("replay", help="replay a recorded run open loop on a scenario; fit RMSE per signal")
     p.add_argument("--scenario", default="paper-30m", help="preset, scenario file or calibration result (default paper-30m)")
     p.add_argument("--run", required=True, metavar="FILE.csv", help="recorded run (t_s, command_m3_per_s, angle_deg[, load_pressure_mpa])")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", metavar="OUT.png", help="measured vs replayed angle and pressure, with the residuals")
-    p.add_argument("--substeps", type=int, default=DEFAULT_SUBSTEPS, help="RK4 steps per sample")
+    p.add_argument("--substeps", type=int, default=None,
+                   help="RK4 steps per sample (default: doubled from 2 until the replay moves by at most a "
+                        "quarter of the encoder step; the output names the substeps used)")
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("calibrate", help="fit scenario parameters to recorded runs; write calibration/v1")

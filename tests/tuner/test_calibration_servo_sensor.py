@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from models.scenario import load_scenario, preset
+from tests.reference_model import simulate_reference
 from tuner.calibrate import replay_recording, run_calibration
 from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
-from tuner.recordings import parse_recording, record_run
+from tuner.recordings import format_recording, parse_recording
 
 
 def truth() -> dict[str, Any]:
@@ -33,12 +34,18 @@ RUNS = {"a.csv": ((95, 6), PAPER_EXPERIMENT_GAINS, 1), "b.csv": ((70, 4), PAPER_
         "c.csv": ((85, 5), PAPER_SIMULATION_GAINS, 3), "h.csv": ((60, 3), HOLDOUT_GAINS, 4)}
 
 
+LOG_SUBSTEPS = 16  # the runs are logged by the tests' independent reference at 16 RK4 substeps
+
+
 def logged(name: str) -> str:
+    """A run of the truth logged as a rig logs it (what the controller read and commanded), made
+    by the independent reference simulator, not by the product's rollout."""
     (target, move), gains, seed = RUNS[name]
     doc = json.loads(json.dumps(truth()))
     doc["reference"] = {"kind": "quintic", "start_deg": 0, "target_deg": target, "move_time_s": move}
     doc["sensors"]["noise_seed"] = seed
-    return record_run(doc, gains)
+    res = simulate_reference(doc, gains, substeps=LOG_SUBSTEPS)
+    return format_recording(res["t"], res["u"], res["angle_meas_deg"], res["pressure_meas_mpa"])
 
 
 @pytest.fixture(scope="module")
