@@ -67,6 +67,15 @@ def integration_check(
             "within_0_5_pct": worst <= 5e-3, "scenarios": per}
 
 
+def converged_metrics(spec: JobSpec, scenarios: list[Scenario], gains: dict[str, float]) -> list[dict[str, Any]]:
+    """The metrics of the gains on every scenario at the substeps where they converged
+    (`tuner.converge`; each dict names its `substeps`): what a gain set reports, while the search
+    ran at its own, coarser substeps."""
+    from tuner.simulate import simulate_many
+
+    return [simulate_many(sc, [gains], spec.controller)[0] for sc in scenarios]
+
+
 def run_tuning(
     spec: JobSpec,
     *,
@@ -96,6 +105,8 @@ def run_tuning(
         ok = []
         per: dict[str, dict[str, Any] | None] = {}
         metrics: list[dict[str, Any] | None] = list(vev.metrics) or [None] * len(validation)
+        if vev.metrics and spec.substeps is None:
+            metrics = list(converged_metrics(spec, validation, best.gains))
         for n, sc, m in zip(names, validation, metrics, strict=True):
             if m is None:
                 per[n] = None
@@ -115,7 +126,10 @@ def run_tuning(
             "scenario_sha256": [scenario_hash(sc) for sc in validation],
         }
     tuning_metrics = best.metrics or [{}] * len(tuning)  # [] when even the best was never simulated
-    integration = integration_check(spec, tuning, best.gains, tuning_metrics, result.fine_metrics)
+    searched_metrics = tuning_metrics
+    if best.metrics and spec.substeps is None:  # what the gain set reports: accurate by default
+        tuning_metrics = converged_metrics(spec, tuning, best.gains)
+    integration = integration_check(spec, tuning, best.gains, searched_metrics, result.fine_metrics)
     extra = {
         "integration": integration,
         "objective": {

@@ -4,6 +4,7 @@ import pytest
 
 import tuner
 from models.scenario import preset
+from tuner.rollout import DEFAULT_SUBSTEPS
 
 GAINS = dict(tuner.PAPER_EXPERIMENT_GAINS, tau2=10.0, tau3=1e4, tau4=0.1)
 TUNED = ("k1", "k2", "k3", "c1", "c2", "tau2", "tau3", "tau4", "b")
@@ -34,7 +35,7 @@ def test_gradient_matches_central_differences(name):
 
 
 def test_gradient_signals_match_the_simulation():
-    r = tuner.simulate("paper-30m", GAINS)
+    r = tuner.simulate("paper-30m", GAINS, substeps=DEFAULT_SUBSTEPS)  # the gradient's own substeps
     gr = tuner.gradient("paper-30m", GAINS)
     assert gr.signals["rmse_deg"] == pytest.approx(r.metrics["rmse_deg"], rel=1e-12)
     assert gr.signals["max_deg"] == pytest.approx(r.metrics["max_deg"], rel=1e-12)

@@ -23,16 +23,16 @@ def test_replay_of_a_closed_loop_run_reproduces_its_true_angle_and_pressure() ->
     """rig-30m (friction, dead band, 1-sample delay): the commands the controller sent, replayed
     open loop on the same plant, give back the simulated true angle and pressure to rounding."""
     sc = load_scenario("rig-30m")
-    r = simulate(sc, PAPER_EXPERIMENT_GAINS)
+    r = simulate(sc, PAPER_EXPERIMENT_GAINS, substeps=2)  # the same discretisation on both sides
     pl_mpa = np.asarray(r.signals["PL_pa"]) / 1e6
     run = parse_recording(format_recording(r.t, r.u, r.phi_deg, pl_mpa), "sim.csv", sc.sample_time_s)
-    rep = replay_recording(sc, run)
+    rep = replay_recording(sc, run, substeps=2)
     assert np.max(np.abs(rep.Y[0] - r.phi_deg)) < 1e-9
     assert np.max(np.abs(rep.Y[1] - pl_mpa)) < 1e-9
     assert rep.metrics["angle_rmse_deg"] < 1e-9
     # The delay is part of the replay: without it the same commands give another motion.
     no_delay = load_scenario({**sc.document(), "control_delay_samples": 0})
-    assert replay_recording(no_delay, run).metrics["angle_rmse_deg"] > 1e-4
+    assert replay_recording(no_delay, run, substeps=2).metrics["angle_rmse_deg"] > 1e-4
 
 
 def _short_runs(rows: int = 1001) -> dict[str, str]:

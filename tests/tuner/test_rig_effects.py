@@ -42,7 +42,8 @@ def test_rig_effects_match_reference(name, tmp_path, capsys):
     sc = SCENARIOS[name]
     path = tmp_path / "scenario.json"
     path.write_text(json.dumps(sc.document()))
-    assert main(["simulate", "--scenario", str(path), "--json"]) == 0  # the user's command
+    # the user's command, at the reference's substeps (the two implementations side by side)
+    assert main(["simulate", "--scenario", str(path), "--json", "--substeps", str(DEFAULT_SUBSTEPS)]) == 0
     ours = json.loads(capsys.readouterr().out)["metrics"]
     ref = simulate_reference(sc.document(), GAINS, substeps=DEFAULT_SUBSTEPS)["metrics"]
     assert not ours["diverged"] and not ref["diverged"]
@@ -50,13 +51,13 @@ def test_rig_effects_match_reference(name, tmp_path, capsys):
     assert abs(ours["max_deg"] - ref["max_deg"]) <= 0.002
     assert ours["u_tv"] == pytest.approx(ref["u_tv"], rel=5e-3)
     # Each effect moves the result measurably away from paper-30m (the effect is really on).
-    base = tuner.simulate("paper-30m", GAINS).metrics["rmse_deg"]
+    base = tuner.simulate("paper-30m", GAINS, substeps=DEFAULT_SUBSTEPS).metrics["rmse_deg"]
     assert abs(ours["rmse_deg"] / base - 1) > 0.02
 
 
 def test_rig_trajectories_match_reference_sample_by_sample():
     sc = preset("rig-30m")
-    ours = tuner.simulate(sc, GAINS)
+    ours = tuner.simulate(sc, GAINS, substeps=DEFAULT_SUBSTEPS)
     ref = simulate_reference(sc.document(), GAINS, substeps=DEFAULT_SUBSTEPS)
     assert np.max(np.abs(ours.phi_deg - ref["phi_deg"])) < 1e-4
     assert np.max(np.abs(ours.u - ref["u"])) < 1e-7
@@ -79,7 +80,7 @@ def test_rig_gradients_match_central_differences():
     exact = tuner.gradient(sc, gains)
     steps = {g: 1e-4 * abs(gains[g]) for g in tuned}
     sets = [dict(gains, **{g: gains[g] + s * steps[g]}) for g in tuned for s in (1, -1)]
-    runs = tuner.simulate_many(sc, sets)
+    runs = tuner.simulate_many(sc, sets, substeps=DEFAULT_SUBSTEPS)  # the gradient's own substeps
     signal_of = {"rmse_deg": lambda m: m["rmse_deg"], "max_deg": lambda m: m["max_deg"],
                  "final_deg": lambda m: m["final_err_deg"] + 95}
     checked = 0

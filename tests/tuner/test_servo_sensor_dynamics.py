@@ -12,11 +12,11 @@ from models.errors import InvalidInput
 from models.scenario import Scenario, preset, scenario_from_document
 from tests.reference_model import simulate_reference
 from tuner.cli import main
-from tuner.rollout import model_key
+from tuner.rollout import DEFAULT_SUBSTEPS, model_key
 
 GAINS = tuner.PAPER_EXPERIMENT_GAINS
 FIELDS = {
-    "spool": {"valve": {"natural_frequency_hz": 120.0, "damping_ratio": 0.6}},
+    "spool": {"valve": {"natural_frequency_hz": 150.0, "damping_ratio": 0.7}},
     "lag": {"sensors": {"pressure_lag_s": 0.001}},
     "latency": {"sensors": {"encoder_latency_samples": 2}},
     "all": {"valve": {"natural_frequency_hz": 120.0}, "sensors": {"pressure_lag_s": 0.0005, "encoder_latency_samples": 1}},
@@ -43,7 +43,7 @@ def test_section_14_matches_reference(name, tmp_path, capsys):
     assert ours["rmse_deg"] == pytest.approx(ref["rmse_deg"], rel=5e-3)
     assert abs(ours["max_deg"] - ref["max_deg"]) <= 0.002
     # Each field really acts: rig-30m without it tracks measurably differently.
-    base = tuner.simulate("rig-30m", GAINS).metrics["rmse_deg"]
+    base = tuner.simulate("rig-30m", GAINS, substeps=8).metrics["rmse_deg"]
     assert abs(ours["rmse_deg"] / base - 1) > 0.02
 
 
@@ -112,7 +112,7 @@ def test_section_14_gradients_match_central_differences():
     exact = tuner.gradient(sc, gains)
     steps = {g: 1e-4 * abs(gains[g]) for g in tuned}
     sets = [dict(gains, **{g: gains[g] + s * steps[g]}) for g in tuned for s in (1, -1)]
-    runs = tuner.simulate_many(sc, sets)
+    runs = tuner.simulate_many(sc, sets, substeps=DEFAULT_SUBSTEPS)  # the gradient's own substeps
     signal_of = {"rmse_deg": lambda m: m["rmse_deg"], "max_deg": lambda m: m["max_deg"],
                  "final_deg": lambda m: m["final_err_deg"] + 95}
     checked = 0
