@@ -27,8 +27,10 @@ Generated C (one library per structure, cached like the scalar one):
   from different scenarios) into the structure-of-arrays column and runs `step`; every
   `CHECK_EVERY` samples it masks lanes whose checksum accumulator went non-finite (diverged:
   their accumulators are frozen as they were at that check, so a lane's result never depends on
-  its neighbours) and stops once every lane is masked. Padding lanes of a short last group start
-  masked.
+  its neighbours; their state restarts from the lane's start, since NaN or inf arguments send
+  the whole vector's libmvec call to its scalar fallback) and stops once every lane is masked.
+  Padding lanes of a short last group (copies of its last pair) start masked. `exp` goes
+  through `_WRAPPERS` (libmvec's fast path for every finite argument).
 
 A lane's arithmetic is the scalar rollout's, instruction by instruction, except the vector math
 functions (libmvec's are within 4 ULP, glibc's scalar ones within 1; docs/simulation.md has the
