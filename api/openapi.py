@@ -83,9 +83,20 @@ CALIBRATION_RESULT_SCHEMA: dict[str, Any] = {
 
 def _add_schemas(target: dict[str, Any], schemas: dict[str, Any]) -> None:
     for name, schema in schemas.items():
-        if name in target and target[name] != schema:
+        # FastAPI leaves out null defaults (and null fields of a default) that pydantic writes.
+        if name in target and _without_null_defaults(target[name]) != _without_null_defaults(schema):
             raise RuntimeError(f"two different OpenAPI schemas named {name!r}")
         target[name] = schema
+
+
+def _without_null_defaults(schema: Any, in_default: bool = False) -> Any:
+    """`schema` without `"default": null` and, inside a default value, without null fields."""
+    if isinstance(schema, dict):
+        return {k: _without_null_defaults(v, in_default or k == "default") for k, v in schema.items()
+                if not ((k == "default" or in_default) and v is None)}
+    if isinstance(schema, list):
+        return [_without_null_defaults(v, in_default) for v in schema]
+    return schema
 
 
 def _ref(name: str) -> dict[str, str]:

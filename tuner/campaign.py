@@ -60,6 +60,8 @@ from tuner.structure import Candidate, choose_structure, drop_unseen_effects
 SPEC_FILE = "campaign.yaml"
 U_TV_MAX = 0.3  # [m^3/s] valve-wear bound of every campaign's tuning
 MARGIN_DEG = {"adequate": 0.03, "marginal": 0.06, "inadequate": 0.10}  # kept to the angle limit
+SCREEN_SUBSTEPS = 4  # RK4 substeps of the structure candidates' fits
+SCREEN_EVALUATIONS = 60  # least-squares evaluations of each candidate's fit
 ProgressFn = Callable[[str], None]
 
 
@@ -196,7 +198,10 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None) -> tuple
     if not c.base.friction.active:
         base_doc["friction"] = {**base_doc["friction"], "coulomb_n": 0.0, "static_n": 1.0}  # fitted from 0 up
     sens = c.base.sensors
+    # The candidates are compared at 4 RK4 substeps and 60 evaluations per fit (the ranking needs
+    # no more); the chosen structure's final fit chooses its substeps and runs to convergence.
     spec = {"name": f"{c.base.name}-calibrated", "base": base_doc, "seed": c.spec.seed, "starts": 1,
+            "substeps": SCREEN_SUBSTEPS, "max_evaluations": SCREEN_EVALUATIONS,
             "noise": {"angle_deg": max(sens.encoder_resolution_deg, 1e-4),
                       "load_pressure_mpa": sens.pressure_noise_mpa if sens.pressure_noise_mpa > 0 else 0.01}}
     fitted = [n for n in c.runs if n not in c.spec.holdout]
@@ -218,8 +223,9 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None) -> tuple
 
 def _final(spec: dict[str, Any], base_doc: dict[str, Any], cand: Candidate, fitted: list[str],
            c: Campaign) -> dict[str, Any]:
-    doc = {**spec, "starts": 2, "base": cand.base_document(base_doc), "runs": fitted, "holdout": list(c.spec.holdout),
-           "parameters": cand.parameters}
+    doc = {k: v for k, v in spec.items() if k not in ("substeps", "max_evaluations")}
+    doc |= {"starts": 2, "base": cand.base_document(base_doc), "runs": fitted, "holdout": list(c.spec.holdout),
+            "parameters": cand.parameters}
     return run_calibration(doc, dict(c.texts))
 
 

@@ -146,8 +146,8 @@ def simulate(
     summary, Y = prep.model.rollout_of(gain_vector(controller, g), prep.inputs)
     rows = dict(zip(prep.model.key.outputs, Y, strict=True))
     signals = {"t_s": prep.inputs.t_s, "phi_d_deg": prep.inputs.phi_d_deg, **rows}
-    return SimulationResult(prep.scenario, controller, g, prep.metrics(summary), _certificate(prep, g), signals,
-                            substeps, ok)
+    metrics = prep.metrics(summary) | ({"substeps": substeps} if runs is not None else {})
+    return SimulationResult(prep.scenario, controller, g, metrics, _certificate(prep, g), signals, substeps, ok)
 
 
 def simulate_many(

@@ -348,10 +348,18 @@ def substeps_of(gainset: Mapping[str, Any]) -> int:
     return used if isinstance(used, int) and used > 0 else DEFAULT_SUBSTEPS
 
 
+def scenario_substeps(gainset: Mapping[str, Any], name: str) -> int | None:
+    """The substeps to re-simulate one tuning scenario at: None (chosen again, as they were) when
+    its metrics were computed at converged substeps (they name them), else `substeps_of`."""
+    m = (gainset.get("metrics") or {}).get(name)
+    if isinstance(m, Mapping) and isinstance(m.get("substeps"), int):
+        return None
+    return substeps_of(gainset)
+
+
 def simulate_commands(gainset: Mapping[str, Any], gains_file: str) -> list[str]:
     """The `tuner simulate` command line that re-checks the gain set, per tuning scenario
     (inline scenario documents are downloaded next to the gain set under `<name>.json`)."""
-    substeps = substeps_of(gainset)
     controller = str(gainset.get("controller", "absmc"))
     from models.scenario import PRESET_NAMES
 
@@ -361,21 +369,12 @@ def simulate_commands(gainset: Mapping[str, Any], gains_file: str) -> list[str]:
         scenario = (
             name if name in PRESET_NAMES and not _differs_from_preset(entry) else (f"{name}.json")
         )
+        substeps = scenario_substeps(gainset, name)
+        fixed = [] if substeps is None else ["--substeps", str(substeps)]
         out.append(
             shlex.join(
-                [
-                    "tuner",
-                    "simulate",
-                    "--scenario",
-                    scenario,
-                    "--controller",
-                    controller,
-                    "--gains",
-                    gains_file,
-                    "--substeps",
-                    str(substeps),
-                ]
-            )  # fmt: skip
+                ["tuner", "simulate", "--scenario", scenario, "--controller", controller, "--gains", gains_file, *fixed]
+            )
         )
     return out
 
@@ -460,7 +459,7 @@ def trajectory(gainset: Mapping[str, Any], index: int = 0) -> dict[str, Any]:
     if not 0 <= index < len(entries):
         raise IndexError(index)
     entry = entries[index]
-    substeps = substeps_of(gainset)
+    substeps = scenario_substeps(gainset, entry["name"])
     sc = _scenario(entry)
     r = simulate(sc, dict(gainset["gains"]), str(gainset.get("controller", "absmc")), substeps)
     step = max(1, math.ceil(len(r.t) / MAX_POINTS))

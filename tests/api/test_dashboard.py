@@ -227,7 +227,8 @@ def test_succeeded_job_page_from_a_real_simulation(client: TestClient, store: Jo
     assert html.count('class="hbar"') == 10  # the rmse histogram over the draws
     assert '<th>k1</th><td><div class="hbar-h">' in html  # importances
     cmd = "tuner simulate --scenario paper-30m --controller absmc --gains"
-    assert cmd in html and "--substeps 2" in html
+    # the metrics name the substeps they converged at: the command lets simulate choose them again
+    assert cmd in html and "--substeps" not in html
     # the gain set download is the API's document
     dl = client.get(f"/jobs/{job.id}/gainset.json")
     assert dl.headers["content-disposition"].startswith('attachment; filename="done-')

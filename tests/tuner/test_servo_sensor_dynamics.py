@@ -16,7 +16,7 @@ from tuner.rollout import DEFAULT_SUBSTEPS, model_key
 
 GAINS = tuner.PAPER_EXPERIMENT_GAINS
 FIELDS = {
-    "spool": {"valve": {"natural_frequency_hz": 150.0, "damping_ratio": 0.7}},
+    "spool": {"valve": {"natural_frequency_hz": 110.0, "damping_ratio": 0.5}},
     "lag": {"sensors": {"pressure_lag_s": 0.001}},
     "latency": {"sensors": {"encoder_latency_samples": 2}},
     "all": {"valve": {"natural_frequency_hz": 120.0}, "sensors": {"pressure_lag_s": 0.0005, "encoder_latency_samples": 1}},

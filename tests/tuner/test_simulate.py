@@ -12,8 +12,11 @@ def test_batch_equals_single_runs():
     sets = [tuner.PAPER_EXPERIMENT_GAINS, tuner.PAPER_SIMULATION_GAINS, dict(tuner.PAPER_EXPERIMENT_GAINS, k3=90.0)]
     batch = tuner.simulate_many("paper-30m", sets)
     for g, m in zip(sets, batch, strict=True):
-        single = tuner.simulate("paper-30m", g).metrics
-        assert m == pytest.approx(single, rel=1e-12)
+        single = tuner.simulate("paper-30m", g)
+        assert m["substeps"] == single.substeps  # each run at the substeps where it converged
+        assert m == pytest.approx(single.metrics, rel=1e-12)
+    fixed = tuner.simulate_many("paper-30m", sets, substeps=2)
+    assert fixed[1] == pytest.approx(tuner.simulate("paper-30m", sets[1], substeps=2).metrics, rel=1e-12)
 
 
 def test_every_controller_runs_and_tracks():
@@ -65,14 +68,14 @@ def test_virtual_machine_fallback_without_a_compiler():
 
 
 def test_metrics_folded_in_the_loop_match_the_trajectories():
-    r = tuner.simulate("paper-30m", tuner.PAPER_EXPERIMENT_GAINS)
+    r = tuner.simulate("paper-30m", tuner.PAPER_EXPERIMENT_GAINS, substeps=2)  # the gradient's substeps
     err = r.phi_deg - r.signals["phi_d_deg"]
     m = r.metrics
     assert m["rmse_deg"] == pytest.approx(np.sqrt(np.mean(err**2)), rel=1e-9)
     assert m["max_deg"] == pytest.approx(r.phi_deg.max(), abs=1e-12)
     assert m["max_abs_err_deg"] == pytest.approx(np.abs(err).max(), abs=1e-12)
     assert m["u_tv"] == pytest.approx(np.abs(np.diff(r.u)).sum(), rel=1e-9)
-    summary_only = tuner.simulate_many("paper-30m", [tuner.PAPER_EXPERIMENT_GAINS])[0]
+    summary_only = tuner.simulate_many("paper-30m", [tuner.PAPER_EXPERIMENT_GAINS], substeps=2)[0]
     assert summary_only == pytest.approx(m, rel=1e-12)
     g = tuner.gradient("paper-30m", tuner.PAPER_EXPERIMENT_GAINS)
     assert g.signals["rmse_deg"] == pytest.approx(m["rmse_deg"], rel=1e-12)
@@ -86,7 +89,7 @@ def test_trajectories_are_the_casadi_calls_bit_for_bit():
     prep = prepare("paper-30m")
     g = gain_vector("absmc", parse_gains("absmc", tuner.PAPER_EXPERIMENT_GAINS))
     summary, Y = prep.model.rollout(g, prep.inputs.p, prep.inputs.cols, prep.inputs.lim)
-    r = tuner.simulate("paper-30m", tuner.PAPER_EXPERIMENT_GAINS)
+    r = tuner.simulate("paper-30m", tuner.PAPER_EXPERIMENT_GAINS, substeps=2)  # prepare's default
     for row, name in zip(np.array(Y), prep.model.key.outputs, strict=True):
         assert np.array_equal(r.signals[name], row), name
     assert r.metrics == prep.metrics(np.array(summary))

@@ -50,6 +50,16 @@ def test_same_spec_and_seed_give_the_same_gains():
 
 def test_wall_budget_is_enforced():
     spec = small_job(budget={"max_simulations": 10_000_000, "max_wall_s": 3})
+    # Compile first what the search builds on first use (its batches' SIMD lanes, the local
+    # phase's gradients, the fine pick's model at 4x the substeps: 5-30 s each on a cold cache),
+    # so the wall measured is the search's, not the compiler's.
+    import tuner
+    from tuner.search import FINE_FACTOR
+    from tuner.simulate import prepare
+
+    for n in (2, FINE_FACTOR * 2):
+        tuner.simulate_many("paper-ideal", [tuner.PAPER_EXPERIMENT_GAINS] * 2, substeps=n)
+    assert prepare("paper-ideal").model.gradient is not None
     doc = run_tuning(spec)
     assert doc["search"]["wall_s"] < 3 + 2.0  # at most one batch past the limit
 
