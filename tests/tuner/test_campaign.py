@@ -76,12 +76,21 @@ def test_merge_and_corners():
     assert names == ["rig-30m-slow-spool", "rig-30m-delay+1", "rig-30m-sensors-late"]
 
 
+SHORT = [({"target_deg": 60, "move_time_s": 3}, 4), ({"target_deg": 45, "move_time_s": 2.5}, 5),
+         ({"target_deg": 50, "move_time_s": 3}, 6)]
+
+
 @pytest.mark.slow
-def test_a_small_round_keeps_the_hard_constraints_on_the_rig(tmp_path, logged, capsys):
-    """A CI-sized round (a 25 s search) on the in-family rig: the gains it calls safe keep every
-    hard constraint and u_tv <= 0.3 on the rig itself (judged by the reference simulator)."""
-    spec = "base: rig-30m\ntuning: {budget: {max_wall_s: 25, max_simulations: 4000}}\n"
-    d = folder(tmp_path, logged, spec)
+@pytest.mark.acceptance
+def test_a_small_round_keeps_the_hard_constraints_on_the_rig(tmp_path, capsys):
+    """A CI-sized round on the in-family rig (three 4 s runs, one held out: one fold per
+    candidate structure; a 20 s search): the gains it calls safe keep every hard constraint and
+    u_tv <= 0.3 on the rig itself (judged by the reference simulator), and beat the paper's.
+    The full-size rounds on every test rig: `python -m bench.campaign`."""
+    runs = {f"run-{i}.csv": log_run("in-family", paper_gains(), reference=ref, seed=seed, duration_s=4.0, substeps=4)
+            for i, (ref, seed) in enumerate(SHORT)}
+    spec = "base: rig-30m\nholdout: [run-2.csv]\ntuning: {budget: {max_wall_s: 20, max_simulations: 3000}}\n"
+    d = folder(tmp_path, runs, spec)
     out = tmp_path / "gains.json"
     code = main(["campaign", str(d), "-o", str(out)])
     assert code in (0, 1)
@@ -92,6 +101,7 @@ def test_a_small_round_keeps_the_hard_constraints_on_the_rig(tmp_path, logged, c
         pytest.fail("the small round found no gains it could call safe: " + (rounds / "report.md").read_text()[:300])
     doc = json.loads(out.read_text())
     assert doc["schema"] == "gainset/v1" and doc["campaign"]["round"] == 0 and doc["campaign"]["safe"]
+    assert doc["campaign"]["structure"]["scored_on"] == "holdout"
     assert doc["campaign"]["structure"]["chosen"] and doc["campaign"]["adequacy"]["verdict"]
     on_rig = judge("in-family", doc["gains"])
     assert on_rig["ok"], on_rig

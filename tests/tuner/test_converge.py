@@ -34,7 +34,8 @@ def rmse_at(scenario, gains, substeps: int) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("gains", list(GAINS))
+@pytest.mark.parametrize("gains", [pytest.param("paper-exp", marks=pytest.mark.acceptance), "paper-sim",
+                                   "tuned-switching", "tuned-plain"])
 def test_simulate_on_rig_30m_is_within_half_a_percent_of_8x(gains, capsys):
     assert main(["simulate", "--scenario", "rig-30m", "--json", "--gains",
                  ",".join(f"{k}={v}" for k, v in GAINS[gains].items())]) == 0
@@ -63,6 +64,7 @@ def rig_with(fields: str) -> dict:
 
 
 @pytest.mark.slow
+@pytest.mark.acceptance
 @pytest.mark.parametrize("fields", list(SECTION_14))
 def test_simulate_with_section_14_is_within_half_a_percent_of_8x(fields):
     doc = rig_with(fields)
@@ -72,6 +74,7 @@ def test_simulate_with_section_14_is_within_half_a_percent_of_8x(fields):
 
 
 @pytest.mark.slow
+@pytest.mark.acceptance
 def test_a_run_that_never_settles_says_so():
     """rig-30m with a lightly damped 120 Hz spool under the paper's gains: stick-slip and the
     quantiser make rmse jump by ~1 % from one substep count to the next (measured 0.0693-0.0706
