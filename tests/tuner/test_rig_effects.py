@@ -10,6 +10,7 @@ import pytest
 import tuner
 from models.scenario import Scenario, preset
 from tests.reference_model import PRESETS, simulate_reference
+from tests.tuner.central_differences import check_gradients
 from tuner.cli import main
 from tuner.rollout import DEFAULT_SUBSTEPS, model_key
 
@@ -76,23 +77,7 @@ def test_rig_gradients_match_central_differences():
     rig = preset("rig-30m")
     sc = rig.model_copy(update={"sensors": rig.sensors.model_copy(update={"encoder_resolution_deg": 0.0})})
     gains = dict(GAINS, tau2=10.0, tau3=1e4, tau4=0.1)
-    tuned = ("k1", "k2", "k3", "c1", "c2", "tau2", "tau3", "tau4", "b")
-    exact = tuner.gradient(sc, gains)
-    steps = {g: 1e-4 * abs(gains[g]) for g in tuned}
-    sets = [dict(gains, **{g: gains[g] + s * steps[g]}) for g in tuned for s in (1, -1)]
-    runs = tuner.simulate_many(sc, sets, substeps=DEFAULT_SUBSTEPS)  # the gradient's own substeps
-    signal_of = {"rmse_deg": lambda m: m["rmse_deg"], "max_deg": lambda m: m["max_deg"],
-                 "final_deg": lambda m: m["final_err_deg"] + 95}
-    checked = 0
-    for signal, row in exact.jacobian.items():
-        scale = max(abs(row[g]) for g in tuned)
-        for j, g in enumerate(tuned):
-            h = steps[g]
-            if abs(row[g]) < 1e-3 * scale or abs(row[g] * h) < 1e-8 * abs(exact.signals[signal]):
-                continue
-            fd = (signal_of[signal](runs[2 * j]) - signal_of[signal](runs[2 * j + 1])) / (2 * h)
-            assert abs(fd - row[g]) <= 1e-4 * abs(row[g]), (signal, g, row[g], fd)
-            checked += 1
+    checked = check_gradients(sc, gains)
     assert checked >= 12
 
 
