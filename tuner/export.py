@@ -538,8 +538,12 @@ def export(gainset: Any, out_dir: str | Path, scenario: str | None = None, label
     digest = hashlib.sha256(json.dumps(gainset, sort_keys=True).encode()).hexdigest()
     provenance = f"gain set sha256 {digest[:16]}, scenario {sc.name}"
     src = c_sources(controller, gains, config, sc.sample_time_s, provenance)
-    substeps = int(gs.integration.get("substeps") or DEFAULT_SUBSTEPS)
-    run = simulate(sc, gains, controller, substeps=substeps)  # logged as record_run logs a run
+    own = (gs.metrics.get(sc.name) or {}).get("substeps")
+    # Logged as record_run logs a run, at the substeps of the gain set's metrics: chosen again
+    # (as they were) when the metrics name them, else the gain set's integration substeps.
+    fixed = None if isinstance(own, int) else int(gs.integration.get("substeps") or DEFAULT_SUBSTEPS)
+    run = simulate(sc, gains, controller, substeps=fixed)
+    substeps = run.substeps
     angle_deg = np.asarray(run.signals["x1m"]) / sc.kinematics.lever_arm_m * (180 / np.pi)
     vectors = format_recording(run.t, np.asarray(run.signals["u"]), angle_deg, np.asarray(run.signals["x3m"]))
     out = Path(out_dir)

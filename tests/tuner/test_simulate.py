@@ -35,7 +35,7 @@ def test_diverging_run_reports_diverged_without_raising():
     sc = scenario_from_document(doc)
     r = tuner.simulate(sc, tuner.PAPER_EXPERIMENT_GAINS)
     assert r.metrics["diverged"] is True
-    assert all(v is None for k, v in r.metrics.items() if k != "diverged")
+    assert all(v is None for k, v in r.metrics.items() if k not in ("diverged", "substeps"))
 
 
 def test_bad_gains_name_the_field():
