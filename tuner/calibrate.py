@@ -901,8 +901,8 @@ def fit_png(items: Sequence[tuple[str, Recording, NDArray[np.float64]]], title: 
         row[0].set_ylabel("angle [deg]")
         row[0].set_title(label, fontsize=9, loc="left")
         if run.load_pressure_mpa is not None:
-            row[1].plot(t, run.load_pressure_mpa, "k", lw=0.5, alpha=0.6, label="measured")
-        row[1].plot(t, Y[1], "C1", lw=1, label="replayed")
+            row[1].plot(t, run.load_pressure_mpa, "k", lw=0.8, alpha=0.8, label="measured")
+        row[1].plot(t, Y[1], "C1--", lw=1, alpha=0.9, label="replayed")
         row[1].set_ylabel("load pressure [MPa]")
         row[2].plot(t, Y[0] - run.angle_deg, "C0", lw=0.6, label="angle residual [deg]")
         row[2].set_ylabel("replayed - measured angle [deg]")
