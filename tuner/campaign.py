@@ -51,7 +51,7 @@ from models.scenario import (
     read_document,
     scenario_from_document,
 )
-from tuner.calibrate import run_calibration
+from tuner.calibrate import StopFn, Stopped, run_calibration
 from tuner.gains import PAPER_EXPERIMENT_GAINS
 from tuner.jobspec import parse_job
 from tuner.recordings import Recording, parse_recording
@@ -192,8 +192,10 @@ def common_parameters(base: Scenario) -> dict[str, dict[str, Any]]:
     return out
 
 
-def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(calibration/v1 result on every run, structure report)."""
+def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
+                       should_stop: StopFn | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(calibration/v1 result on every run, structure report); `should_stop()` true ends it with
+    `tuner.calibrate.Stopped`."""
     base_doc = c.base.model_dump(mode="json")
     if not c.base.friction.active:
         base_doc["friction"] = {**base_doc["friction"], "coulomb_n": 0.0, "static_n": 1.0}  # fitted from 0 up
@@ -207,26 +209,26 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None) -> tuple
     fitted = [n for n in c.runs if n not in c.spec.holdout]
 
     def calibrate(doc: dict[str, Any], texts: Mapping[str, str]) -> dict[str, Any]:
-        return run_calibration(doc, dict(texts))
+        return run_calibration(doc, dict(texts), should_stop=should_stop)
 
     common = common_parameters(c.base)
     chosen, report = choose_structure(spec, c.base, fitted, c.spec.holdout, c.texts, common, calibrate, progress)
     if progress:
         progress(f"calibrating {chosen.name} on every run")
-    result = _final(spec, base_doc, chosen, fitted, c)
+    result = _final(spec, base_doc, chosen, fitted, c, should_stop)
     reduced = drop_unseen_effects(chosen, result, report, spec, c.base, fitted, c.spec.holdout, c.texts, calibrate,
                                   progress)
     if reduced is not chosen:
-        result = _final(spec, base_doc, reduced, fitted, c)
+        result = _final(spec, base_doc, reduced, fitted, c, should_stop)
     return result, report
 
 
 def _final(spec: dict[str, Any], base_doc: dict[str, Any], cand: Candidate, fitted: list[str],
-           c: Campaign) -> dict[str, Any]:
+           c: Campaign, should_stop: StopFn | None = None) -> dict[str, Any]:
     doc = {k: v for k, v in spec.items() if k not in ("substeps", "max_evaluations")}
     doc |= {"starts": 2, "base": cand.base_document(base_doc), "runs": fitted, "holdout": list(c.spec.holdout),
             "parameters": cand.parameters}
-    return run_calibration(doc, dict(c.texts))
+    return run_calibration(doc, dict(c.texts), should_stop=should_stop)
 
 
 # -- tuning -------------------------------------------------------------------------------------
@@ -296,9 +298,11 @@ def measured_tracking(run: Recording, reference: QuinticReference, limits: Any) 
                                          and limits.in_place_low_deg <= run.angle_deg[-1] <= limits.in_place_high_deg)}
 
 
-def run_round(directory: str | Path, progress: ProgressFn | None = None) -> RoundResult:
+def run_round(directory: str | Path, progress: ProgressFn | None = None,
+              should_stop: StopFn | None = None) -> RoundResult:
     """One campaign round on a folder (see the module docstring). Raises `InvalidInput` before
-    anything is written when the folder's input is bad."""
+    anything is written when the folder's input is bad; `should_stop()` true (polled through the
+    calibration and the tuning) ends it with `tuner.calibrate.Stopped`, nothing written."""
     from tuner.tune import run_tuning
 
     t0 = time.monotonic()
@@ -308,7 +312,7 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None) -> Roun
     previous = c.rounds[-1] if c.rounds else None
     new_runs = [r for r in c.runs if previous is None or r not in previous["runs"]]
     say(f"round {n}: {len(c.runs)} runs ({len(new_runs)} new), choosing the model structure")
-    cal, structure = calibrate_campaign(c, say)
+    cal, structure = calibrate_campaign(c, say, should_stop)
     verdict = cal["adequacy"]["verdict"]
     calibrated = scenario_from_document(cal["scenario"], prefix="scenario")
     margin = MARGIN_DEG[verdict]
@@ -332,7 +336,9 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None) -> Roun
             last[0] = time.monotonic()
             say(f"round {n}: tuning, {simulations} simulations, best {best if best is None else f'{best:.4g}'} deg")
 
-    gainset = run_tuning(spec, progress=tune_progress)
+    gainset = run_tuning(spec, progress=tune_progress, should_stop=should_stop)
+    if should_stop is not None and should_stop():
+        raise Stopped("the round was stopped while tuning")
     safe, reason, predicted = judge_prediction(gainset, spec.constraints.angle_margin_deg)
     gainset["campaign"] = {
         "round": n, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
