@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from importlib import metadata
@@ -14,6 +15,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from api.auth import AuthMiddleware
 from api.calibration_routes import calibrations
 from api.calibration_services import FitPlotCache
+from api.campaign_routes import campaigns
 from api.dashboard import install_dashboard
 from api.metrics import Metrics
 from api.middleware import BodySizeLimitMiddleware, MetricsMiddleware
@@ -42,6 +44,8 @@ def _version() -> str:
 
 UPLOAD_PATHS = frozenset({"/v1/calibrations"})
 """POST bodies that carry recorded runs: limited by TUNER_MAX_CALIBRATION_BYTES instead."""
+UPLOAD_PATH_PATTERN = re.compile(r"^/v1/campaigns/[^/]+/runs$")
+"""The same for a campaign's run uploads."""
 
 
 class PerPathBodyLimit:
@@ -53,7 +57,8 @@ class PerPathBodyLimit:
         self.upload = BodySizeLimitMiddleware(app, max_bytes=upload_bytes)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        upload = scope["type"] == "http" and scope.get("path") in UPLOAD_PATHS
+        path = scope.get("path") or ""
+        upload = scope["type"] == "http" and (path in UPLOAD_PATHS or bool(UPLOAD_PATH_PATTERN.match(path)))
         await (self.upload if upload else self.default)(scope, receive, send)
 
 
@@ -90,6 +95,7 @@ def create_app(settings: Settings | None = None, store: JobStore | None = None) 
     install_handlers(app)
     app.include_router(jobs)
     app.include_router(calibrations)
+    app.include_router(campaigns)
     app.include_router(sim)
     app.include_router(ops)
     install_dashboard(app)

@@ -55,6 +55,14 @@ CROSS_FIELD_RULES: tuple[tuple[str, str], ...] = (
     ("name at least one continuous parameter", "a calibration fits a continuous parameter"),
     (", row ", "a run's CSV text is a recording at the base's sample time: a header naming t_s, "
      "command_m3_per_s, angle_deg; at least 100 numeric rows; t_s = k * sample_time_s from 0"),
+    # campaigns (docs/campaign.md)
+    ("the tuning fragment merged over the campaign's defaults",
+     "a campaign's tuning fragment, merged over the round's defaults, is a valid JobSpec"),
+    ("needs a file name", "every uploaded run part has a file name (the run's name)"),
+    ("a run's file name is", "an uploaded run's file name: letters, digits, . _ -, ending in .csv"),
+    ("needs ?name=", "a text/csv run upload names the run: ?name=NAME.csv"),
+    ("is not UTF-8 text", "a run's CSV file is UTF-8 text"),
+    ("unexpected part", "a run upload's parts are named run"),
 )
 
 
@@ -332,6 +340,82 @@ def calibration_schemas() -> dict[str, Any]:
     return {**defs, "CalibrationSpec": spec, "CalibrationRequest": request, "CalibrationUpload": upload}
 
 
+def campaign_schemas() -> dict[str, Any]:
+    """`CampaignRequest` (the campaign.yaml fields, `tuner.campaign.CampaignSpec`, the one
+    definition; `base` a preset name or a scenario document) and `CampaignRunUpload` (the
+    multipart form of a run upload)."""
+    from tuner.campaign import CampaignSpec
+
+    spec = CampaignSpec.model_json_schema(ref_template=REF)
+    defs = spec.pop("$defs", {})
+    spec["title"] = "CampaignRequest"
+    spec["properties"]["base"] = {**scenario_ref_schema(),
+                                  "description": "the rig before calibration: a preset name or a scenario document"}
+    spec["properties"]["tuning"] = {
+        **spec["properties"]["tuning"], "type": "object",
+        "description": "a job-spec fragment (JobSpec fields) merged over the round's defaults, "
+        "e.g. {constraints: {u_tv_max: 0.2}} or {budget: {max_wall_s: 60}}",
+    }  # fmt: skip
+    spec["x-cross-field-rules"] = [rule for _, rule in CROSS_FIELD_RULES]
+    upload = {
+        "title": "CampaignRunUpload",
+        "type": "object",
+        "required": ["run"],
+        "properties": {"run": {"type": "array", "minItems": 1, "items": {"type": "string", "format": "binary"},
+                               "description": "one part per run: a CSV file whose file name is the run's"}},
+    }  # fmt: skip
+    return {**defs, "CampaignRequest": spec, "CampaignRunUpload": upload}
+
+
+CAMPAIGN_OPERATIONS = {  # link name -> (path, method) of an operation on one campaign
+    "GetCampaign": ("/v1/campaigns/{campaign_id}", "get"),
+    "ListCampaignRuns": ("/v1/campaigns/{campaign_id}/runs", "get"),
+    "UploadCampaignRuns": ("/v1/campaigns/{campaign_id}/runs", "post"),
+    "ListRounds": ("/v1/campaigns/{campaign_id}/rounds", "get"),
+    "StartRound": ("/v1/campaigns/{campaign_id}/rounds", "post"),
+}
+
+ROUND_OPERATIONS = {  # the same for one round (campaign_id and n)
+    "GetRound": ("/v1/campaigns/{campaign_id}/rounds/{n}", "get"),
+    "GetRoundGains": ("/v1/campaigns/{campaign_id}/rounds/{n}/gains", "get"),
+    "GetRoundResult": ("/v1/campaigns/{campaign_id}/rounds/{n}/result", "get"),
+    "GetRoundPlot": ("/v1/campaigns/{campaign_id}/rounds/{n}/plot.png", "get"),
+    "GetRoundReport": ("/v1/campaigns/{campaign_id}/rounds/{n}/report", "get"),
+    "GetRoundEvents": ("/v1/campaigns/{campaign_id}/rounds/{n}/events", "get"),
+    "CancelRound": ("/v1/campaigns/{campaign_id}/rounds/{n}/cancel", "post"),
+}
+
+
+def _add_campaign_links(doc: dict[str, Any]) -> None:
+    """Links from the operations that return a campaign (a round) to those on it."""
+    paths = doc.get("paths", {})
+
+    def links(targets: dict[str, tuple[str, str]], params: dict[str, str]) -> dict[str, Any]:
+        out = {}
+        for name, (path, method) in targets.items():
+            operation = paths.get(path, {}).get(method)
+            if operation is not None and "operationId" in operation:
+                out[name] = {"operationId": operation["operationId"], "parameters": dict(params),
+                             "description": f"{method.upper()} {path}"}  # fmt: skip
+        return out
+
+    campaign = links(CAMPAIGN_OPERATIONS, {"campaign_id": "$response.body#/id"})
+    rnd = links(ROUND_OPERATIONS, {"campaign_id": "$response.body#/campaign_id", "n": "$response.body#/round"})
+    sources = [
+        ("/v1/campaigns", "post", ("200", "201"), campaign),
+        ("/v1/campaigns/{campaign_id}", "get", ("200",), campaign),
+        ("/v1/campaigns/{campaign_id}/rounds", "post", ("200", "202"), rnd),
+        ("/v1/campaigns/{campaign_id}/rounds/{n}", "get", ("200",), rnd),
+        ("/v1/campaigns/{campaign_id}/rounds/{n}/cancel", "post", ("200", "202"), rnd),
+    ]
+    for path, method, codes, found in sources:
+        operation = paths.get(path, {}).get(method)
+        for code in codes:
+            response = (operation or {}).get("responses", {}).get(code)
+            if response is not None:
+                response["links"] = found
+
+
 JOB_OPERATIONS = {  # link name -> (path, method) of an operation on one job
     "GetJob": ("/v1/jobs/{job_id}", "get"),
     "GetResult": ("/v1/jobs/{job_id}/result", "get"),
@@ -410,10 +494,12 @@ def build_openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
                         },
                     )
     _add_links(doc)
+    _add_campaign_links(doc)
     components = doc.setdefault("components", {})
     schemas = components.setdefault("schemas", {})
     _add_schemas(schemas, job_spec_schemas(settings))
     _add_schemas(schemas, calibration_schemas())
+    _add_schemas(schemas, campaign_schemas())
     schemas.update(simulate_request_schemas())  # replaces FastAPI's looser one
     if settings.auth_enabled:
         components.setdefault("securitySchemes", {}).update(

@@ -259,3 +259,109 @@ class CalibrationDocument(BaseModel):
     holdout: dict[str, dict[str, Any]] = Field(description="held-out run -> angle/pressure RMSE")
     warnings: list[str]
     provenance: dict[str, Any]
+
+
+# ---------------------------------------------------------------- campaigns
+
+
+class CampaignLinks(BaseModel):
+    self: str
+    runs: str = Field(description="GET: the logged runs; POST: upload runs")
+    rounds: str = Field(description="GET: the rounds; POST: start the next round")
+
+
+class CampaignStatus(BaseModel):
+    id: str
+    owner: str | None = Field(default=None, description="the tenant that created it (null: auth was off)")
+    base: str | None = Field(default=None, description="the base preset's name (null: a scenario document)")
+    spec: dict[str, Any] = Field(description="the campaign.yaml fields: base, reference, holdout, tuning, seed")
+    runs: int = Field(description="runs uploaded so far")
+    rounds: int = Field(description="rounds started so far")
+    created_at: datetime
+    updated_at: datetime
+    version: int = Field(description="increases with every run uploaded and round started (the ETag)")
+    links: CampaignLinks
+
+
+class CampaignPage(BaseModel):
+    items: list[CampaignStatus]
+    next_cursor: str | None = Field(
+        default=None, description="pass as `cursor` for the next page; null on the last page"
+    )
+    links: JobPageLinks = Field(default_factory=JobPageLinks)
+
+
+class CampaignRunLinks(BaseModel):
+    self: str = Field(description="GET: the run's CSV")
+
+
+class CampaignRunInfo(BaseModel):
+    name: str = Field(description="the run's file name as uploaded")
+    rows: int = Field(description="data rows of the CSV")
+    sha256: str = Field(description="SHA-256 of the CSV text")
+    uploaded_at: datetime
+    logged_with_round: int | None = Field(
+        default=None,
+        description="the round whose gains it was logged with (taken as the last round finished "
+        "before its upload); null: uploaded before any round finished",
+    )
+    created: bool | None = Field(default=None, description="upload answers: false when it was there already")
+    links: CampaignRunLinks
+
+
+class CampaignRunList(BaseModel):
+    items: list[CampaignRunInfo]
+
+
+class RoundProgress(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    simulations: int = Field(default=0, description="tuning simulations so far")
+    best_objective: float | None = Field(default=None, description="best worst-case rmse_deg so far")
+    phase: str | None = Field(default=None, description="structure, calibration, tuning or done")
+    message: str | None = Field(default=None, description="the round's latest progress line")
+
+
+class RoundLinks(BaseModel):
+    self: str
+    campaign: str
+    gains: str = Field(description="the gain set to deploy (gainset/v1)")
+    events: str
+    plot: str = Field(description="the calibration's fit plot (PNG)")
+    report: str = Field(description="report.md (text/markdown)")
+    cancel: str
+
+
+class RoundStatus(BaseModel):
+    id: str = Field(description="the round's job id")
+    campaign_id: str
+    round: int = Field(description="the round's number n (0 first)")
+    owner: str | None = None
+    state: JobState
+    attempts: int
+    max_attempts: int
+    cancel_requested: bool
+    progress: RoundProgress
+    error: str | None = Field(default=None, description="why it failed (state failed)")
+    runs: list[str] = Field(description="the runs the round uses (a snapshot taken when it started)")
+    safe: bool | None = Field(default=None, description="null until it succeeded; false: no gains it can call safe")
+    reason: str | None = Field(default=None, description="why the gains are (not) safe")
+    structure: dict[str, Any] | None = Field(default=None, description="the model structure chosen, and why")
+    adequacy: dict[str, Any] | None = Field(default=None, description="the verdict, overall and per run")
+    margin_deg: float | None = Field(default=None, description="the margin kept to 95.2 deg")
+    gains: dict[str, float] | None = Field(default=None, description="the gains (only when safe)")
+    predicted: dict[str, Any] | None = Field(default=None, description="predicted rmse and max angle with their spread")
+    measured_vs_predicted: list[dict[str, Any]] = Field(
+        default_factory=list,
+        description="runs logged with the previous round's gains: measured tracking beside its prediction",
+    )
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    updated_at: datetime | None = None
+    version: int = Field(description="increases with every change (the ETag)")
+    links: RoundLinks
+
+
+class RoundList(BaseModel):
+    items: list[RoundStatus]

@@ -74,3 +74,72 @@ class NoSuchPage(NotFound):
 
 class StoreUnavailable(TunerError):
     """The job database cannot be reached (or its schema cannot be brought to head)."""
+
+
+class CampaignNotFound(NotFound):
+    """No campaign has this id (or it is another tenant's)."""
+
+    def __init__(self, campaign_id: str) -> None:
+        self.campaign_id = campaign_id
+        super().__init__("campaign", f"campaign {campaign_id!r} not found")
+
+    def __reduce__(self) -> tuple[type, tuple[str]]:  # type: ignore[override]
+        return (type(self), (self.campaign_id,))
+
+
+class RunNotFound(NotFound):
+    """The campaign has no run of this name."""
+
+    def __init__(self, campaign_id: str, name: str) -> None:
+        self.campaign_id, self.name = campaign_id, name
+        super().__init__("run", f"campaign {campaign_id!r} has no run {name!r}")
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:
+        return (type(self), (self.campaign_id, self.name))
+
+
+class RoundNotFound(NotFound):
+    """The campaign has no round of this number."""
+
+    def __init__(self, campaign_id: str, n: int) -> None:
+        self.campaign_id, self.n = campaign_id, n
+        super().__init__("round", f"campaign {campaign_id!r} has no round {n}")
+
+    def __reduce__(self) -> tuple[type, tuple[str, int]]:  # type: ignore[override]
+        return (type(self), (self.campaign_id, self.n))
+
+
+class RunConflict(Conflict):
+    """A run of this name is already stored with other contents (runs are never replaced)."""
+
+    def __init__(self, campaign_id: str, name: str) -> None:
+        self.campaign_id, self.name = campaign_id, name
+        super().__init__(
+            f"campaign {campaign_id!r} already has a run {name!r} with other contents (runs are "
+            "never replaced: upload it under a new name)"
+        )
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:
+        return (type(self), (self.campaign_id, self.name))
+
+
+class RoundConflict(Conflict):
+    """Another round of the campaign is queued or running."""
+
+    def __init__(self, campaign_id: str, n: int, state: str) -> None:
+        self.campaign_id, self.n, self.state = campaign_id, n, state
+        super().__init__(f"round {n} of campaign {campaign_id!r} is {state}: one round at a time")
+
+    def __reduce__(self) -> tuple[type, tuple[str, int, str]]:
+        return (type(self), (self.campaign_id, self.n, self.state))
+
+
+class NoSafeGains(InvalidInput):
+    """The round finished without gains it calls safe (HTTP 422 naming why)."""
+
+    def __init__(self, n: int, reason: str) -> None:
+        self.n, self.reason = n, reason
+        super().__init__("round", f"round {n} found no gains it can call safe: {reason}")
+
+    def __reduce__(self) -> tuple[type, tuple[int, str]]:  # type: ignore[override]
+        return (type(self), (self.n, self.reason))

@@ -13,8 +13,9 @@ VERSION_TABLE = "jobs_alembic_version"
 same database, so ours must not use the default name."""
 
 STATES = ("queued", "running", "succeeded", "failed", "cancelled")
-KINDS = ("tuning", "calibration")
-"""Job kinds: a tuning job (`tuner.service.run_job`) and a calibration job (`jobs.calibration`)."""
+KINDS = ("tuning", "calibration", "campaign-round")
+"""Job kinds: a tuning job (`tuner.service.run_job`), a calibration job (`jobs.calibration`) and
+a campaign round (`jobs.campaign`)."""
 
 
 class UTCDateTime(sa.TypeDecorator[datetime]):
@@ -81,4 +82,48 @@ jobs = sa.Table(
     sa.Index("ix_jobs_state_lease_expires_at", "state", "lease_expires_at"),
     sa.Index("ix_jobs_owner_seq", "owner", "seq"),
     sa.Index("ix_jobs_kind_seq", "kind", "seq"),
+)
+
+
+# -- campaigns (migration 0004): a rig campaign, its logged runs and its rounds (jobs) ------------
+
+campaigns = sa.Table(
+    "campaigns",
+    metadata,
+    sa.Column("seq", sa.BigInteger().with_variant(sa.Integer(), "sqlite"), primary_key=True),
+    sa.Column("id", sa.String(32), nullable=False),
+    sa.Column("owner", sa.String(255), nullable=True),
+    sa.Column("spec", JSONDoc, nullable=False),
+    sa.Column("idempotency_key", sa.String(255), nullable=True),
+    sa.Column("created_at", UTCDateTime, nullable=False),
+    sa.Column("updated_at", UTCDateTime, nullable=False),
+    sa.Column("version", sa.Integer, nullable=False),
+    sa.UniqueConstraint("id", name="uq_campaigns_id"),
+    sa.UniqueConstraint("idempotency_key", name="uq_campaigns_idempotency_key"),
+    sa.Index("ix_campaigns_owner_seq", "owner", "seq"),
+)
+
+campaign_runs = sa.Table(
+    "campaign_runs",
+    metadata,
+    sa.Column("seq", sa.BigInteger().with_variant(sa.Integer(), "sqlite"), primary_key=True),
+    sa.Column("campaign_id", sa.String(32), nullable=False),
+    sa.Column("name", sa.String(255), nullable=False),
+    sa.Column("sha256", sa.String(64), nullable=False),
+    sa.Column("rows", sa.Integer, nullable=False),
+    sa.Column("text", sa.Text, nullable=False),
+    sa.Column("uploaded_at", UTCDateTime, nullable=False),
+    sa.UniqueConstraint("campaign_id", "name", name="uq_campaign_runs_name"),
+)
+
+campaign_rounds = sa.Table(
+    "campaign_rounds",
+    metadata,
+    sa.Column("campaign_id", sa.String(32), nullable=False),
+    sa.Column("n", sa.Integer, nullable=False),
+    # the round's job (kind campaign-round); a failed or cancelled round started again under
+    # its number points to the new job
+    sa.Column("job_id", sa.String(32), nullable=False),
+    sa.Column("created_at", UTCDateTime, nullable=False),
+    sa.PrimaryKeyConstraint("campaign_id", "n", name="pk_campaign_rounds"),
 )

@@ -30,6 +30,7 @@ from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.engine import Connection, Engine, Row
 from sqlalchemy.pool import StaticPool
 
+from jobs.campaignstore import CampaignStoreMixin
 from jobs.errors import (
     IdempotencyConflict,
     InvalidCursor,
@@ -101,8 +102,8 @@ _COLS = [c for c in jobs.c if c.name != "inputs"]
 """Every column but `inputs` (large; read by `SqlJobStore.inputs` only)."""
 
 
-class SqlJobStore:
-    """The SQL job store; build it with `jobs.store.open_store`."""
+class SqlJobStore(CampaignStoreMixin):
+    """The SQL job store (and `jobs.store.CampaignStore`); build it with `jobs.store.open_store`."""
 
     def __init__(
         self,

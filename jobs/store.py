@@ -43,8 +43,9 @@ TERMINAL_STATES = frozenset({JobState.SUCCEEDED, JobState.FAILED, JobState.CANCE
 
 DEFAULT_KIND = "tuning"
 CALIBRATION_KIND = "calibration"
+CAMPAIGN_ROUND_KIND = "campaign-round"
 """Job kinds (`Job.kind`): what the spec is and which runner a worker gives it. One queue holds
-both: same leases, retries, fencing, cancel and quota; each API lists only its own kind."""
+them all: same leases, retries, fencing, cancel and quota; each API lists only its own kind."""
 
 
 def study_name(job_id: str) -> str:
@@ -219,6 +220,117 @@ class JobStore(Protocol):
     def close(self) -> None:
         """Release the connections."""
         ...
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """A rig campaign: its `campaign.yaml` fields (`spec`), owner and counts. `version` grows
+    with every run uploaded and round started (use it for ETags)."""
+
+    id: str
+    owner: str | None
+    spec: dict[str, Any]
+    idempotency_key: str | None
+    created_at: datetime
+    updated_at: datetime
+    version: int
+    runs: int = 0
+    rounds: int = 0
+
+
+@dataclass(frozen=True)
+class CampaignRun:
+    """One logged run of a campaign (its CSV text is read by `CampaignStore.run_text`)."""
+
+    campaign_id: str
+    name: str
+    sha256: str
+    rows: int
+    uploaded_at: datetime
+
+
+@dataclass(frozen=True)
+class Round:
+    """Round `n` of a campaign and its job (kind ``campaign-round``)."""
+
+    campaign_id: str
+    n: int
+    job: Job
+
+
+CampaignPage = tuple[list[Campaign], str | None]
+RoundBuilder = Callable[[dict[str, str], list[Round]], tuple[dict[str, Any], dict[str, Any]]]
+"""What `CampaignStore.start_round` calls, inside its transaction, with the campaign's runs
+({name: CSV text}) and its earlier rounds: returns the round job's (spec, inputs), or raises
+`InvalidInput` to refuse the round (nothing is stored)."""
+
+
+@runtime_checkable
+class CampaignStore(Protocol):
+    """Rig campaigns in the job database (`SqlJobStore` implements it next to `JobStore`).
+    Rounds are jobs of kind ``campaign-round`` in the one queue. Thread-safe."""
+
+    def create_campaign(
+        self, spec: dict[str, Any], *, owner: str | None = None, idempotency_key: str | None = None
+    ) -> tuple[Campaign, bool]:
+        """Store a campaign; (campaign, created). A known idempotency key returns its campaign
+        (created=False; `IdempotencyConflict` if the spec differs)."""
+        ...
+
+    def get_campaign(self, campaign_id: str) -> Campaign:
+        """The campaign; raises `CampaignNotFound`."""
+        ...
+
+    def list_campaigns(
+        self, *, owner: str | None = None, limit: int = 50, cursor: str | None = None
+    ) -> CampaignPage:
+        """Campaigns newest first (only `owner`'s when given), paged as `JobStore.list`."""
+        ...
+
+    def add_runs(
+        self, campaign_id: str, runs: dict[str, tuple[str, str, int]]
+    ) -> list[tuple[CampaignRun, bool]]:
+        """Store runs {name: (CSV text, sha256, rows)} all or none; per run (run, created): a
+        name already there with the same sha256 is kept (created=False), with another one is
+        `RunConflict` (nothing stored). `CampaignNotFound` for an unknown campaign."""
+        ...
+
+    def list_runs(self, campaign_id: str) -> list[CampaignRun]:
+        """The campaign's runs by upload order."""
+        ...
+
+    def run_text(self, campaign_id: str, name: str) -> tuple[CampaignRun, str]:
+        """(run, its CSV text); raises `RunNotFound`."""
+        ...
+
+    def start_round(
+        self,
+        campaign_id: str,
+        build: RoundBuilder,
+        *,
+        owner: str | None = None,
+        max_active: int | None = None,
+        idempotency_key: str | None = None,
+        max_attempts: int = 3,
+    ) -> tuple[Round, bool]:
+        """Enqueue the campaign's next round as one job (spec and inputs from `build`),
+        atomically: `RoundConflict` while its last round is queued or running; a last round
+        that failed or was cancelled is started again under its number; quota and idempotency
+        as `JobStore.submit` (a known key returns its round, created=False)."""
+        ...
+
+    def list_rounds(self, campaign_id: str) -> list[Round]:
+        """The campaign's rounds, 0 first."""
+        ...
+
+    def get_round(self, campaign_id: str, n: int) -> Round:
+        """Round `n`; raises `RoundNotFound`."""
+        ...
+
+
+@runtime_checkable
+class CampaignJobStore(JobStore, CampaignStore, Protocol):
+    """Both halves in one database (`SqlJobStore`): what the campaign API needs."""
 
 
 Clock = Callable[[], datetime]

@@ -3,7 +3,8 @@
 A runner is ``runner(spec, ctx) -> result`` where `ctx` implements `tuner.service.JobContext`.
 Jobs of one queue have kinds (`Job.kind`): a tuning job goes to `runner` (default
 `tuner.service:run_job`), a calibration job to ``runners["calibration"]`` (default
-`jobs.calibration:run_calibration_job`), which finds the job's inputs (its recorded runs) in
+`jobs.calibration:run_calibration_job`) and a campaign round to ``runners["campaign-round"]``
+(default `jobs.campaign:run_round_job`); both find the job's inputs (recorded runs) in
 ``ctx.inputs``. A job of a kind with no runner fails, naming the kind.
 The runner runs in its own thread while the calling thread supervises it:
 
@@ -49,7 +50,14 @@ from typing import TYPE_CHECKING, Any
 from uuid import uuid4
 
 from jobs.errors import StoreUnavailable
-from jobs.store import CALIBRATION_KIND, DEFAULT_KIND, Job, JobStore, study_name
+from jobs.store import (
+    CALIBRATION_KIND,
+    CAMPAIGN_ROUND_KIND,
+    DEFAULT_KIND,
+    Job,
+    JobStore,
+    study_name,
+)
 from models.errors import InvalidInput
 
 if TYPE_CHECKING:
@@ -60,6 +68,7 @@ log = logging.getLogger(__name__)
 Runner = Callable[[dict[str, Any], "JobContext"], dict[str, Any]]
 DEFAULT_RUNNER = "tuner.service:run_job"
 CALIBRATION_RUNNER = "jobs.calibration:run_calibration_job"
+CAMPAIGN_ROUND_RUNNER = "jobs.campaign:run_round_job"
 _TICK_S = 0.05  # how often the supervisor looks at its flags
 
 
@@ -184,7 +193,9 @@ class Worker:
             raise InvalidInput("heartbeat_s", f"must be shorter than the lease ({lease_s} s)")
         self.store = store
         self.runner: Runner = runner if runner is not None else load_runner(DEFAULT_RUNNER)
-        self._runners: dict[str, Runner | str] = {CALIBRATION_KIND: CALIBRATION_RUNNER}
+        self._runners: dict[str, Runner | str] = {
+            CALIBRATION_KIND: CALIBRATION_RUNNER, CAMPAIGN_ROUND_KIND: CAMPAIGN_ROUND_RUNNER
+        }
         self._runners.update(runners or {})
         self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{uuid4().hex[:6]}"
         self.lease_s = float(lease_s)

@@ -83,7 +83,7 @@ def _empty_pg(url: str) -> None:
     s = SqlJobStore(url)
     try:
         with s.engine.begin() as conn:
-            conn.exec_driver_sql("TRUNCATE jobs RESTART IDENTITY")
+            conn.exec_driver_sql("TRUNCATE jobs, campaigns, campaign_runs, campaign_rounds RESTART IDENTITY")
     finally:
         s.close()
 

@@ -118,7 +118,7 @@ def test_schema_matches_the_migrations(db_url: str) -> None:
         ctx = MigrationContext.configure(
             conn, opts={"version_table": VERSION_TABLE, "compare_type": True}
         )
-        diff = [d for d in compare_metadata(ctx, metadata) if "jobs" in repr(d)]
+        diff = [d for d in compare_metadata(ctx, metadata) if "jobs" in repr(d) or "campaign" in repr(d)]
     store.close()
     assert diff == []
 
