@@ -128,6 +128,17 @@ class ApiClient:
         ).json()
         return body
 
+    def get_json(self, path: str) -> Any:
+        """GET `path` (a link the API gave); its JSON body."""
+        return self._request("GET", path).json()
+
+    def get_text(self, path: str) -> str:
+        return self._request("GET", path).text
+
+    def post_json(self, path: str, **kwargs: Any) -> Any:
+        """POST to `path` (``json=``, ``files=``, ``headers=`` as httpx takes them); the JSON answer."""
+        return self._request("POST", path, **kwargs).json()
+
     def _either(self, job_id: str, suffix: str = "") -> httpx.Response:
         """GET a tuning job's resource, else (404) the calibration's of that id."""
         try:
@@ -178,6 +189,11 @@ class ApiClient:
     ) -> Iterator[Event]:
         """Follow /v1/jobs/{id}/events (`collection` "calibrations": /v1/calibrations/...)
         until the `done` event (reconnecting with Last-Event-ID if the stream breaks)."""
+        return self.events_at(f"/v1/{collection}/{job_id}/events", reconnects)
+
+    def events_at(self, path: str, reconnects: int = 5) -> Iterator[Event]:
+        """Follow the event stream at `path` (a job's, a calibration's, a round's `events` link)
+        until its `done` event, reconnecting with Last-Event-ID if the stream breaks."""
         last_id: str | None = None
         failures = 0
         while True:
@@ -187,7 +203,7 @@ class ApiClient:
             try:
                 with self._http.stream(
                     "GET",
-                    f"/v1/{collection}/{job_id}/events",
+                    path,
                     headers=headers,
                     timeout=httpx.Timeout(30.0, read=60.0),
                 ) as response:
@@ -204,11 +220,11 @@ class ApiClient:
             except httpx.HTTPError as exc:
                 failures += 1
                 if failures > reconnects:
-                    raise ServerError(f"event stream of job {job_id} broke: {exc}") from exc
+                    raise ServerError(f"event stream {path} broke: {exc}") from exc
                 time.sleep(min(5.0, 0.5 * failures))
                 continue
             # the server closed the stream without `done`: reconnect
             failures += 1
             if failures > reconnects:
-                raise ServerError(f"event stream of job {job_id} ended without a done event")
+                raise ServerError(f"event stream {path} ended without a done event")
             time.sleep(min(5.0, 0.5 * failures))

@@ -7,6 +7,7 @@ field on stderr).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -130,10 +131,16 @@ def _export_cli() -> Registrar:
     return export_cli.register
 
 
+def _campaign_remote(args: argparse.Namespace) -> int:
+    from api.campaign_client import cmd_campaign_url
+
+    return cmd_campaign_url(args)
+
+
 def _campaign_cli() -> Registrar:
     from tuner import campaign_cli
 
-    return campaign_cli.register
+    return functools.partial(campaign_cli.register, remote=_campaign_remote)
 
 
 def _jobs_cli() -> Registrar:
