@@ -53,7 +53,7 @@ from models.scenario import (
 )
 from tuner.calibrate import StopFn, Stopped, run_calibration
 from tuner.gains import PAPER_EXPERIMENT_GAINS
-from tuner.jobspec import parse_job
+from tuner.jobspec import Constraints, JobSpec, parse_job
 from tuner.recordings import Recording, parse_recording
 from tuner.structure import Candidate, choose_structure, drop_unseen_effects
 
@@ -233,25 +233,57 @@ def _final(spec: dict[str, Any], base_doc: dict[str, Any], cand: Candidate, fitt
 
 # -- tuning -------------------------------------------------------------------------------------
 
-def model_error_corners(sc: Scenario) -> list[Scenario]:
-    """What the runs cannot pin down, as corners tuned on beside the calibrated scenario: a slower
-    spool (second order: 0.7x the frequency; first order: 1.5x the lag), one more sample of control
-    delay, twice the pressure lag plus 0.5 ms, one more sample of encoder latency."""
+def model_error_corners(sc: Scenario, calibration: Mapping[str, Any] | None = None) -> list[Scenario]:
+    """What the runs cannot pin down, as corners tuned on beside the calibrated scenario, sized by
+    what the calibration says of itself (`calibration`: its `calibration/v1` result; None: no
+    evidence, the wide corners):
+
+    - the model explains every run down to the sensors' noise (adequacy `adequate`): one corner,
+      the spool and the pressure lag at the slow ends of their 95 % intervals (`ci95`, as fitted:
+      the fit pinned the delay and the latency, and the intervals are what the runs leave open);
+    - otherwise (`marginal`, `inadequate`: the residuals say something moves the rig that the
+      model does not hold): the fixed corners, a slower spool (second order: 0.7x the frequency;
+      first order: 1.5x the lag), one more sample of control delay, twice the pressure lag plus
+      0.5 ms and one more sample of encoder latency, each also at least as slow as its interval's
+      end."""
     doc = sc.document()
+    params = dict((calibration or {}).get("parameters") or {})
+    verdict = ((calibration or {}).get("adequacy") or {}).get("verdict", "inadequate") if calibration else "inadequate"
+
+    def end(path: str, slow_high: bool, value: float) -> float:
+        """The interval's slow end of a fitted path (its value if it was not fitted)."""
+        prm = params.get(path)
+        if not prm or prm.get("ci95") is None:
+            return value
+        lo, hi = (float(v) for v in prm["ci95"])
+        return max(value, hi) if slow_high else min(value, lo)
+
+    second = sc.valve.second_order
+    fn = float(sc.valve.natural_frequency_hz or 0)
+    tv, tp = sc.valve.time_constant_s, sc.sensors.pressure_lag_s
     out = []
-    slow = json.loads(json.dumps(doc))
-    if sc.valve.second_order:
-        slow["valve"]["natural_frequency_hz"] = 0.7 * float(sc.valve.natural_frequency_hz or 0)
+    if verdict == "adequate":
+        ends = json.loads(json.dumps(doc))
+        if second:
+            ends["valve"]["natural_frequency_hz"] = end("valve.natural_frequency_hz", False, fn)
+        else:
+            ends["valve"]["time_constant_s"] = end("valve.time_constant_s", True, tv)
+        ends["sensors"]["pressure_lag_s"] = end("sensors.pressure_lag_s", True, tp)
+        out.append(("interval-ends", ends))
     else:
-        slow["valve"]["time_constant_s"] = 1.5 * sc.valve.time_constant_s
-    out.append(("slow-spool", slow))
-    late = json.loads(json.dumps(doc))
-    late["control_delay_samples"] = min(sc.control_delay_samples + 1, 5)
-    out.append(("delay+1", late))
-    lag = json.loads(json.dumps(doc))
-    lag["sensors"]["pressure_lag_s"] = 2 * sc.sensors.pressure_lag_s + 0.0005
-    lag["sensors"]["encoder_latency_samples"] = min(sc.sensors.encoder_latency_samples + 1, 5)
-    out.append(("sensors-late", lag))
+        slow = json.loads(json.dumps(doc))
+        if second:
+            slow["valve"]["natural_frequency_hz"] = end("valve.natural_frequency_hz", False, 0.7 * fn)
+        else:
+            slow["valve"]["time_constant_s"] = end("valve.time_constant_s", True, 1.5 * tv)
+        out.append(("slow-spool", slow))
+        late = json.loads(json.dumps(doc))
+        late["control_delay_samples"] = min(sc.control_delay_samples + 1, 5)
+        out.append(("delay+1", late))
+        lag = json.loads(json.dumps(doc))
+        lag["sensors"]["pressure_lag_s"] = end("sensors.pressure_lag_s", True, 2 * tp + 0.0005)
+        lag["sensors"]["encoder_latency_samples"] = min(sc.sensors.encoder_latency_samples + 1, 5)
+        out.append(("sensors-late", lag))
     return [scenario_from_document({**d, "name": f"{sc.name}-{n}"}) for n, d in out]
 
 
@@ -325,7 +357,7 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
                                "predicted": previous.get("predicted")})
         if comparison and all(x["measured"]["hard_constraints_met"] for x in comparison):
             warm.append(previous["gains"])  # gains that ran safely: the search starts from them too
-    tuning = [calibrated, *model_error_corners(calibrated)]
+    tuning = [calibrated, *model_error_corners(calibrated, cal)]
     job = merge(default_tuning(calibrated, tuning, cal, margin, c.spec.seed, warm), c.spec.tuning)
     spec = parse_job(job)
     say(f"round {n}: model {structure['chosen']} ({verdict}); tuning over {len(tuning)} scenarios + 6 draws")
@@ -339,7 +371,7 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     gainset = run_tuning(spec, progress=tune_progress, should_stop=should_stop)
     if should_stop is not None and should_stop():
         raise Stopped("the round was stopped while tuning")
-    safe, reason, predicted = judge_prediction(gainset, spec.constraints.angle_margin_deg)
+    safe, reason, predicted = judge_prediction(gainset, job_scenarios(spec), spec.constraints)
     gainset["campaign"] = {
         "round": n, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
         "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
@@ -352,26 +384,43 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     return RoundResult(n, safe, reason, gainset, out)
 
 
-def judge_prediction(gainset: Mapping[str, Any], margin_deg: float) -> tuple[bool, str, dict[str, Any]]:
+def judge_prediction(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenario],
+                     constraints: Constraints) -> tuple[bool, str, dict[str, Any]]:
     """(safe, why, predicted metrics with their spread) from a gain set's tuning and validation
-    metrics: safe when every hard constraint holds on every scenario, the angle limit with the
-    margin, and `u_tv <= U_TV_MAX`."""
+    metrics: safe when every hard constraint holds on every scenario, each scenario's own limits
+    (`tuner.objective.scenario_violations`: its largest angle less `constraints.angle_margin_deg`,
+    its in-place band around its target, no divergence) and `u_tv <= constraints.u_tv_max`, and
+    the certificate holds. `scenarios` maps the names the gain set uses (validation ones as
+    `validation:NAME`) to the scenarios."""
+    from tuner.objective import scenario_violations
+
+    hard = Constraints(angle_margin_deg=constraints.angle_margin_deg, u_tv_max=constraints.u_tv_max)
     per = dict(gainset.get("metrics") or {})
     per.update({f"validation:{k}": v for k, v in ((gainset.get("validation") or {}).get("scenarios") or {}).items()})
     if not per or any(m is None for m in per.values()):
         return False, "some scenario has no metrics (the certificate refused the gains, or a run failed)", {}
     problems = []
     for name, m in per.items():
-        if m.get("diverged"):
+        sc = scenarios.get(name)
+        if sc is None:
+            problems.append(f"{name}: not a scenario of the job")
+            continue
+        if m.get("diverged") or m.get("max_deg") is None or m.get("final_err_deg") is None:
             problems.append(f"{name}: diverged")
             continue
-        if m["max_deg"] is None or m["max_deg"] > 95.2 - margin_deg:
-            problems.append(f"{name}: max {m['max_deg']} deg above {95.2 - margin_deg:.3f} (the limit less the margin)")
-        fe = m.get("final_err_deg")
-        if fe is None or not -0.2 <= fe <= 0.2:
-            problems.append(f"{name}: final error {fe} deg outside the in-place band")
-        if m.get("u_tv") is None or m["u_tv"] > U_TV_MAX:
-            problems.append(f"{name}: u_tv {m.get('u_tv')} above {U_TV_MAX}")
+        if hard.u_tv_max is not None and m.get("u_tv") is None:
+            problems.append(f"{name}: no u_tv")
+            continue
+        viol = scenario_violations(sc, m, hard)
+        lim = sc.limits
+        if viol["max_angle"] > 0:
+            problems.append(f"{name}: max {m['max_deg']:.4f} deg above {lim.max_angle_deg - hard.angle_margin_deg:.3f} "
+                            "(the limit less the margin)")
+        if viol["final_angle"] > 0:
+            problems.append(f"{name}: final angle {m['final_err_deg'] + sc.reference.target_deg:.4f} deg outside "
+                            f"the in-place band [{lim.in_place_low_deg}, {lim.in_place_high_deg}]")
+        if viol.get("u_tv", 0.0) > 0:
+            problems.append(f"{name}: u_tv {m['u_tv']:.4g} above {hard.u_tv_max}")
     if not (gainset.get("certificate") or {}).get("admissible", False):
         problems.append("the Lyapunov certificate does not hold")
     rm = [m["rmse_deg"] for m in per.values() if m.get("rmse_deg") is not None]
@@ -382,7 +431,18 @@ def judge_prediction(gainset: Mapping[str, Any], margin_deg: float) -> tuple[boo
                  "scenarios": len(per)}
     if problems:
         return False, "; ".join(problems[:5]) + (f" (+{len(problems) - 5} more)" if len(problems) > 5 else ""), predicted
-    return True, f"every hard constraint holds on {len(per)} scenarios with a {margin_deg} deg margin", predicted
+    return True, (f"every hard constraint holds on {len(per)} scenarios with a {hard.angle_margin_deg} deg margin"
+                  + (f" and u_tv <= {hard.u_tv_max}" if hard.u_tv_max is not None else "")), predicted
+
+
+def job_scenarios(spec: JobSpec) -> dict[str, Scenario]:
+    """The job's tuning and validation scenarios by the names its gain set uses."""
+    from tuner.gainset import unique_names
+    from tuner.tune import tuning_scenarios, validation_scenarios
+
+    tuning, validation = tuning_scenarios(spec), validation_scenarios(spec)
+    return {**dict(zip(unique_names(tuning), tuning, strict=True)),
+            **{f"validation:{n}": sc for n, sc in zip(unique_names(validation), validation, strict=True)}}
 
 
 def _write_round(c: Campaign, n: int, cal: dict[str, Any], gainset: dict[str, Any], record: dict[str, Any],

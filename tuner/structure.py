@@ -10,6 +10,18 @@ folds. The candidate with the lowest score wins, unless a simpler one (fewer fit
 scores within `SIMPLER_WITHIN` of it. Then friction and the dead band are dropped from the
 winner when its fit cannot tell them from zero (their 95 % interval holds 0) and dropping them
 does not score worse. The report lists every candidate, its score per fold, and why one won.
+
+Two shortcuts keep the choice within a round's time (issue 17: a round in 5 minutes):
+
+- **the integers are searched once**: the control delay and the encoder latency are searched
+  (over their whole ranges) by the candidate with the most parameters on the first fold (its
+  spool and lag need not be absorbed into a delay); every other structure fit holds the values
+  it found (a property of the rig, not of the structure or of which run is held out), which
+  saves fitting every other (delay, latency) pair; the report names them (`integers`). The
+  chosen structure's final calibration searches them again over their whole ranges;
+- **a race over the folds**: every candidate is scored on the first fold; one that misses the
+  held-out run by more than `RACE_DROP` x the best candidate's first-fold score is not scored on
+  the other folds and cannot win (its report entry says `dropped`; its score is that fold's).
 """
 
 from __future__ import annotations
@@ -23,6 +35,8 @@ from models.scenario import Scenario
 from tuner.adequacy import floors
 
 SIMPLER_WITHIN = 0.05  # a simpler candidate within 5 % of the best score wins
+RACE_DROP = 2.0  # a candidate this many times worse than the best on the first fold is not scored further
+INTEGER_PATHS = ("control_delay_samples", "sensors.encoder_latency_samples")
 ProgressFn = Callable[[str], None]
 
 
@@ -89,28 +103,72 @@ def choose_structure(
                                                                        "the fitted run (only one run)"),
                               "folds": [{"fitted": f, "scored": s} for f, s in plan], "candidates": []}
 
-    def evaluate(cand: Candidate) -> dict[str, Any]:
-        scores = []
-        for k, (fitted, scored) in enumerate(plan):
-            if progress:
-                progress(f"structure: {cand.name}, fold {k + 1}/{len(plan)}")
-            doc = {**spec, "runs": fitted, "holdout": [s for s in scored if s not in fitted], "parameters": cand.parameters}
-            scores.append(score_of(calibrate(doc, texts), scored, af, pf))
-        entry = {"name": cand.name, "parameters": sorted(cand.parameters), "fold_scores": scores,
-                 "score": float(sum(scores) / len(scores))}
-        report["candidates"].append(entry)
-        return entry
-
     cands = spool_candidates(base, common)
-    entries = [evaluate(c) for c in cands]
-    best = min(entries, key=lambda e: e["score"])
-    chosen_i = next(i for i, e in enumerate(entries)
-                    if e["score"] <= best["score"] * (1 + SIMPLER_WITHIN) and len(e["parameters"]) <= len(best["parameters"]))
-    chosen, entry = cands[chosen_i], entries[chosen_i]
+    # The integers, searched once: by the candidate with the most parameters (its spool and lag
+    # need not be absorbed into a delay), on the first fold; every other fit holds them.
+    general = max(range(len(cands)), key=lambda i: (len(cands[i].parameters), i))
+    first: list[tuple[float, dict[str, int]]] = [(math.nan, {})] * len(cands)
+    first[general] = _fold(cands[general], 0, plan, spec, texts, calibrate, af, pf, progress)
+    fixed = first[general][1]
+    report["integers"] = {"values": fixed, "searched_by": cands[general].name}
+    for i, cand in enumerate(cands):
+        if i != general:
+            first[i] = _fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, fixed)
+    lead = min(score for score, _ in first)
+    entries: list[dict[str, Any]] = []
+    for cand, (score, _) in zip(cands, first, strict=True):
+        scores = [score]
+        dropped = len(plan) > 1 and score > RACE_DROP * lead
+        if not dropped:
+            scores += [_fold(cand, k, plan, spec, texts, calibrate, af, pf, progress, fixed)[0]
+                       for k in range(1, len(plan))]
+        entry: dict[str, Any] = {"name": cand.name, "parameters": sorted(cand.parameters), "fold_scores": scores,
+                                 "score": float(sum(scores) / len(scores))}
+        if dropped:
+            entry["dropped"] = f"after fold 1 ({score:.3g}, over {RACE_DROP:g}x the best's {lead:.3g})"
+        report["candidates"].append(entry)
+        entries.append(entry)
+    # The race's survivors compete; a dropped candidate cannot win on its one fold.
+    alive = [i for i, e in enumerate(entries) if "dropped" not in e]
+    best = min((entries[i] for i in alive), key=lambda e: e["score"])
+    chosen_i = next(i for i in alive
+                    if entries[i]["score"] <= best["score"] * (1 + SIMPLER_WITHIN)
+                    and len(entries[i]["parameters"]) <= len(best["parameters"]))
+    e = entries[chosen_i]
+    chosen, entry = cands[chosen_i], e
     why = (f"{chosen.name}: lowest held-out misfit ({entry['score']:.3g}x the noise floor)" if entry is best else
            f"{chosen.name}: within {SIMPLER_WITHIN:.0%} of the best ({best['name']}, {best['score']:.3g}) with fewer parameters")
     report.update(chosen=chosen.name, reason=why)
     return chosen, report
+
+
+def _fold(cand: Candidate, k: int, plan: Sequence[tuple[list[str], list[str]]], spec: Mapping[str, Any],
+          texts: Mapping[str, str], calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]],
+          af: float, pf: float, progress: ProgressFn | None = None, fixed: Mapping[str, int] | None = None,
+          base_doc: Mapping[str, Any] | None = None) -> tuple[float, dict[str, int]]:
+    """(held-out score, the integers the fit found) of one candidate on fold `k`. `fixed`: the
+    delay and latency to hold (not searched), set in the base document."""
+    fitted, scored = plan[k]
+    if progress:
+        progress(f"structure: {cand.name}, fold {k + 1}/{len(plan)}")
+    params = dict(cand.parameters)
+    base = dict(base_doc if base_doc is not None else spec["base"])
+    for path, value in (fixed or {}).items():
+        params.pop(path, None)
+        base = _set(base, path, value)
+    doc = {**spec, "runs": fitted, "holdout": [s for s in scored if s not in fitted], "parameters": params,
+           "base": base}
+    result = calibrate(doc, texts)
+    found = {path: int(result["parameters"][path]["estimate"]) for path in INTEGER_PATHS if path in result["parameters"]}
+    return score_of(result, scored, af, pf), {**(fixed or {}), **found}
+
+
+def _set(doc: Mapping[str, Any], path: str, value: Any) -> dict[str, Any]:
+    """`doc` with the dotted `path` (objects only) set to `value`, copied along the path."""
+    head, _, rest = path.partition(".")
+    out = dict(doc)
+    out[head] = _set(out.get(head) or {}, rest, value) if rest else value
+    return out
 
 
 def drop_unseen_effects(
@@ -131,13 +189,12 @@ def drop_unseen_effects(
             continue
         reduced = Candidate(f"{chosen.name} without {effect}",
                             {k: v for k, v in chosen.parameters.items() if k not in present}, (*chosen.dropped, effect))
-        scores = []
-        for k, (fitted, scored) in enumerate(plan):
-            if progress:
-                progress(f"structure: {reduced.name}, fold {k + 1}/{len(plan)}")
-            doc = {**spec, "runs": fitted, "holdout": [s for s in scored if s not in fitted],
-                   "parameters": reduced.parameters, "base": reduced.base_document(spec["base"])}
-            scores.append(score_of(calibrate(doc, texts), scored, af, pf))
+        # the delay and latency as the chosen structure's fit on every run found them
+        fixed = {path: int(result["parameters"][path]["estimate"]) for path in INTEGER_PATHS
+                 if path in result["parameters"]}
+        base_doc = reduced.base_document(spec["base"])
+        scores = [_fold(reduced, k, plan, spec, texts, calibrate, af, pf, progress, fixed, base_doc)[0]
+                  for k in range(len(plan))]
         score = float(sum(scores) / len(scores))
         report["candidates"].append({"name": reduced.name, "parameters": sorted(reduced.parameters),
                                      "fold_scores": scores, "score": score})

@@ -9,10 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from models.scenario import preset
+from models.scenario import preset, scenario_from_document
 from tests.rigs import judge, log_run, paper_gains
-from tuner.campaign import merge, model_error_corners
+from tuner.campaign import judge_prediction, merge, model_error_corners
 from tuner.cli import main
+from tuner.jobspec import Constraints
+from tuner.structure import RACE_DROP, choose_structure, spool_candidates
 
 REFS = [({"target_deg": 95, "move_time_s": 6}, 1), ({"target_deg": 70, "move_time_s": 4}, 2),
         ({"target_deg": 85, "move_time_s": 5}, 3)]
@@ -74,6 +76,98 @@ def test_merge_and_corners():
     assert merge({"a": {"b": 1, "c": 2}, "d": 1}, {"a": {"b": 3}}) == {"a": {"b": 3, "c": 2}, "d": 1}
     names = [s.name for s in model_error_corners(preset("rig-30m"))]
     assert names == ["rig-30m-slow-spool", "rig-30m-delay+1", "rig-30m-sensors-late"]
+
+
+def _calibration(verdict: str, **ci95: tuple[float, float]) -> dict:
+    return {"adequacy": {"verdict": verdict},
+            "parameters": {path.replace("__", "."): {"estimate": sum(v) / 2, "ci95": list(v)} for path, v in ci95.items()}}
+
+
+def test_corners_follow_the_adequacy():
+    """An adequate calibration: one corner, the spool and pressure lag at the slow ends of their
+    intervals, delay and latency as fitted; otherwise the wide fixed corners, at least as slow as
+    the intervals' ends."""
+    sc = preset("rig-30m")
+    tv = sc.valve.time_constant_s
+    (ends,) = model_error_corners(sc, _calibration("adequate", valve__time_constant_s=(0.9 * tv, 1.1 * tv),
+                                                   sensors__pressure_lag_s=(0.0, 2e-4)))
+    assert ends.name == "rig-30m-interval-ends"
+    assert ends.valve.time_constant_s == pytest.approx(1.1 * tv) and ends.sensors.pressure_lag_s == pytest.approx(2e-4)
+    assert ends.control_delay_samples == sc.control_delay_samples
+    assert ends.sensors.encoder_latency_samples == sc.sensors.encoder_latency_samples
+    for verdict in ("marginal", "inadequate"):
+        slow, late, lag = model_error_corners(sc, _calibration(verdict, valve__time_constant_s=(0.5 * tv, 3 * tv)))
+        assert slow.valve.time_constant_s == pytest.approx(3 * tv)  # the interval's end is slower than 1.5x
+        assert late.control_delay_samples == sc.control_delay_samples + 1
+        assert lag.sensors.encoder_latency_samples == sc.sensors.encoder_latency_samples + 1
+    slow = model_error_corners(sc, _calibration("inadequate", valve__time_constant_s=(0.9 * tv, 1.1 * tv)))[0]
+    assert slow.valve.time_constant_s == pytest.approx(1.5 * tv)
+    doc = sc.document()
+    doc["valve"] |= {"natural_frequency_hz": 80.0, "damping_ratio": 0.7}
+    second = scenario_from_document(doc)
+    (ends,) = model_error_corners(second, _calibration("adequate", valve__natural_frequency_hz=(75.0, 85.0)))
+    assert ends.valve.natural_frequency_hz == pytest.approx(75.0)
+    assert model_error_corners(second)[0].valve.natural_frequency_hz == pytest.approx(56.0)
+
+
+def _metrics(**kw: float) -> dict:
+    return {"rmse_deg": 0.01, "max_deg": 95.0, "final_err_deg": 0.0, "u_tv": 0.1, "diverged": False} | kw
+
+
+def test_judge_prediction_uses_each_scenarios_limits():
+    """The hard constraints are the scenario's own (its angle limit less the margin, its in-place
+    band around its target), not fixed numbers; u_tv is the job's bound."""
+    sc = preset("rig-30m")
+    doc = sc.document() | {"name": "low-limit", "limits": {"max_angle_deg": 95.1, "in_place_low_deg": 94.95,
+                                                              "in_place_high_deg": 95.05}}
+    low = scenario_from_document(doc)
+    gs = {"metrics": {"a": _metrics(max_deg=95.08)}, "certificate": {"admissible": True},
+          "validation": {"scenarios": {"b": _metrics(final_err_deg=-0.1)}}}
+    c = Constraints(angle_margin_deg=0.03, u_tv_max=0.3)
+    ok, why, pred = judge_prediction(gs, {"a": sc, "validation:b": sc}, c)
+    assert ok, why
+    assert pred["scenarios"] == 2 and pred["max_deg_worst"] == 95.08
+    ok, why, _ = judge_prediction(gs, {"a": low, "validation:b": low}, c)
+    assert not ok and "a: max 95.0800 deg above 95.070" in why and "validation:b: final angle 94.9000" in why
+    ok, why, _ = judge_prediction(gs, {"a": sc, "validation:b": sc}, Constraints(angle_margin_deg=0.2, u_tv_max=0.05))
+    assert not ok and "above 95.000" in why and "u_tv 0.1 above 0.05" in why
+    ok, why, _ = judge_prediction({**gs, "certificate": {"admissible": False}}, {"a": sc, "validation:b": sc}, c)
+    assert not ok and "certificate" in why
+
+
+def test_structure_race_searches_the_integers_once_and_drops_the_far_behind():
+    """The candidate with the most parameters searches the delay and latency on the first fold;
+    every other fit holds them (set in its base, not fitted); a candidate more than RACE_DROP x
+    the best on the first fold is not scored further and cannot win."""
+    base = preset("rig-30m")
+    common = {"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0},
+              "control_delay_samples": {"low": 0, "high": 3}, "sensors.encoder_latency_samples": {"low": 0, "high": 2}}
+    misfit = {"first-order spool": 1.0, "second-order spool": 1.1, "first-order spool + pressure lag": 3 * RACE_DROP,
+              "second-order spool + pressure lag": 1.2}
+    calls = []
+
+    def calibrate(doc, texts):
+        names = {frozenset(c.parameters): c.name for c in cands}
+        name = next(n for k, n in names.items() if k >= set(doc["parameters"]))
+        calls.append((name, tuple(doc["runs"]), "control_delay_samples" in doc["parameters"],
+                      doc["base"].get("control_delay_samples")))
+        result = {"fit": {}, "holdout": {h: {"angle_rmse_deg": misfit[name] * 0.00078} for h in doc["holdout"]},
+                  "parameters": {}}
+        if "control_delay_samples" in doc["parameters"]:
+            result["parameters"] = {"control_delay_samples": {"estimate": 2}, "sensors.encoder_latency_samples": {"estimate": 1}}
+        return result
+
+    cands = spool_candidates(base, common)
+    spec = {"base": base.model_dump(mode="json"), "noise": {"angle_deg": 0.0027}}
+    chosen, report = choose_structure(spec, base, ["a", "b", "c"], [], {}, common, calibrate)
+    searched = [c for c in calls if c[2]]
+    assert len(searched) == 1 and searched[0][0] == "second-order spool + pressure lag"
+    assert all(c[3] == 2 for c in calls if not c[2])  # the found delay, held in the base
+    assert report["integers"]["values"] == {"control_delay_samples": 2, "sensors.encoder_latency_samples": 1}
+    lagged = next(c for c in report["candidates"] if c["name"] == "first-order spool + pressure lag")
+    assert "dropped" in lagged and len(lagged["fold_scores"]) == 1
+    assert sum(1 for c in calls if c[0] == "first-order spool + pressure lag") == 1
+    assert chosen.name == "first-order spool"  # the lowest score, with the fewest parameters
 
 
 SHORT = [({"target_deg": 60, "move_time_s": 3}, 4), ({"target_deg": 45, "move_time_s": 2.5}, 5),
