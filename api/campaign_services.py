@@ -47,12 +47,21 @@ from jobs.store import (
     CampaignStore,
     Job,
     JobState,
+    JobStore,
     Round,
 )
 from models.errors import Conflict, InvalidInput
 
 RUN_PART = "run"
 MAX_RUN_PARTS = 64
+
+
+def campaign_store(store: JobStore) -> CampaignJobStore:
+    """The app's job store as the campaign store it also is (`SqlJobStore`); `TypeError` for a
+    store that holds no campaigns."""
+    if not isinstance(store, CampaignJobStore):
+        raise TypeError(f"{type(store).__name__} holds no campaigns")
+    return store
 
 
 def _owner(principal: Principal | None) -> str | None:
