@@ -1,7 +1,8 @@
 """The web dashboard: server-rendered pages (Jinja2 + htmx) served by the same app as `/v1`.
 
 Pages: `/` (job list), `/jobs/{id}` (live progress, then the result), `/new` (submit a spec),
-`/compare?ids=a,b[,c[,d]]`, `/calibrations/{id}` (a calibration job), `/login`. Static assets (htmx, its SSE extension, uPlot: vendored,
+`/compare?ids=a,b[,c[,d]]`, `/calibrations/{id}` (a calibration job),
+`/campaigns` and `/campaigns/{id}` (rig campaigns: runs, rounds), `/login`. Static assets (htmx, its SSE extension, uPlot: vendored,
 no CDN) are under `/static/`. See docs/dashboard.md.
 """
 
@@ -18,7 +19,7 @@ STATIC_DIR = Path(__file__).resolve().parent / "static"
 
 def install_dashboard(app: FastAPI) -> None:
     """Mount the dashboard's pages and its vendored static assets on `app`."""
-    from api.dashboard import calibration_pages, history, pages, views
+    from api.dashboard import calibration_pages, campaign_pages, history, pages, views, web
 
     app.state.dashboard_memo = views.Memo()
     app.state.dashboard_history = history.StudyHistory(
@@ -28,8 +29,9 @@ def install_dashboard(app: FastAPI) -> None:
     app.state.dashboard_sim_slots = threading.BoundedSemaphore(
         app.state.settings.max_concurrent_simulations
     )
-    app.add_exception_handler(pages.LoginRequired, pages.login_redirect)
-    app.add_exception_handler(pages.CsrfFailed, pages.csrf_failed)
+    app.add_exception_handler(web.LoginRequired, web.login_redirect)
+    app.add_exception_handler(web.CsrfFailed, web.csrf_failed)
     app.include_router(pages.router)
     app.include_router(calibration_pages.router)
+    app.include_router(campaign_pages.router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")

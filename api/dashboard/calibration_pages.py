@@ -17,7 +17,7 @@ from markupsafe import escape
 
 from api import calibration_services as cal
 from api.dashboard import views
-from api.dashboard.pages import PAGE_SIZE, _store, check_csrf, not_found, principal_of, render
+from api.dashboard.web import PAGE_SIZE, _store, check_csrf, not_found, principal_of, render
 from api.problems import located
 from jobs.store import Job, JobState
 from models.errors import InvalidInput, NotFound, TunerError

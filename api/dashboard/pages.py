@@ -11,10 +11,8 @@ back as the `X-CSRF-Token` header by htmx or as the `csrf_token` form field): do
 from __future__ import annotations
 
 import functools
-import hmac
 import json
 import math
-import secrets
 from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import urlencode
@@ -22,137 +20,33 @@ from urllib.parse import urlencode
 import yaml
 from fastapi import APIRouter, Form, Query, Request
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
-from fastapi.templating import Jinja2Templates
 from markupsafe import escape
 
-from api import services
-from api.auth import CSRF_COOKIE, SESSION_COOKIE, Principal
+from api import calibration_services, services
+from api.auth import SESSION_COOKIE
 from api.budget import apply_caps
 from api.dashboard import views
+from api.dashboard.calibration_pages import tuning_spec_text
+from api.dashboard.web import (
+    HERE,
+    PAGE_SIZE,
+    _secure,
+    _settings,
+    _store,
+    check_csrf,
+    not_found,
+    principal_of,
+    render,
+)
 from api.problems import located
 from api.settings import Settings
-from jobs.store import Job, JobState, JobStore
+from jobs.store import Job, JobState
 from models.errors import InvalidInput, NotFound, TunerError
 from models.yaml_numbers import dump_yaml, load_yaml
 
-HERE = Path(__file__).resolve().parent
-templates = Jinja2Templates(directory=str(HERE / "templates"))
-templates.env.globals.update(fmt=views.fmt, fmt_duration=views.fmt_duration)
-templates.env.trim_blocks = True
-templates.env.lstrip_blocks = True
-
-PAGE_SIZE = 20
 EXAMPLE_ORDER = ("quick", "paper-30m", "robust", "rig")
-CSP = (
-    "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
-    "connect-src 'self'; form-action 'self'; frame-ancestors 'none'; base-uri 'self'"
-)
 
 router = APIRouter(include_in_schema=False)
-
-
-# ---------------------------------------------------------------- request context
-
-
-class LoginRequired(Exception):
-    """Raised by `principal_of` when auth is on and the request carries no valid key."""
-
-    def __init__(self, next_url: str, htmx: bool) -> None:
-        super().__init__(next_url)
-        self.next_url = next_url
-        self.htmx = htmx
-
-
-def _settings(request: Request) -> Settings:
-    settings: Settings = request.app.state.settings
-    return settings
-
-
-def _store(request: Request) -> JobStore:
-    store: JobStore = request.app.state.store
-    return store
-
-
-def principal_of(request: Request) -> Principal | None:
-    """The request's principal (None: auth off); `LoginRequired` if auth is on without a key."""
-    if _settings(request).auth_enabled and not getattr(request.state, "authenticated", False):
-        target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
-        raise LoginRequired(target, request.headers.get("hx-request") == "true")
-    principal: Principal | None = getattr(request.state, "principal", None)
-    return principal
-
-
-def login_redirect(request: Request, exc: Exception) -> Response:
-    assert isinstance(exc, LoginRequired)
-    url = "/login?" + urlencode({"next": exc.next_url})
-    if exc.htmx:
-        return Response(status_code=401, headers={"HX-Redirect": url})
-    return RedirectResponse(url, status_code=303)
-
-
-def csrf_token(request: Request) -> str:
-    """The session's CSRF token (from its cookie, or a new one `render` will set)."""
-    token = request.cookies.get(CSRF_COOKIE)
-    if not token or len(token) > 200:
-        token = getattr(request.state, "new_csrf", None) or secrets.token_urlsafe(32)
-        request.state.new_csrf = token
-    return token
-
-
-def check_csrf(request: Request, form_token: str | None = None) -> None:
-    """Double submit: the header or form field must equal the `tuner_csrf` cookie."""
-    cookie = request.cookies.get(CSRF_COOKIE, "")
-    given = request.headers.get("x-csrf-token") or form_token or ""
-    if not (cookie and given and hmac.compare_digest(cookie.encode(), given.encode())):
-        raise CsrfFailed()
-
-
-class CsrfFailed(Exception):
-    pass
-
-
-def csrf_failed(request: Request, exc: Exception) -> Response:
-    return HTMLResponse(
-        "<p class='error'>403: the form's CSRF token does not match this session; reload the "
-        "page and try again.</p>",
-        status_code=403,
-    )
-
-
-def _secure(request: Request) -> bool:
-    return request.url.scheme == "https"
-
-
-def render(
-    request: Request,
-    name: str,
-    context: dict[str, Any] | None = None,
-    status_code: int = 200,
-    headers: dict[str, str] | None = None,
-) -> HTMLResponse:
-    """A template as a response, with the CSRF cookie set when the session has none yet."""
-    ctx = {
-        "csrf": csrf_token(request),
-        "auth_enabled": _settings(request).auth_enabled,
-        "principal": getattr(request.state, "principal", None),
-        **(context or {}),
-    }
-    response = templates.TemplateResponse(request, name, ctx, status_code=status_code)
-    response.headers["Content-Security-Policy"] = CSP
-    response.headers["X-Content-Type-Options"] = "nosniff"
-    response.headers["Referrer-Policy"] = "same-origin"
-    for k, v in (headers or {}).items():
-        response.headers[k] = v
-    new = getattr(request.state, "new_csrf", None)
-    if new:
-        response.set_cookie(
-            CSRF_COOKIE, new, samesite="strict", secure=_secure(request), httponly=False, path="/"
-        )
-    return response
-
-
-def not_found(request: Request, message: str) -> HTMLResponse:
-    return render(request, "error.html", {"title": "Not found", "message": message}, 404)
 
 
 # ---------------------------------------------------------------- login
@@ -492,9 +386,6 @@ def new_page(
     principal = principal_of(request)
     ex = examples()
     if calibration is not None:
-        from api import calibration_services
-        from api.dashboard.calibration_pages import tuning_spec_text
-
         try:
             job = calibration_services.get_calibration(
                 _store(request), calibration, principal=principal
