@@ -51,7 +51,7 @@ from models.scenario import (
     read_document,
     scenario_from_document,
 )
-from tuner.calibrate import StopFn, Stopped, run_calibration
+from tuner.calibrate import StopFn, Stopped, run_calibration, set_path
 from tuner.gains import PAPER_EXPERIMENT_GAINS
 from tuner.jobspec import Constraints, JobSpec, parse_job
 from tuner.recordings import Recording, parse_recording
@@ -212,22 +212,32 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
         return run_calibration(doc, dict(texts), should_stop=should_stop)
 
     common = common_parameters(c.base)
-    chosen, report = choose_structure(spec, c.base, fitted, c.spec.holdout, c.texts, common, calibrate, progress)
+    fits: dict[str, dict[str, Any]] = {}
+    chosen, report = choose_structure(spec, c.base, fitted, c.spec.holdout, c.texts, common, calibrate, progress, fits)
+    integers = dict(report.get("integers", {}).get("values") or {})
     if progress:
         progress(f"calibrating {chosen.name} on every run")
-    result = _final(spec, base_doc, chosen, fitted, c, should_stop)
+    result = _final(spec, base_doc, chosen, fitted, c, integers, fits.get(chosen.name), should_stop)
     reduced = drop_unseen_effects(chosen, result, report, spec, c.base, fitted, c.spec.holdout, c.texts, calibrate,
-                                  progress)
+                                  progress, fits)
     if reduced is not chosen:
-        result = _final(spec, base_doc, reduced, fitted, c, should_stop)
+        result = _final(spec, base_doc, reduced, fitted, c, integers, fits.get(reduced.name), should_stop)
     return result, report
 
 
-def _final(spec: dict[str, Any], base_doc: dict[str, Any], cand: Candidate, fitted: list[str],
-           c: Campaign, should_stop: StopFn | None = None) -> dict[str, Any]:
+def _final(spec: dict[str, Any], base_doc: dict[str, Any], cand: Candidate, fitted: list[str], c: Campaign,
+           integers: Mapping[str, int], start: Mapping[str, Any] | None = None,
+           should_stop: StopFn | None = None) -> dict[str, Any]:
+    """The chosen structure fitted on every run, to convergence at the substeps the replays need.
+    It holds the delay and latency the structure choice searched (`integers`) and starts from the
+    structure's first-fold fit (`start`: its fitted scenario, one start; without it the base
+    values and one seeded random start)."""
     doc = {k: v for k, v in spec.items() if k not in ("substeps", "max_evaluations")}
-    doc |= {"starts": 2, "base": cand.base_document(base_doc), "runs": fitted, "holdout": list(c.spec.holdout),
-            "parameters": cand.parameters}
+    base = dict(start["scenario"]) if start is not None else cand.base_document(base_doc)
+    for path, value in integers.items():
+        base = set_path(base, path, int(value))
+    doc |= {"starts": 1 if start is not None else 2, "base": base, "runs": fitted, "holdout": list(c.spec.holdout),
+            "parameters": {k: v for k, v in cand.parameters.items() if k not in integers}}
     return run_calibration(doc, dict(c.texts), should_stop=should_stop)
 
 

@@ -92,10 +92,12 @@ def score_of(result: Mapping[str, Any], scored: Sequence[str], angle_floor: floa
 def choose_structure(
     spec: Mapping[str, Any], base: Scenario, runs: Sequence[str], holdout: Sequence[str], texts: Mapping[str, str],
     common: Mapping[str, dict[str, Any]], calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]],
-    progress: ProgressFn | None = None,
+    progress: ProgressFn | None = None, fits: dict[str, dict[str, Any]] | None = None,
 ) -> tuple[Candidate, dict[str, Any]]:
     """The structure chosen and the report (`candidates`: name, parameters, per-fold scores,
-    score; `chosen`, `reason`, `scored_on`). `calibrate(spec_doc, texts)` runs one calibration."""
+    score; `chosen`, `reason`, `scored_on`, `integers`: the delay and latency every fit held).
+    `calibrate(spec_doc, texts)` runs one calibration; `fits` (if given) receives every
+    candidate's first-fold result by name (a start for the final fit)."""
     af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa,
                     float(spec.get("noise", {}).get("angle_deg", 0.0027)), 0.01)
     plan = folds(runs, holdout)
@@ -108,12 +110,12 @@ def choose_structure(
     # need not be absorbed into a delay), on the first fold; every other fit holds them.
     general = max(range(len(cands)), key=lambda i: (len(cands[i].parameters), i))
     first: list[tuple[float, dict[str, int]]] = [(math.nan, {})] * len(cands)
-    first[general] = _fold(cands[general], 0, plan, spec, texts, calibrate, af, pf, progress)
+    first[general] = _fold(cands[general], 0, plan, spec, texts, calibrate, af, pf, progress, fits=fits)
     fixed = first[general][1]
     report["integers"] = {"values": fixed, "searched_by": cands[general].name}
     for i, cand in enumerate(cands):
         if i != general:
-            first[i] = _fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, fixed)
+            first[i] = _fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, fixed, fits=fits)
     lead = min(score for score, _ in first)
     entries: list[dict[str, Any]] = []
     for cand, (score, _) in zip(cands, first, strict=True):
@@ -145,9 +147,11 @@ def choose_structure(
 def _fold(cand: Candidate, k: int, plan: Sequence[tuple[list[str], list[str]]], spec: Mapping[str, Any],
           texts: Mapping[str, str], calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]],
           af: float, pf: float, progress: ProgressFn | None = None, fixed: Mapping[str, int] | None = None,
-          base_doc: Mapping[str, Any] | None = None) -> tuple[float, dict[str, int]]:
+          base_doc: Mapping[str, Any] | None = None,
+          fits: dict[str, dict[str, Any]] | None = None) -> tuple[float, dict[str, int]]:
     """(held-out score, the integers the fit found) of one candidate on fold `k`. `fixed`: the
-    delay and latency to hold (not searched), set in the base document."""
+    delay and latency to hold (not searched), set in the base document. `fits`: the first fold's
+    calibration result is kept there under the candidate's name."""
     fitted, scored = plan[k]
     if progress:
         progress(f"structure: {cand.name}, fold {k + 1}/{len(plan)}")
@@ -159,6 +163,8 @@ def _fold(cand: Candidate, k: int, plan: Sequence[tuple[list[str], list[str]]], 
     doc = {**spec, "runs": fitted, "holdout": [s for s in scored if s not in fitted], "parameters": params,
            "base": base}
     result = calibrate(doc, texts)
+    if fits is not None and k == 0:
+        fits[cand.name] = result
     found = {path: int(result["parameters"][path]["estimate"]) for path in INTEGER_PATHS if path in result["parameters"]}
     return score_of(result, scored, af, pf), {**(fixed or {}), **found}
 
@@ -175,9 +181,11 @@ def drop_unseen_effects(
     chosen: Candidate, result: Mapping[str, Any], report: dict[str, Any], spec: Mapping[str, Any], base: Scenario,
     runs: Sequence[str], holdout: Sequence[str], texts: Mapping[str, str],
     calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]], progress: ProgressFn | None = None,
+    fits: dict[str, dict[str, Any]] | None = None,
 ) -> Candidate:
     """Friction and the dead band off (their values 0) when the chosen fit's interval holds 0
-    and the structure without them scores no worse on held-out data."""
+    and the structure without them scores no worse on held-out data. The fits hold the integers
+    of `report["integers"]` (else those of `result`); `fits` as in `choose_structure`."""
     af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa, 0.0027, 0.01)
     plan = folds(runs, holdout)
     for effect, paths in (("friction", ("friction.coulomb_n", "friction.static_n")),
@@ -189,11 +197,10 @@ def drop_unseen_effects(
             continue
         reduced = Candidate(f"{chosen.name} without {effect}",
                             {k: v for k, v in chosen.parameters.items() if k not in present}, (*chosen.dropped, effect))
-        # the delay and latency as the chosen structure's fit on every run found them
-        fixed = {path: int(result["parameters"][path]["estimate"]) for path in INTEGER_PATHS
-                 if path in result["parameters"]}
+        fixed = dict((report.get("integers") or {}).get("values") or {}) or {
+            path: int(result["parameters"][path]["estimate"]) for path in INTEGER_PATHS if path in result["parameters"]}
         base_doc = reduced.base_document(spec["base"])
-        scores = [_fold(reduced, k, plan, spec, texts, calibrate, af, pf, progress, fixed, base_doc)[0]
+        scores = [_fold(reduced, k, plan, spec, texts, calibrate, af, pf, progress, fixed, base_doc, fits)[0]
                   for k in range(len(plan))]
         score = float(sum(scores) / len(scores))
         report["candidates"].append({"name": reduced.name, "parameters": sorted(reduced.parameters),
