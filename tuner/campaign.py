@@ -61,7 +61,8 @@ SPEC_FILE = "campaign.yaml"
 U_TV_MAX = 0.3  # [m^3/s] valve-wear bound of every campaign's tuning
 MARGIN_DEG = {"adequate": 0.03, "marginal": 0.06, "inadequate": 0.10}  # kept to the angle limit
 SCREEN_SUBSTEPS = 4  # RK4 substeps of the structure candidates' fits
-SCREEN_EVALUATIONS = 60  # least-squares evaluations of each candidate's fit
+SCREEN_EVALUATIONS = 30  # least-squares evaluations of each candidate's fit (per continuation stage)
+TUNING_WALL_S = 100  # [s] the search's wall budget (validation and converged metrics come on top)
 ProgressFn = Callable[[str], None]
 
 
@@ -200,7 +201,7 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
     if not c.base.friction.active:
         base_doc["friction"] = {**base_doc["friction"], "coulomb_n": 0.0, "static_n": 1.0}  # fitted from 0 up
     sens = c.base.sensors
-    # The candidates are compared at 4 RK4 substeps and 60 evaluations per fit (the ranking needs
+    # The candidates are compared at 4 RK4 substeps and 30 evaluations per fit stage (the ranking needs
     # no more); the chosen structure's final fit chooses its substeps and runs to convergence.
     spec = {"name": f"{c.base.name}-calibrated", "base": base_doc, "seed": c.spec.seed, "starts": 1,
             "substeps": SCREEN_SUBSTEPS, "max_evaluations": SCREEN_EVALUATIONS,
@@ -228,17 +229,24 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
 def _final(spec: dict[str, Any], base_doc: dict[str, Any], cand: Candidate, fitted: list[str], c: Campaign,
            integers: Mapping[str, int], start: Mapping[str, Any] | None = None,
            should_stop: StopFn | None = None) -> dict[str, Any]:
-    """The chosen structure fitted on every run, to convergence at the substeps the replays need.
-    It holds the delay and latency the structure choice searched (`integers`) and starts from the
-    structure's first-fold fit (`start`: its fitted scenario, one start; without it the base
-    values and one seeded random start)."""
+    """The chosen structure fitted on every run (`final_spec`)."""
+    return run_calibration(final_spec(spec, base_doc, cand, fitted, list(c.spec.holdout), integers, start),
+                           dict(c.texts), should_stop=should_stop)
+
+
+def final_spec(spec: Mapping[str, Any], base_doc: dict[str, Any], cand: Candidate, fitted: list[str],
+               holdout: list[str], integers: Mapping[str, int], start: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The calibration spec of the final fit: the chosen structure on every run, to convergence at
+    the substeps the replays need. It holds the delay and latency the structure choice searched
+    (`integers`) and starts from the structure's first-fold fit (`start`: that calibration
+    result, one start; without it the base values and one seeded random start)."""
     doc = {k: v for k, v in spec.items() if k not in ("substeps", "max_evaluations")}
-    base = dict(start["scenario"]) if start is not None else cand.base_document(base_doc)
+    base = (scenario_from_document(start["scenario"], prefix="scenario").model_dump(mode="json") if start is not None
+            else cand.base_document(base_doc))  # every field present: the integers are set below
     for path, value in integers.items():
         base = set_path(base, path, int(value))
-    doc |= {"starts": 1 if start is not None else 2, "base": base, "runs": fitted, "holdout": list(c.spec.holdout),
-            "parameters": {k: v for k, v in cand.parameters.items() if k not in integers}}
-    return run_calibration(doc, dict(c.texts), should_stop=should_stop)
+    return doc | {"starts": 1 if start is not None else 2, "base": base, "runs": fitted, "holdout": holdout,
+                  "parameters": {k: v for k, v in cand.parameters.items() if k not in integers}}
 
 
 # -- tuning -------------------------------------------------------------------------------------
@@ -306,7 +314,7 @@ def default_tuning(calibrated: Scenario, tuning: list[Scenario], calibration: di
         "scenarios": [s.document() for s in tuning],
         "aggregation": {"kind": "worst"},
         "constraints": {"u_tv_max": U_TV_MAX, "angle_margin_deg": margin_deg},
-        "budget": {"max_simulations": 40000, "max_wall_s": 150},
+        "budget": {"max_simulations": 40000, "max_wall_s": TUNING_WALL_S},
         "strategy": {"global": "cmaes", "local": "slsqp", "local_fraction": 0.05, "batch_size": 16},
         "warm_start": [dict(PAPER_EXPERIMENT_GAINS), *(warm or [])],
         "seed": seed,

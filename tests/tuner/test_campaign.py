@@ -11,7 +11,13 @@ import pytest
 
 from models.scenario import preset, scenario_from_document
 from tests.rigs import judge, log_run, paper_gains
-from tuner.campaign import judge_prediction, merge, model_error_corners
+from tuner.campaign import (
+    common_parameters,
+    final_spec,
+    judge_prediction,
+    merge,
+    model_error_corners,
+)
 from tuner.cli import main
 from tuner.jobspec import Constraints
 from tuner.structure import RACE_DROP, choose_structure, spool_candidates
@@ -168,6 +174,27 @@ def test_structure_race_searches_the_integers_once_and_drops_the_far_behind():
     assert "dropped" in lagged and len(lagged["fold_scores"]) == 1
     assert sum(1 for c in calls if c[0] == "first-order spool + pressure lag") == 1
     assert chosen.name == "first-order spool"  # the lowest score, with the fewest parameters
+
+
+def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
+    """The final calibration spec: the structure's parameters without the integers, which are set
+    in its base (also where the start's document leaves them out, at their defaults), from the
+    first-fold fit's scenario with one start; without a start, the base and two starts."""
+    base = preset("rig-30m")
+    (cand,) = [c for c in spool_candidates(base, common_parameters(base)) if c.name == "first-order spool"]
+    start_doc = base.document() | {"name": "fold-fit", "truth_factors": {**base.document().get("truth_factors", {}),
+                                                                          "bulk_modulus": 0.8}}
+    assert "encoder_latency_samples" not in start_doc.get("sensors", {})  # absent = off in a document
+    ints = {"control_delay_samples": 2, "sensors.encoder_latency_samples": 1}
+    spec = {"name": "x", "base": base.model_dump(mode="json"), "substeps": 4, "max_evaluations": 30, "starts": 1}
+    doc = final_spec(spec, spec["base"], cand, ["a.csv", "b.csv"], [], ints, {"scenario": start_doc})
+    assert doc["starts"] == 1 and "substeps" not in doc and "max_evaluations" not in doc
+    assert not set(ints) & set(doc["parameters"]) and "valve.time_constant_s" in doc["parameters"]
+    assert doc["base"]["control_delay_samples"] == 2 and doc["base"]["sensors"]["encoder_latency_samples"] == 1
+    assert doc["base"]["truth_factors"]["bulk_modulus"] == 0.8
+    assert scenario_from_document(doc["base"]).sensors.encoder_latency_samples == 1
+    doc = final_spec(spec, spec["base"], cand, ["a.csv"], ["b.csv"], ints)
+    assert doc["starts"] == 2 and doc["holdout"] == ["b.csv"] and doc["base"]["control_delay_samples"] == 2
 
 
 SHORT = [({"target_deg": 60, "move_time_s": 3}, 4), ({"target_deg": 45, "move_time_s": 2.5}, 5),
