@@ -35,6 +35,7 @@ from api.schemas import (
 from api.services import etag_matches
 from jobs.campaign import RUN_NAME
 from jobs.store import CampaignJobStore, Round
+from models.errors import InvalidInput
 
 MULTIPART = "multipart/form-data"
 CSV = "text/csv"
@@ -170,8 +171,7 @@ async def read_runs(request: Request, name: str | None) -> list[cs.RunPart]:
     kind = media_type(request)
     if kind == CSV:
         if name is None:
-            raise ApiProblem(422, "query.name: a text/csv run upload needs ?name= (the run's file name)",
-                             slug="invalid-input")
+            raise InvalidInput("query.name", "a text/csv run upload needs ?name= (the run's file name)")
         return [cs.RunPart(name, await request.body())]
     if kind != MULTIPART:
         raise ApiProblem(

@@ -63,6 +63,10 @@ CROSS_FIELD_RULES: tuple[tuple[str, str], ...] = (
     ("needs ?name=", "a text/csv run upload names the run: ?name=NAME.csv"),
     ("is not UTF-8 text", "a run's CSV file is UTF-8 text"),
     ("unexpected part", "a run upload's parts are named run"),
+    ("the campaign has no runs yet", "a round needs the campaign's runs uploaded first"),
+    ("not uploaded yet", "a round needs the campaign's holdout runs uploaded"),
+    ("leaves no run to fit", "a round needs a run that is not held out"),
+    ("found no gains it can call safe", "a round's gains exist when it found gains it calls safe"),
 )
 
 

@@ -176,8 +176,10 @@ def test_a_campaign_from_creation_to_round_1(client: TestClient, rounds: Rounds,
     assert [x["logged_with_round"] for x in runs] == [None, None, None, 0]
     listed = client.get(f"/v1/campaigns/{cid}/rounds").json()["items"]
     assert [x["round"] for x in listed] == [0, 1]
-    camp = client.get(f"/v1/campaigns/{cid}").json()
+    got = client.get(f"/v1/campaigns/{cid}")
+    camp = got.json()
     assert (camp["runs"], camp["rounds"]) == (4, 2)
+    assert client.get(f"/v1/campaigns/{cid}", headers={"If-None-Match": got.headers["etag"]}).status_code == 304
     assert [c["id"] for c in client.get("/v1/campaigns").json()["items"]] == [cid]
     assert client.get("/v1/jobs").json()["items"] == []  # rounds are not tuning jobs
 

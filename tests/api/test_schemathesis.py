@@ -34,6 +34,7 @@ against ~3 s to compile; the contract does not depend on how the rollout is exec
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import os
 import shutil
@@ -59,6 +60,7 @@ from tests.api.conftest import gainset_doc, make_settings
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 MAX_EXAMPLES = 100  # per operation and phase, as the live run's --max-examples 100
+CAMPAIGN_EXAMPLES = 15  # the same for /v1/campaigns operations
 SEED = 20261216
 RECORDINGS = Path(__file__).resolve().parents[2] / "examples" / "recordings"
 DOCUMENT_OPERATIONS = ("POST /v1/jobs", "POST /v1/simulate", "POST /v1/calibrations")
@@ -148,13 +150,45 @@ def seeded(virtual_machine: None) -> Iterator[tuple[JobStore, dict[str, list[str
     tmp = Path(tempfile.mkdtemp(prefix="tuner-schemathesis-"))
     store = open_store(f"sqlite:///{tmp / 'jobs.db'}")
     try:
-        yield store, _seed(store)
+        campaigns = _seed_campaigns(store, ("safe", "unsafe", "none"))
+        ids: dict[str, list[Any]] = {**_seed(store), "n": [0, 1], "name": ["a.csv"]}
+        ids["campaign_id"] = campaigns + _seed_campaigns(store, ("queued",))
+        yield store, ids
     finally:
         store.close()
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _with_id_examples(doc: dict[str, Any], ids: dict[str, list[str]]) -> None:
+def _seed_campaigns(store: JobStore, outcomes: tuple[str, ...]) -> list[str]:
+    """Campaigns with runs, one per outcome: round 0 succeeded with safe gains (`safe`), found
+    none (`unsafe`: its gains are a 422), queued (POST .../rounds: 409) or no round (`none`: POST
+    .../rounds queues one; no worker runs in this test, so no round ever runs). `claim` takes
+    the oldest queued job: the finished rounds are seeded before `_seed` leaves queued jobs."""
+    from tests.api.test_campaigns_http import fake_round, short_run
+
+    class Ctx:
+        inputs = {"runs": {"a.csv": ""}}
+
+        def progress(self, *args: Any, **kw: Any) -> None: ...
+
+    ids = []
+    run = short_run("fit-a.csv")
+    for outcome in outcomes:
+        doc = {"base": "rig-30m", "tuning": {"budget": {"max_wall_s": 1, "max_simulations": 10}}}
+        c, _ = store.create_campaign(doc)
+        store.add_runs(c.id, {"a.csv": (run, hashlib.sha256(run.encode()).hexdigest(), 200)})
+        ids.append(c.id)
+        if outcome == "none":
+            continue
+        r, _ = store.start_round(c.id, lambda runs, earlier: ({"runs": {"a.csv": ""}}, {"runs": runs}))
+        if outcome != "queued":
+            claimed = store.claim("schemathesis", 3600.0)
+            assert claimed is not None and claimed.id == r.job.id and claimed.lease_token
+            store.complete(claimed.id, claimed.lease_token, fake_round(safe=outcome == "safe")(r.job.spec, Ctx()))
+    return ids
+
+
+def _with_id_examples(doc: dict[str, Any], ids: dict[str, list[Any]]) -> None:
     """The seeded ids as examples of every `job_id` / `calibration_id` path parameter."""
     for item in doc["paths"].values():
         for operation in item.values():
@@ -165,7 +199,7 @@ def _with_id_examples(doc: dict[str, Any], ids: dict[str, list[str]]) -> None:
                     param["examples"] = {f"{stem}{i}": {"value": v} for i, v in enumerate(values)}
 
 
-BODY_EXAMPLES = {("/v1/calibrations", "post"): CALIBRATION}
+BODY_EXAMPLES = {("/v1/calibrations", "post"): CALIBRATION}  # POST /v1/campaigns has its own
 """Valid bodies as the examples of the document request bodies (JSON and YAML) where the
 OpenAPI has none (POST /v1/jobs has its own, `api.routes.JOB_EXAMPLE`; a calibration's needs
 recorded runs inline, too big for the document). The coverage phase builds its cases on the
@@ -194,7 +228,7 @@ def _failures(event: events.ScenarioFinished, out: dict[str, str]) -> None:
                 out.setdefault(head, check.failure_info.code_sample[:1500])
 
 
-def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) -> None:
+def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[Any]]]) -> None:
     store, ids = seeded
     app = create_app(make_settings(sse_poll_s=0.01, sse_max_s=0.05), store=store)
     _with_id_examples(app.openapi(), ids)
@@ -219,6 +253,9 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
                 "fuzzing": {"enabled": True, "error-feedback": {"enabled": False}},
             },
             "generation": {"max-examples": MAX_EXAMPLES, "mode": "all"},
+            # the campaign routes: fewer examples (their bodies are small; the run keeps its time)
+            "operations": [{"include-path-regex": "^/v1/campaigns",
+                            "generation": {"max-examples": CAMPAIGN_EXAMPLES}}],  # fmt: skip
         }
     )
     schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
@@ -235,6 +272,7 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
     seconds: Counter[str] = Counter()
     coverage_cases: Counter[str] = Counter()
     coverage_s: Counter[str] = Counter()
+    campaign_s: Counter[str] = Counter()  # seconds of the /v1/campaigns operations per phase
     answers: Counter[tuple[str, str, int]] = Counter()
     started = time.monotonic()
     for event in from_schema(schema).execute():
@@ -245,6 +283,8 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
         elif isinstance(event, events.ScenarioFinished):
             phase = event.phase.value
             cases[phase] += len(event.recorder.cases)
+            if "/v1/campaigns" in (event.label or ""):
+                campaign_s[phase] += event.elapsed_time
             if phase == "coverage":
                 coverage_cases[event.label or ""] += len(event.recorder.cases)
                 coverage_s[event.label or ""] += event.elapsed_time
@@ -269,6 +309,7 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[str]]]) 
             f"coverage {label}: {coverage_cases[label]} cases sent of {generated} generated, "
             f"{coverage_s[label]:.1f} s; answers {statuses}"
         )
+    lines.append("campaign operations: " + ", ".join(f"{p} {t:.1f} s" for p, t in campaign_s.items()))
     accepted = Counter(schemathesis_hooks.accepted_reasons).most_common(4)
     lines.append(f"cross-field 422s of schema-valid bodies: {accepted}")
     lines.append(f"stateful: {sorted(tested.get('stateful', set()))}")
