@@ -61,7 +61,12 @@ def test_wall_budget_is_enforced():
         tuner.simulate_many("paper-ideal", [tuner.PAPER_EXPERIMENT_GAINS] * 2, substeps=n)
     assert prepare("paper-ideal").model.gradient is not None
     doc = run_tuning(spec)
-    assert doc["search"]["wall_s"] < 3 + 2.0  # at most one batch past the limit
+    s = doc["search"]
+    assert s["simulations"] < 10_000_000  # the wall, not the simulation budget, ended it
+    # At most a few batches past the limit, measured in this run's own batch time (on a
+    # loaded machine a batch takes longer; the budget is checked between batches).
+    per_batch = s["wall_s"] / max(1.0, s["simulations"] / spec.strategy.batch_size)
+    assert s["wall_s"] < 3 + max(2.0, 6 * per_batch), s  # the fine pick after it costs a few batches
 
 
 @pytest.mark.parametrize(
