@@ -8,7 +8,7 @@
 | `TUNER_ADMIN_KEYS` | empty | comma-separated `name:key` operator keys: they see every tenant's jobs |
 | `TUNER_MAX_ACTIVE_JOBS_PER_TENANT` | 20 | queued + running jobs one tenant may have; more -> 429 with Retry-After |
 | `TUNER_MAX_REQUEST_BYTES` | 1048576 | larger request bodies get 413 |
-| `TUNER_MAX_CALIBRATION_BYTES` | 16777216 | the limit of `POST /v1/calibrations` instead (its bodies carry recorded runs: ~0.5 MB per 8 s run) |
+| `TUNER_MAX_CALIBRATION_BYTES` | 16777216 | the limit of `POST /v1/calibrations` and `POST /v1/campaigns/{id}/runs` instead (their bodies carry recorded runs: ~0.5 MB per 8 s run) |
 | `TUNER_MAX_SIMULATIONS` | 100000 | per-job cap on `budget.max_simulations` |
 | `TUNER_MAX_WALL_S` | 3600 | per-job cap on `budget.max_wall_s` [s] |
 | `TUNER_BUDGET_POLICY` | `reject` | `reject`: an explicit budget above a cap is a 422 naming the field; `clamp`: lowered to the cap |
