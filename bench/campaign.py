@@ -85,7 +85,15 @@ def campaign_rows(rig: str, work: Path, rounds: int) -> list[dict[str, Any]]:
         r["accept_4"] = bool(ok and ratio is not None and ratio <= RATIO_MAX.get(k, RATIO_MAX[1]))
         r["accept_5"] = wall <= WALL_MAX_S
         print(f"  {rig} round {k}: {_line(r)}", file=sys.stderr, flush=True)
-        if k + 1 < rounds and res.safe and res.gainset:  # log one run with this round's gains
+        if k + 1 < rounds and not (res.safe and res.gainset):
+            print(f"  {rig}: round {k} deployed no gains: nothing to log, no round {k + 1}", file=sys.stderr, flush=True)
+            for j in range(k + 1, rounds):  # counted as failed: the campaign has no gains to go on with
+                rows.append({**{key: None for key in rows[-1]}, "rig": rig, "kind": RIGS[rig].kind, "round": j,
+                             "reason": f"not run: round {k} deployed no gains", "ok_on_rig": False,
+                             "optimum_rmse_deg": best, "wall_s": 0.0, "cpu_s": 0.0, "load_1min": [None, None],
+                             "accept_4": False, "accept_5": True})
+            break
+        if k + 1 < rounds and res.gainset:  # log one run with this round's gains
             (d / "runs" / f"run-{3 + k}.csv").write_text(log_run(rig, res.gainset["gains"], seed=10 + k))
     return rows
 
@@ -95,6 +103,9 @@ HEADER = ("| rig | kind | round | structure | adequacy | rmse on rig [deg] | max
 
 
 def _line(r: dict[str, Any]) -> str:
+    if r["structure"] is None and r["reason"] and r["reason"].startswith("not run"):
+        return (f"| {r['rig']} | {r['kind']} | {r['round']} | - | - | - | - | - | {r['reason']} | - | "
+                f"<= {RATIO_MAX.get(r['round'], RATIO_MAX[1]):g}: FAIL | - | - | - |")
     held = "held" if r["ok_on_rig"] else ("BROKEN" if r["rmse_deg"] is not None else "no gains")
     if r["rmse_deg"] is not None and not r["ok_on_rig"]:
         held += " (" + ", ".join(k for k, v in (r["constraints_on_rig"] or {}).items() if not v) + ")"

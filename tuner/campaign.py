@@ -62,6 +62,7 @@ U_TV_MAX = 0.3  # [m^3/s] valve-wear bound of every campaign's tuning
 MARGIN_DEG = {"adequate": 0.03, "marginal": 0.06, "inadequate": 0.10}  # kept to the angle limit
 SCREEN_SUBSTEPS = 4  # RK4 substeps of the structure candidates' fits
 SCREEN_EVALUATIONS = 30  # least-squares evaluations of each candidate's fit (per continuation stage)
+FINAL_EVALUATIONS = 60  # ... of the final fit (it starts from the chosen structure's fold fit)
 TUNING_WALL_S = 100  # [s] the search's wall budget (validation and converged metrics come on top)
 ProgressFn = Callable[[str], None]
 
@@ -240,7 +241,7 @@ def final_spec(spec: Mapping[str, Any], base_doc: dict[str, Any], cand: Candidat
     the substeps the replays need. It holds the delay and latency the structure choice searched
     (`integers`) and starts from the structure's first-fold fit (`start`: that calibration
     result, one start; without it the base values and one seeded random start)."""
-    doc = {k: v for k, v in spec.items() if k not in ("substeps", "max_evaluations")}
+    doc = {k: v for k, v in spec.items() if k != "substeps"} | {"max_evaluations": FINAL_EVALUATIONS}
     base = (scenario_from_document(start["scenario"], prefix="scenario").model_dump(mode="json") if start is not None
             else cand.base_document(base_doc))  # every field present: the integers are set below
     for path, value in integers.items():

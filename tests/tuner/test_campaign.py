@@ -12,6 +12,7 @@ import pytest
 from models.scenario import preset, scenario_from_document
 from tests.rigs import judge, log_run, paper_gains
 from tuner.campaign import (
+    FINAL_EVALUATIONS,
     common_parameters,
     final_spec,
     judge_prediction,
@@ -188,7 +189,7 @@ def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
     ints = {"control_delay_samples": 2, "sensors.encoder_latency_samples": 1}
     spec = {"name": "x", "base": base.model_dump(mode="json"), "substeps": 4, "max_evaluations": 30, "starts": 1}
     doc = final_spec(spec, spec["base"], cand, ["a.csv", "b.csv"], [], ints, {"scenario": start_doc})
-    assert doc["starts"] == 1 and "substeps" not in doc and "max_evaluations" not in doc
+    assert doc["starts"] == 1 and "substeps" not in doc and doc["max_evaluations"] == FINAL_EVALUATIONS
     assert not set(ints) & set(doc["parameters"]) and "valve.time_constant_s" in doc["parameters"]
     assert doc["base"]["control_delay_samples"] == 2 and doc["base"]["sensors"]["encoder_latency_samples"] == 1
     assert doc["base"]["truth_factors"]["bulk_modulus"] == 0.8
