@@ -7,12 +7,13 @@ far, spec section 13 format). A round:
 1. reads and checks every run (bad input names the file, row and column; nothing is written);
 2. chooses the model structure on data it did not fit (`tuner.structure`: first- or
    second-order spool, pressure lag, friction and dead band on or off; delay and encoder latency
-   searched) and calibrates it on all runs, with its adequacy (`tuner.adequacy`);
+   searched once, by the most general candidate) and calibrates it on all runs from that
+   structure's fold fit, with its adequacy (`tuner.adequacy`);
 3. tunes robustly (`tuner.tune.run_tuning`) over the calibrated scenario, draws from its
    intervals (widened where the model does not explain the runs) and corners of what the data
-   cannot pin down (`model_error_corners`), with a margin to the angle limit that grows as the
-   adequacy falls (`MARGIN_DEG`), the valve-wear bound `u_tv <= 0.3` and the switching term
-   searched where friction or a dead band is present;
+   cannot pin down, sized by the adequacy (`model_error_corners`), with a margin to the angle
+   limit that grows as the adequacy falls (`MARGIN_DEG`), the valve-wear bound `u_tv <= 0.3` and
+   the switching term searched where friction or a dead band is present;
 4. validates on fresh draws and decides: exit 0 when every hard constraint holds with its margin
    on every tuning and validation scenario, 1 when no gains can be called safe;
 5. writes `DIR/rounds/N/` (calibrated.json, gains.json, report.md, fit.png) atomically (a
@@ -505,10 +506,15 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
              f"**{'Safe: deploy gains.json' if camp['safe'] else 'No gains it can call safe: nothing new to deploy'}**"
              f" ({camp['reason']}).", "",
              "## Model structure", "", f"Chosen: **{structure['chosen']}**: {structure['reason']}. "
-             f"Scored on {structure['scored_on']}.", "",
+             f"Scored on {structure['scored_on']}."
+             + (" Delay and encoder latency, searched by {}: {}.".format(
+                 structure["integers"]["searched_by"],
+                 ", ".join(f"{k} {v}" for k, v in structure["integers"]["values"].items()))
+                if structure.get("integers") else ""), "",
              "| candidate | held-out misfit (x noise floor) per fold | mean |", "|---|---|---|"]
     for cand in structure["candidates"]:
-        lines.append(f"| {cand['name']} | {', '.join(f'{s:.3g}' for s in cand['fold_scores'])} | {cand['score']:.3g} |")
+        lines.append(f"| {cand['name']} | {', '.join(f'{s:.3g}' for s in cand['fold_scores'])}"
+                     f"{' (dropped: ' + cand['dropped'] + ')' if cand.get('dropped') else ''} | {cand['score']:.3g} |")
     ad = cal["adequacy"]
     lines += ["", f"## Adequacy: {ad['verdict']}", "",
               "| run | angle RMS / floor | lag-1 autocorrelation | pressure RMS / floor | verdict |",

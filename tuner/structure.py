@@ -127,7 +127,7 @@ def choose_structure(
         entry: dict[str, Any] = {"name": cand.name, "parameters": sorted(cand.parameters), "fold_scores": scores,
                                  "score": float(sum(scores) / len(scores))}
         if dropped:
-            entry["dropped"] = f"after fold 1 ({score:.3g}, over {RACE_DROP:g}x the best's {lead:.3g})"
+            entry["dropped"] = f"over {RACE_DROP:g}x the best first-fold score, {lead:.3g}"
         report["candidates"].append(entry)
         entries.append(entry)
     # The race's survivors compete; a dropped candidate cannot win on its one fold.
