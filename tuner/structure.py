@@ -13,12 +13,13 @@ does not score worse. The report lists every candidate, its score per fold, and 
 
 Two shortcuts keep the choice within a round's time (issue 17: a round in 5 minutes):
 
-- **the integers are searched once**: the control delay and the encoder latency are searched
-  (over their whole ranges) by the candidate with the most parameters on the first fold (its
-  spool and lag need not be absorbed into a delay); every other structure fit holds the values
-  it found (a property of the rig, not of the structure or of which run is held out), which
-  saves fitting every other (delay, latency) pair; the report names them (`integers`). The
-  chosen structure's final calibration searches them again over their whole ranges;
+- **the integers are searched once per candidate**: the control delay and the encoder latency
+  are searched (over their whole ranges) in the candidate's first fold; its other folds fit the
+  continuous parameters with the delay and latency that fold found (a property of the rig and
+  the structure, not of which run is held out), which saves fitting every other (delay,
+  latency) pair there. Not once for all candidates: a second-order spool absorbs a sample of
+  delay (on the in-family rig it found 1 sample of the true 2, and the first-order candidates,
+  held at 1, lost). The chosen structure's final fit holds its values (the report's `integers`);
 - **a race over the folds**: every candidate is scored on the first fold; one that misses the
   held-out run by more than `RACE_DROP` x the best candidate's first-fold score is not scored on
   the other folds and cannot win (its report entry says `dropped`; its score is that fold's).
@@ -106,26 +107,19 @@ def choose_structure(
                               "folds": [{"fitted": f, "scored": s} for f, s in plan], "candidates": []}
 
     cands = spool_candidates(base, common)
-    # The integers, searched once: by the candidate with the most parameters (its spool and lag
-    # need not be absorbed into a delay), on the first fold; every other fit holds them.
-    general = max(range(len(cands)), key=lambda i: (len(cands[i].parameters), i))
-    first: list[tuple[float, dict[str, int]]] = [(math.nan, {})] * len(cands)
-    first[general] = _fold(cands[general], 0, plan, spec, texts, calibrate, af, pf, progress, fits=fits)
-    fixed = first[general][1]
-    report["integers"] = {"values": fixed, "searched_by": cands[general].name}
-    for i, cand in enumerate(cands):
-        if i != general:
-            first[i] = _fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, fixed, fits=fits)
+    # Each candidate searches the integers on its first fold (a more flexible spool absorbs a
+    # sample of delay: the integers belong to the structure) and holds them on its other folds.
+    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, fits=fits) for cand in cands]
     lead = min(score for score, _ in first)
     entries: list[dict[str, Any]] = []
-    for cand, (score, _) in zip(cands, first, strict=True):
+    for cand, (score, fixed) in zip(cands, first, strict=True):
         scores = [score]
         dropped = len(plan) > 1 and score > RACE_DROP * lead
         if not dropped:
             scores += [_fold(cand, k, plan, spec, texts, calibrate, af, pf, progress, fixed)[0]
                        for k in range(1, len(plan))]
         entry: dict[str, Any] = {"name": cand.name, "parameters": sorted(cand.parameters), "fold_scores": scores,
-                                 "score": float(sum(scores) / len(scores))}
+                                 "score": float(sum(scores) / len(scores)), "integers": fixed}
         if dropped:
             entry["dropped"] = f"over {RACE_DROP:g}x the best first-fold score, {lead:.3g}"
         report["candidates"].append(entry)
@@ -140,7 +134,7 @@ def choose_structure(
     chosen, entry = cands[chosen_i], e
     why = (f"{chosen.name}: lowest held-out misfit ({entry['score']:.3g}x the noise floor)" if entry is best else
            f"{chosen.name}: within {SIMPLER_WITHIN:.0%} of the best ({best['name']}, {best['score']:.3g}) with fewer parameters")
-    report.update(chosen=chosen.name, reason=why)
+    report.update(chosen=chosen.name, reason=why, integers={"values": entry["integers"], "searched_by": chosen.name})
     return chosen, report
 
 

@@ -142,39 +142,42 @@ def test_judge_prediction_uses_each_scenarios_limits():
     assert not ok and "certificate" in why
 
 
-def test_structure_race_searches_the_integers_once_and_drops_the_far_behind():
-    """The candidate with the most parameters searches the delay and latency on the first fold;
-    every other fit holds them (set in its base, not fitted); a candidate more than RACE_DROP x
-    the best on the first fold is not scored further and cannot win."""
+def test_structure_race_searches_the_integers_once_per_candidate_and_drops_the_far_behind():
+    """Each candidate searches the delay and latency on its first fold and holds them (set in its
+    base, not fitted) on its other folds; a candidate more than RACE_DROP x the best on the first
+    fold is not scored further and cannot win; the report names the chosen one's integers."""
     base = preset("rig-30m")
     common = {"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0},
               "control_delay_samples": {"low": 0, "high": 3}, "sensors.encoder_latency_samples": {"low": 0, "high": 2}}
     misfit = {"first-order spool": 1.0, "second-order spool": 1.1, "first-order spool + pressure lag": 3 * RACE_DROP,
               "second-order spool + pressure lag": 1.2}
+    delay = {"first-order spool": 2, "second-order spool": 1, "first-order spool + pressure lag": 2,
+             "second-order spool + pressure lag": 1}
+    cands = spool_candidates(base, common)
     calls = []
 
     def calibrate(doc, texts):
-        names = {frozenset(c.parameters): c.name for c in cands}
-        name = next(n for k, n in names.items() if k >= set(doc["parameters"]))
-        calls.append((name, tuple(doc["runs"]), "control_delay_samples" in doc["parameters"],
-                      doc["base"].get("control_delay_samples")))
+        name = next(c.name for c in cands if set(doc["parameters"]) | set(common) == set(c.parameters))
+        searched = "control_delay_samples" in doc["parameters"]
+        calls.append((name, searched, doc["base"].get("control_delay_samples")))
         result = {"fit": {}, "holdout": {h: {"angle_rmse_deg": misfit[name] * 0.00078} for h in doc["holdout"]},
                   "parameters": {}}
-        if "control_delay_samples" in doc["parameters"]:
-            result["parameters"] = {"control_delay_samples": {"estimate": 2}, "sensors.encoder_latency_samples": {"estimate": 1}}
+        if searched:
+            result["parameters"] = {"control_delay_samples": {"estimate": delay[name]},
+                                    "sensors.encoder_latency_samples": {"estimate": 0}}
         return result
 
-    cands = spool_candidates(base, common)
     spec = {"base": base.model_dump(mode="json"), "noise": {"angle_deg": 0.0027}}
-    chosen, report = choose_structure(spec, base, ["a", "b", "c"], [], {}, common, calibrate)
-    searched = [c for c in calls if c[2]]
-    assert len(searched) == 1 and searched[0][0] == "second-order spool + pressure lag"
-    assert all(c[3] == 2 for c in calls if not c[2])  # the found delay, held in the base
-    assert report["integers"]["values"] == {"control_delay_samples": 2, "sensors.encoder_latency_samples": 1}
+    fits: dict = {}
+    chosen, report = choose_structure(spec, base, ["a", "b", "c"], [], {}, common, calibrate, fits=fits)
+    assert sorted(n for n, searched, _ in calls if searched) == sorted(c.name for c in cands)  # once each
+    assert all(d == delay[n] for n, searched, d in calls if not searched)  # its own integers, held
     lagged = next(c for c in report["candidates"] if c["name"] == "first-order spool + pressure lag")
     assert "dropped" in lagged and len(lagged["fold_scores"]) == 1
     assert sum(1 for c in calls if c[0] == "first-order spool + pressure lag") == 1
     assert chosen.name == "first-order spool"  # the lowest score, with the fewest parameters
+    assert report["integers"]["values"] == {"control_delay_samples": 2, "sensors.encoder_latency_samples": 0}
+    assert set(fits) == {c.name for c in cands}  # every first-fold fit kept (the final starts from one)
 
 
 def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
