@@ -7,7 +7,7 @@ far, spec section 13 format). A round:
 1. reads and checks every run (bad input names the file, row and column; nothing is written);
 2. chooses the model structure on data it did not fit (`tuner.structure`: first- or
    second-order spool, pressure lag, friction and dead band on or off; delay and encoder latency
-   searched once, by the most general candidate) and calibrates it on all runs from that
+   searched once per candidate) and calibrates it on all runs from that
    structure's fold fit, with its adequacy (`tuner.adequacy`);
 3. tunes robustly (`tuner.tune.run_tuning`) over the calibrated scenario, draws from its
    intervals (widened where the model does not explain the runs) and corners of what the data
