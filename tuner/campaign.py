@@ -263,13 +263,9 @@ def model_error_corners(sc: Scenario, calibration: Mapping[str, Any] | None = No
       the fit pinned the delay and the latency, and the intervals are what the runs leave open);
     - otherwise (`marginal`, `inadequate`: the residuals say something moves the rig that the
       model does not hold): the fixed corners, a slower spool (second order: 0.7x the frequency;
-      first order: 1.5x the lag), and later sensors (twice the pressure lag plus 0.5 ms and one
-      more sample of encoder latency: one more sample of loop latency), each also at least as
-      slow as its interval's end. Not one more sample of control delay: the fit chose the delay
-      among 0-3 (the command's delay shows in the pressure), and a sample more in the actuation
-      path, which the observer's input then misses, is what the later sensors' corner is not: on
-      the spool80-sag-drift rig no gains found in the budget kept u_tv <= 0.3 and the margin on it,
-      while gains that broke only that corner held every constraint on the rig itself."""
+      first order: 1.5x the lag), one more sample of control delay, twice the pressure lag plus
+      0.5 ms and one more sample of encoder latency, each also at least as slow as its interval's
+      end."""
     doc = sc.document()
     params = dict((calibration or {}).get("parameters") or {})
     verdict = ((calibration or {}).get("adequacy") or {}).get("verdict", "inadequate") if calibration else "inadequate"
@@ -301,6 +297,9 @@ def model_error_corners(sc: Scenario, calibration: Mapping[str, Any] | None = No
         else:
             slow["valve"]["time_constant_s"] = end("valve.time_constant_s", True, 1.5 * tv)
         out.append(("slow-spool", slow))
+        late = json.loads(json.dumps(doc))
+        late["control_delay_samples"] = min(sc.control_delay_samples + 1, 5)
+        out.append(("delay+1", late))
         lag = json.loads(json.dumps(doc))
         lag["sensors"]["pressure_lag_s"] = end("sensors.pressure_lag_s", True, 2 * tp + 0.0005)
         lag["sensors"]["encoder_latency_samples"] = min(sc.sensors.encoder_latency_samples + 1, 5)

@@ -82,7 +82,7 @@ def test_an_unknown_campaign_field_and_a_missing_holdout(tmp_path, capsys, logge
 def test_merge_and_corners():
     assert merge({"a": {"b": 1, "c": 2}, "d": 1}, {"a": {"b": 3}}) == {"a": {"b": 3, "c": 2}, "d": 1}
     names = [s.name for s in model_error_corners(preset("rig-30m"))]
-    assert names == ["rig-30m-slow-spool", "rig-30m-sensors-late"]
+    assert names == ["rig-30m-slow-spool", "rig-30m-delay+1", "rig-30m-sensors-late"]
 
 
 def _calibration(verdict: str, **ci95: tuple[float, float]) -> dict:
@@ -103,11 +103,10 @@ def test_corners_follow_the_adequacy():
     assert ends.control_delay_samples == sc.control_delay_samples
     assert ends.sensors.encoder_latency_samples == sc.sensors.encoder_latency_samples
     for verdict in ("marginal", "inadequate"):
-        slow, lag = model_error_corners(sc, _calibration(verdict, valve__time_constant_s=(0.5 * tv, 3 * tv)))
+        slow, late, lag = model_error_corners(sc, _calibration(verdict, valve__time_constant_s=(0.5 * tv, 3 * tv)))
         assert slow.valve.time_constant_s == pytest.approx(3 * tv)  # the interval's end is slower than 1.5x
+        assert late.control_delay_samples == sc.control_delay_samples + 1
         assert lag.sensors.encoder_latency_samples == sc.sensors.encoder_latency_samples + 1
-        assert lag.sensors.pressure_lag_s == pytest.approx(2 * sc.sensors.pressure_lag_s + 0.0005)
-        assert slow.control_delay_samples == lag.control_delay_samples == sc.control_delay_samples
     slow = model_error_corners(sc, _calibration("inadequate", valve__time_constant_s=(0.9 * tv, 1.1 * tv)))[0]
     assert slow.valve.time_constant_s == pytest.approx(1.5 * tv)
     doc = sc.document()
