@@ -129,8 +129,11 @@ def main(argv: list[str] | None = None) -> int:
     rigs = args.rig or (UNSEEN if args.unseen else IN_FAMILY + OUTSIDE + UNSEEN if args.all else IN_FAMILY + OUTSIDE)
     started = datetime.now(UTC).isoformat(timespec="seconds")
     rows: list[dict[str, Any]] = []
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     for rig in rigs:
         rows += campaign_rows(rig, Path(args.work), args.rounds)
+        out.write_text(json.dumps({"partial": True, "started": started, "rows": rows}, indent=2) + "\n")
     print(HEADER)
     print("|" + "---|" * HEADER.count(" | ") + "---|")
     for r in rows:
@@ -154,8 +157,6 @@ def main(argv: list[str] | None = None) -> int:
                "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "load_1min_end": os.getloadavg()[0]},
                "targets": {"ratio_max": RATIO_MAX, "u_tv_max": U_TV_MAX, "wall_max_s": WALL_MAX_S},
                "rows": rows, "verdict": verdict}
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"summary: {out}")
     return 0
