@@ -392,16 +392,33 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     if should_stop is not None and should_stop():
         raise Stopped("the round was stopped while tuning")
     safe, reason, predicted = judge_prediction(gainset, job_scenarios(spec), spec.constraints)
+    misfit = replay_misfit_deg(cal)
+    if safe and misfit is not None and misfit > max(MARGIN_DEG.values()):
+        safe, reason = False, (f"the calibrated model's replays miss the runs by {misfit:.3g} deg RMS (angle), more than "
+                               f"the widest margin a round keeps ({max(MARGIN_DEG.values())} deg): its predictions "
+                               "cannot vouch for the limit on this rig (the tuned gains are in gains.json, not deployed)")
     gainset["campaign"] = {
         "round": n, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
         "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
-        "margin_deg": margin, "predicted": predicted, "safe": safe, "reason": reason,
+        "margin_deg": margin, "replay_misfit_deg": misfit, "predicted": predicted, "safe": safe, "reason": reason,
         "measured_vs_predicted": comparison, "wall_s": round(time.monotonic() - t0, 1),
     }
     record = {"round": n, "runs": list(c.runs), "gains": gainset["gains"] if safe else None,
               "predicted": predicted, "safe": safe, "structure": structure["chosen"], "verdict": verdict}
     out = _write_round(c, n, cal, gainset, record, structure, comparison)
     return RoundResult(n, safe, reason, gainset, out)
+
+
+def replay_misfit_deg(cal: Mapping[str, Any]) -> float | None:
+    """The worst angle residual RMS [deg] of the calibration's replays over its runs (fitted and
+    held out): how far the model's open-loop replay misses what the rig logged. A round whose
+    model misses by more than the widest margin it keeps (`MARGIN_DEG`) deploys nothing: a
+    closed-loop prediction is only as good as the model, and a margin smaller than the model's
+    own error is no margin (on spool55-latency-sag-drift, 0.27 deg: gains predicted at 95.02 deg
+    and u_tv 0.07 reached 95.24 deg and 0.63 on the rig)."""
+    rms = [r["angle"]["rms"] for r in (cal.get("adequacy") or {}).get("runs", {}).values()
+           if isinstance(r.get("angle"), Mapping) and r["angle"].get("rms") is not None]
+    return float(max(rms)) if rms else None
 
 
 def judge_prediction(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenario],

@@ -18,6 +18,7 @@ from tuner.campaign import (
     judge_prediction,
     merge,
     model_error_corners,
+    replay_misfit_deg,
 )
 from tuner.cli import main
 from tuner.jobspec import Constraints
@@ -199,6 +200,14 @@ def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
     assert scenario_from_document(doc["base"]).sensors.encoder_latency_samples == 1
     doc = final_spec(spec, spec["base"], cand, ["a.csv"], ["b.csv"], ints)
     assert doc["starts"] == 2 and doc["holdout"] == ["b.csv"] and doc["base"]["control_delay_samples"] == 2
+
+
+def test_replay_misfit_is_the_worst_angle_residual():
+    """The misfit that refuses a round: the largest angle residual RMS over every run."""
+    cal = {"adequacy": {"runs": {"a": {"angle": {"rms": 0.02}}, "b": {"angle": {"rms": 0.27}, "pressure": {"rms": 9}},
+                                 "c": {"pressure": {"rms": 1.0}}}}}
+    assert replay_misfit_deg(cal) == 0.27
+    assert replay_misfit_deg({"adequacy": {"runs": {}}}) is None
 
 
 SHORT = [({"target_deg": 60, "move_time_s": 3}, 4), ({"target_deg": 45, "move_time_s": 2.5}, 5),
