@@ -30,7 +30,7 @@ from api.schemas import (
     SimulateResponse,
 )
 from api.settings import Settings
-from jobs.sqlstore import CURSOR_PATTERN
+from jobs.sqlrows import CURSOR_PATTERN
 from jobs.store import Job, JobState, JobStore
 from models.errors import InvalidInput
 from models.scenario import PRESET_NAMES, Scenario, preset

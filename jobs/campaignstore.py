@@ -26,6 +26,7 @@ from jobs.errors import (
     RunNotFound,
 )
 from jobs.schema import campaign_rounds, campaign_runs, campaigns, jobs
+from jobs.sqlrows import JOB_COLUMNS, decode_cursor, encode_cursor, json_doc
 from jobs.store import (
     CAMPAIGN_ROUND_KIND,
     Campaign,
@@ -40,7 +41,7 @@ from models.errors import InvalidInput
 
 MAX_PAGE = 1000
 _ACTIVE = (JobState.QUEUED.value, JobState.RUNNING.value)
-_RUN_COLS = [c for c in campaign_runs.c if c.name != "text"]
+_RUNJOB_COLUMNS = [c for c in campaign_runs.c if c.name != "text"]
 
 
 class CampaignStoreMixin:
@@ -99,7 +100,6 @@ class CampaignStoreMixin:
     def create_campaign(
         self, spec: dict[str, Any], *, owner: str | None = None, idempotency_key: str | None = None
     ) -> tuple[Campaign, bool]:
-        from jobs.sqlstore import json_doc
 
         if not isinstance(spec, dict):
             raise InvalidInput("spec", "must be a JSON object")
@@ -138,12 +138,11 @@ class CampaignStoreMixin:
     def list_campaigns(
         self, *, owner: str | None = None, limit: int = 50, cursor: str | None = None
     ) -> CampaignPage:
-        from jobs.sqlstore import _decode_cursor, _encode_cursor
 
         if isinstance(limit, bool) or not isinstance(limit, int) or not 1 <= limit <= MAX_PAGE:
             raise InvalidInput("limit", f"must be an integer from 1 to {MAX_PAGE}")
         q = sa.select(campaigns).order_by(campaigns.c.seq.desc()).limit(limit + 1)
-        after = None if cursor is None else _decode_cursor(cursor)
+        after = None if cursor is None else decode_cursor(cursor)
         if after is not None:
             q = q.where(campaigns.c.seq < after)
         if owner is not None:
@@ -155,7 +154,7 @@ class CampaignStoreMixin:
                     raise NoSuchPage(cursor or "")
             rows = conn.execute(q).all()
             page = [self._campaign(r, *self._counts(conn, r.id)) for r in rows[:limit]]
-        nxt = _encode_cursor(rows[limit - 1].seq) if len(rows) > limit else None
+        nxt = encode_cursor(rows[limit - 1].seq) if len(rows) > limit else None
         return page, nxt
 
     # -- runs ---------------------------------------------------------------------------------
@@ -172,7 +171,7 @@ class CampaignStoreMixin:
             existing = {
                 r.name: r
                 for r in conn.execute(
-                    sa.select(*_RUN_COLS).where(
+                    sa.select(*_RUNJOB_COLUMNS).where(
                         campaign_runs.c.campaign_id == campaign_id,
                         campaign_runs.c.name.in_(list(runs)),
                     )
@@ -189,7 +188,7 @@ class CampaignStoreMixin:
                     sa.insert(campaign_runs)
                     .values(campaign_id=campaign_id, name=name, sha256=sha, rows=rows, text=text,
                             uploaded_at=now)  # fmt: skip
-                    .returning(*_RUN_COLS)
+                    .returning(*_RUNJOB_COLUMNS)
                 ).one()
                 out.append((self._run(row), True))
             if any(created for _, created in out):
@@ -200,7 +199,7 @@ class CampaignStoreMixin:
         with self._tx(write=False) as conn:
             self._campaign_row(conn, campaign_id)
             rows = conn.execute(
-                sa.select(*_RUN_COLS)
+                sa.select(*_RUNJOB_COLUMNS)
                 .where(campaign_runs.c.campaign_id == campaign_id)
                 .order_by(campaign_runs.c.seq)
             ).all()
@@ -220,10 +219,9 @@ class CampaignStoreMixin:
     # -- rounds -------------------------------------------------------------------------------
 
     def _rounds(self, conn: Connection, campaign_id: str, n: int | None = None) -> list[Round]:
-        from jobs.sqlstore import _COLS
 
         q = (
-            sa.select(campaign_rounds.c.n, *_COLS)
+            sa.select(campaign_rounds.c.n, *JOB_COLUMNS)
             .join(jobs, jobs.c.id == campaign_rounds.c.job_id)
             .where(campaign_rounds.c.campaign_id == campaign_id)
             .order_by(campaign_rounds.c.n)
@@ -254,7 +252,6 @@ class CampaignStoreMixin:
         idempotency_key: str | None = None,
         max_attempts: int = 3,
     ) -> tuple[Round, bool]:
-        from jobs.sqlstore import _COLS, json_doc
 
         if idempotency_key is not None and not (
             isinstance(idempotency_key, str) and 1 <= len(idempotency_key) <= 255
@@ -265,7 +262,7 @@ class CampaignStoreMixin:
             self._campaign_row(conn, campaign_id, lock=True)
             if idempotency_key is not None:
                 replay = conn.execute(
-                    sa.select(campaign_rounds.c.n, campaign_rounds.c.campaign_id, *_COLS)
+                    sa.select(campaign_rounds.c.n, campaign_rounds.c.campaign_id, *JOB_COLUMNS)
                     .join(campaign_rounds, campaign_rounds.c.job_id == jobs.c.id)
                     .where(jobs.c.idempotency_key == idempotency_key)
                 ).one_or_none()
@@ -314,7 +311,7 @@ class CampaignStoreMixin:
                     updated_at=now, version=1, owner=owner, kind=CAMPAIGN_ROUND_KIND,
                     inputs=inputs_doc,
                 )  # fmt: skip
-                .returning(*_COLS)
+                .returning(*JOB_COLUMNS)
             ).one()
             values = {"campaign_id": campaign_id, "n": n, "job_id": job_row.id, "created_at": now}
             stmt = self._dialect_insert(campaign_rounds).values(values)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import re
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager, nullcontext
@@ -33,7 +32,6 @@ from sqlalchemy.pool import StaticPool
 from jobs.campaignstore import CampaignStoreMixin
 from jobs.errors import (
     IdempotencyConflict,
-    InvalidCursor,
     JobConflict,
     JobNotFound,
     NoSuchPage,
@@ -41,6 +39,10 @@ from jobs.errors import (
     StoreUnavailable,
 )
 from jobs.schema import KINDS, UTCDateTime, jobs
+from jobs.sqlrows import JOB_COLUMNS, json_doc
+from jobs.sqlrows import decode_cursor as _decode_cursor
+from jobs.sqlrows import dumps as _dumps
+from jobs.sqlrows import encode_cursor as _encode_cursor
 from jobs.store import DEFAULT_KIND, Heartbeat, Job, JobPage, JobState
 from models.errors import InvalidInput
 
@@ -48,9 +50,6 @@ log = logging.getLogger(__name__)
 
 MAX_PAGE = 1000
 MIGRATION_LOCK_KEY = 0x6A6F6273  # pg advisory lock id ("jobs") held while migrating
-_CURSOR_PREFIX = "j1."
-CURSOR_PATTERN = r"^j1\.[0-9]{1,18}$"
-"""The form of a page cursor: ``j1.`` and the sequence number of the previous page's last job."""
 _UNAVAILABLE = (sa.exc.OperationalError, sa.exc.InterfaceError, sa.exc.TimeoutError)
 
 Q, R = JobState.QUEUED.value, JobState.RUNNING.value
@@ -59,28 +58,6 @@ S, F, C = JobState.SUCCEEDED.value, JobState.FAILED.value, JobState.CANCELLED.va
 
 def _utcnow() -> datetime:
     return datetime.now(UTC)
-
-
-def _dumps(obj: Any) -> str:
-    return json.dumps(obj, allow_nan=False, separators=(",", ":"))
-
-
-def json_doc(value: Any, field: str) -> Any:
-    """A JSON-normalised copy of `value`; `InvalidInput(field)` if it is not JSON (NaN included)."""
-    try:
-        return json.loads(_dumps(value))
-    except (TypeError, ValueError) as e:
-        raise InvalidInput(field, f"not JSON-serialisable: {e}") from None
-
-
-def _encode_cursor(seq: int) -> str:
-    return f"{_CURSOR_PREFIX}{seq}"
-
-
-def _decode_cursor(cursor: str) -> int:
-    if not isinstance(cursor, str) or not re.fullmatch(CURSOR_PATTERN, cursor):
-        raise InvalidCursor()
-    return int(cursor.removeprefix(_CURSOR_PREFIX))
 
 
 def _check_lease(lease_s: float) -> timedelta:
@@ -98,8 +75,7 @@ def _at(value: datetime) -> sa.BindParameter[datetime]:
 
 
 _CLEAR_LEASE: dict[str, Any] = {"lease_owner": None, "lease_token": None, "lease_expires_at": None}
-_COLS = [c for c in jobs.c if c.name != "inputs"]
-"""Every column but `inputs` (large; read by `SqlJobStore.inputs` only)."""
+_COLS = JOB_COLUMNS
 
 
 class SqlJobStore(CampaignStoreMixin):
