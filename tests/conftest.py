@@ -16,10 +16,3 @@ def _compile_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
         if os.environ.get("PYTEST_XDIST_WORKER"):  # basetemp/popen-gwN: the session's root is its parent
             base = base.parent
         os.environ["TUNER_CACHE_DIR"] = str(base / "casadi-cache")
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Files holding `slow` tests first (stable otherwise): under pytest-xdist's per-file
-    distribution the longest files start at once instead of ending the run on one worker."""
-    slow = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: item.path not in slow)
