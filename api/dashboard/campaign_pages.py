@@ -44,10 +44,10 @@ DEFAULT_TUNING = "# a job-spec fragment merged over the round's defaults, e.g.\n
 
 def _store(request: Request) -> CampaignJobStore:
     """The app's job store, which also holds the campaigns (`jobs.store.CampaignStore`)."""
-    store = request.app.state.store
-    if not isinstance(store, CampaignJobStore):
-        raise NotFound("campaigns", "this job store holds no campaigns")
-    return store
+    try:
+        return cs.campaign_store(request.app.state.store)
+    except TypeError:
+        raise NotFound("campaigns", "this job store holds no campaigns") from None
 
 
 # ---------------------------------------------------------------- the create form
