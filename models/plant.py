@@ -32,6 +32,11 @@ FRICTION_FIELDS = ("Fc", "Fs", "vs", "eps")
 DEADBAND_FIELDS = ("d", "delta")
 # Second-order spool (spec section 14): natural frequency [Hz] and damping ratio, after the rest.
 SPOOL_FIELDS = ("fn", "zeta")
+# Supply and direction effects (docs/model.md), after the spool: the opening and closing flow
+# factors; the supply sag fraction; the damping and leakage drift rates [1/s].
+FLOW_FIELDS = ("fo", "fc")
+SAG_FIELDS = ("ks",)
+DRIFT_FIELDS = ("rb", "rc")
 # Floor of the normalised pressure drop under the square root: keeps its derivative finite.
 SQRT_FLOOR = 1e-12
 
@@ -47,6 +52,9 @@ class PlantStructure:
     deadband: bool = False  # valve dead band (deadband_fraction > 0)
     delay_samples: int = 0  # control delay: the length of the command's shift register
     second_order: bool = False  # second-order spool (natural_frequency_hz given): xv' is a state
+    flow_factors: bool = False  # direction-dependent flow gain (either flow factor given)
+    supply_sag: bool = False  # the supply sags with the flow (supply_sag_fraction given)
+    drift: bool = False  # damping and leakage drift over the run (either rate given)
 
     @classmethod
     def of(cls, sc: Scenario) -> PlantStructure:
@@ -54,14 +62,20 @@ class PlantStructure:
         return cls(
             load_kinds(sc.load), second or sc.valve.time_constant_s > 0, sc.valve.pressure_flow_nonlinearity,
             sc.friction.active, sc.valve.deadband_fraction > 0, sc.control_delay_samples, second,
+            sc.valve.flow_factors, sc.valve.supply_sag_fraction is not None, sc.truth_factors.drifts,
         )
+
+    @property
+    def rig_fields(self) -> tuple[str, ...]:
+        """The names of the rig-effect parameters after the loads, in vector order."""
+        return (FRICTION_FIELDS * self.friction + DEADBAND_FIELDS * self.deadband + SPOOL_FIELDS * self.second_order
+                + FLOW_FIELDS * self.flow_factors + SAG_FIELDS * self.supply_sag + DRIFT_FIELDS * self.drift)
 
     @property
     def n_parameters(self) -> int:
         """Length of the plant parameter vector (`plant_parameters`)."""
         n_load = sum(len(LOAD_KINDS[k][1]) for k in self.load_kinds)
-        return (len(PLANT_FIELDS) + n_load + len(FRICTION_FIELDS) * self.friction + len(DEADBAND_FIELDS) * self.deadband
-                + len(SPOOL_FIELDS) * self.second_order)
+        return len(PLANT_FIELDS) + n_load + len(self.rig_fields)
 
     @property
     def n_states(self) -> int:
@@ -94,6 +108,14 @@ def plant_parameters(sc: Scenario) -> list[float]:
         out += [sc.valve.deadband_fraction, sc.valve.deadband_smoothing_fraction]
     if st.second_order:
         out += [float(sc.valve.natural_frequency_hz or 0.0), sc.valve.damping_ratio]
+    v, tf = sc.valve, sc.truth_factors
+    if st.flow_factors:
+        out += [1.0 if v.opening_flow_factor is None else v.opening_flow_factor,
+                1.0 if v.closing_flow_factor is None else v.closing_flow_factor]
+    if st.supply_sag:
+        out += [float(v.supply_sag_fraction or 0.0)]
+    if st.drift:
+        out += [tf.viscous_damping_rate_per_s or 0.0, tf.leakage_rate_per_s or 0.0]
     return [float(v) for v in out]
 
 
@@ -105,8 +127,8 @@ def unpack(p: Sequence[Any]) -> tuple[dict[str, Any], Sequence[Any]]:
 
 def rig_values(st: PlantStructure, p: Sequence[Any]) -> dict[str, Any]:
     """The rig-effect parameters present in a plant parameter vector, by `FRICTION_FIELDS` /
-    `DEADBAND_FIELDS` / `SPOOL_FIELDS` name."""
-    names = FRICTION_FIELDS * st.friction + DEADBAND_FIELDS * st.deadband + SPOOL_FIELDS * st.second_order
+    `DEADBAND_FIELDS` / `SPOOL_FIELDS` / `FLOW_FIELDS` / `SAG_FIELDS` / `DRIFT_FIELDS` name."""
+    names = st.rig_fields
     tail = list(p[st.n_parameters - len(names) : st.n_parameters])
     return dict(zip(names, tail, strict=True))
 
@@ -165,24 +187,33 @@ def positive_part(x: Any) -> Any:
     return ca.if_else(x > 0, x, 0)
 
 
-def derivative(st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, f_time: Any) -> list[Any]:
+def derivative(st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, f_time: Any, t: Any = 0) -> list[Any]:
     """`x'` for spool input `i` in [-1, 1] (after clip, dead band and delay); `f_time` [N] is the
-    time-only part of `F_L` now."""
+    time-only part of `F_L` now, `t` [s] the time (read only by the drift)."""
     P, pl = unpack(p)
     xp, vp, PL, xv = x[:4]
     spool = xv if st.valve_dynamic else i
+    fx = rig_values(st, p) if (st.flow_factors or st.supply_sag or st.drift) else {}
     # Both equations are divided through term by term (m for the piston, Vt/(4 be) for the
     # pressure) so that the step's two serial chains, PL -> sqrt -> PL' and
     # xp -> cos -> vp', have one multiply-add per term after the cos / sqrt.
     k_p = 4 * P["be"] / P["Vt"]
-    dPL = -(k_p * P["Ap"]) * vp - (k_p * P["Ctp"]) * PL
+    ctp, bp = P["Ctp"], P["Bp"]
+    if st.drift:  # Bp (1 + rb t), Ctp (1 + rc t)
+        bp, ctp = bp * (1 + fx["rb"] * t), ctp * (1 + fx["rc"] * t)
+    dPL = -(k_p * P["Ap"]) * vp - (k_p * ctp) * PL
+    # The opening (spool > 0) or closing flow factor: continuous in the spool (the flow is 0 at 0).
+    gain = ca.if_else(spool > 0, fx["fo"], fx["fc"]) * spool if st.flow_factors else spool
     if st.pressure_flow_nonlinearity:
-        drop = positive_part(1 - (ca.sign(spool) / P["Ps"]) * PL)
-        dPL = dPL + (k_p * P["Qr"]) * spool * ca.sqrt(drop + SQRT_FLOOR)
+        drop = 1 - (ca.sign(spool) / P["Ps"]) * PL
+        if st.supply_sag:  # Ps_eff/Ps = max(1 - k |Q0|/Qr, 0), Q0 the flow at the nominal Ps
+            q0 = ca.fabs(gain) * ca.sqrt(positive_part(drop) + SQRT_FLOOR)
+            drop = positive_part(1 - fx["ks"] * q0) - (ca.sign(spool) / P["Ps"]) * PL
+        dPL = dPL + (k_p * P["Qr"]) * gain * ca.sqrt(positive_part(drop) + SQRT_FLOOR)
     else:
-        dPL = dPL + (k_p * P["Qr"]) * spool
+        dPL = dPL + (k_p * P["Qr"]) * gain
     inv_m = 1 / P["m"]
-    dvp = (P["Ap"] * inv_m) * PL - (P["Bp"] * inv_m) * vp - f_time * inv_m
+    dvp = (P["Ap"] * inv_m) * PL - (bp * inv_m) * vp - f_time * inv_m
     for term in load_terms(st.load_kinds, pl, 0, xp / P["r"], vp / P["r"], P["r"], "state", inv_m):
         dvp = dvp - term
     if st.friction:
@@ -204,19 +235,22 @@ def stage_times(t0: Any, dt: float, substeps: int) -> list[Any]:
 
 
 def rk4_interval(
-    st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, dt: float, substeps: int, f_stage: Sequence[Any]
+    st: PlantStructure, p: Sequence[Any], x: Sequence[Any], i: Any, dt: float, substeps: int, f_stage: Sequence[Any],
+    t0: Any = 0,
 ) -> list[Any]:
-    """Integrate over one interval of `dt` with `i` held: `substeps` classic RK4 steps;
-    `f_stage[m]` is the time-only load at `stage_times(...)[m]`."""
+    """Integrate over one interval of `dt` from time `t0` [s] with `i` held: `substeps` classic
+    RK4 steps; `f_stage[m]` is the time-only load at `stage_times(t0, ...)[m]`."""
     h = dt / substeps
     x = list(x)
     if not st.valve_dynamic:
         x[3] = i
+    ts = stage_times(t0, dt, substeps) if st.drift else [0] * (2 * substeps + 1)
     for j in range(substeps):
         f0, fh, f1 = f_stage[2 * j], f_stage[2 * j + 1], f_stage[2 * j + 2]
-        k1 = derivative(st, p, x, i, f0)
-        k2 = derivative(st, p, [a + h / 2 * b for a, b in zip(x, k1, strict=True)], i, fh)
-        k3 = derivative(st, p, [a + h / 2 * b for a, b in zip(x, k2, strict=True)], i, fh)
-        k4 = derivative(st, p, [a + h * b for a, b in zip(x, k3, strict=True)], i, f1)
+        t_0, t_h, t_1 = ts[2 * j], ts[2 * j + 1], ts[2 * j + 2]
+        k1 = derivative(st, p, x, i, f0, t_0)
+        k2 = derivative(st, p, [a + h / 2 * b for a, b in zip(x, k1, strict=True)], i, fh, t_h)
+        k3 = derivative(st, p, [a + h / 2 * b for a, b in zip(x, k2, strict=True)], i, fh, t_h)
+        k4 = derivative(st, p, [a + h * b for a, b in zip(x, k3, strict=True)], i, f1, t_1)
         x = [a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
     return x

@@ -88,12 +88,22 @@ class Nominal(StrictModel):
 
 
 class TruthFactors(StrictModel):
-    """True value = nominal value x factor (spec section 3)."""
+    """True value = nominal value x factor (spec section 3). Drift over a run (docs/model.md,
+    "Supply and direction effects"; absent: off): the oil warms, so the true damping and leakage
+    are `Bp(t) = Bp (1 + viscous_damping_rate_per_s t)`, `Ctp(t) = Ctp (1 + leakage_rate_per_s t)`,
+    t [s] from the start of the run (each factor must stay > 0 over the run)."""
 
     viscous_damping: PositiveFloat = 1.3
     bulk_modulus: PositiveFloat = 0.8
     leakage: PositiveFloat = 2.0
     mass: PositiveFloat = 1.0
+    viscous_damping_rate_per_s: Annotated[float, Field(ge=-10, le=10), NO_BOOL] | None = None
+    leakage_rate_per_s: Annotated[float, Field(ge=-10, le=10), NO_BOOL] | None = None
+
+    @property
+    def drifts(self) -> bool:
+        """Damping or leakage drift over the run (either rate given)."""
+        return self.viscous_damping_rate_per_s is not None or self.leakage_rate_per_s is not None
 
 
 class Valve(StrictModel):
@@ -102,7 +112,14 @@ class Valve(StrictModel):
     `deadband_smoothing_fraction` delta (`i_db = delta (softplus((i-d)/delta) - softplus((-i-d)/delta))`).
     `natural_frequency_hz` fn (absent: off): a second-order spool
     `xv'' = wn^2 (i_db - xv) - 2 zeta wn xv'`, `wn = 2 pi fn`, `zeta = damping_ratio`, in place of
-    the first-order lag `time_constant_s`."""
+    the first-order lag `time_constant_s`.
+
+    Supply and direction effects (docs/model.md; absent: off): `opening_flow_factor` fo and
+    `closing_flow_factor` fc scale the rated flow for a positive (opening) and a negative spool
+    (`Qr fo`, `Qr fc`; a single-rod cylinder's or a worn valve's direction-dependent flow gain;
+    one given, the other is 1); `supply_sag_fraction` k: the supply pressure sags with the flow
+    drawn, `Ps_eff = Ps max(1 - k |Q0|/Qr, 0)`, `Q0` the flow at the nominal `Ps` (no effect
+    without the pressure-flow nonlinearity)."""
 
     rated_flow_m3_per_s: PositiveFloat = 6.667e-4
     time_constant_s: NonNegFloat = 0.005
@@ -111,6 +128,14 @@ class Valve(StrictModel):
     deadband_smoothing_fraction: Annotated[float, Field(gt=0, le=0.2), NO_BOOL] = 0.002
     natural_frequency_hz: Annotated[float, Field(gt=0, le=1e4), NO_BOOL] | None = None
     damping_ratio: Annotated[float, Field(gt=0, le=10), NO_BOOL] = DEFAULT_DAMPING_RATIO
+    opening_flow_factor: Annotated[float, Field(gt=0, le=10), NO_BOOL] | None = None
+    closing_flow_factor: Annotated[float, Field(gt=0, le=10), NO_BOOL] | None = None
+    supply_sag_fraction: Annotated[float, Field(ge=0, le=1), NO_BOOL] | None = None
+
+    @property
+    def flow_factors(self) -> bool:
+        """Direction-dependent flow gain (either factor given)."""
+        return self.opening_flow_factor is not None or self.closing_flow_factor is not None
 
     @property
     def second_order(self) -> bool:
@@ -224,6 +249,9 @@ class Sensors(StrictModel):
 _RIG_DEFAULTS: dict[str, Any] = {"deadband_fraction": 0.0, "deadband_smoothing_fraction": 0.002}
 _SPOOL_DEFAULTS: dict[str, Any] = {"natural_frequency_hz": None, "damping_ratio": DEFAULT_DAMPING_RATIO}
 _SENSOR_DEFAULTS: dict[str, Any] = {"pressure_lag_s": 0.0, "encoder_latency_samples": 0}
+_SUPPLY_DEFAULTS: dict[str, Any] = {"opening_flow_factor": None, "closing_flow_factor": None,
+                                    "supply_sag_fraction": None}
+_DRIFT_DEFAULTS: dict[str, Any] = {"viscous_damping_rate_per_s": None, "leakage_rate_per_s": None}
 
 
 class Scenario(StrictModel):
@@ -254,6 +282,11 @@ class Scenario(StrictModel):
             raise ValueError("duration_s: must be a whole number of sample_time_s")
         if round(n) > 200_000:
             raise ValueError("duration_s: duration_s / sample_time_s must not exceed 200000 samples")
+        for name in _DRIFT_DEFAULTS:
+            rate = getattr(self.truth_factors, name)
+            if rate is not None and not 1 + rate * self.duration_s > 0:
+                raise ValueError(f"truth_factors.{name}: the factor 1 + rate*t must stay > 0 over the run "
+                                 f"(duration_s {self.duration_s:g})")
         return self
 
     @property
@@ -271,7 +304,8 @@ class Scenario(StrictModel):
         if all(doc["valve"][k] == v for k, v in _RIG_DEFAULTS.items()):
             for k in _RIG_DEFAULTS:
                 del doc["valve"][k]
-        for block, defaults in (("valve", _SPOOL_DEFAULTS), ("sensors", _SENSOR_DEFAULTS)):
+        for block, defaults in (("valve", _SPOOL_DEFAULTS), ("sensors", _SENSOR_DEFAULTS), ("valve", _SUPPLY_DEFAULTS),
+                                ("truth_factors", _DRIFT_DEFAULTS)):
             for k, v in defaults.items():
                 if doc[block][k] == v:
                     del doc[block][k]

@@ -353,6 +353,29 @@ def _checked_unmodelled(unmodelled: dict[str, Any]) -> dict[str, dict[str, Any]]
     return out
 
 
+def _modelled_effects(scenario: dict[str, Any], unmodelled: dict[str, Any]) -> dict[str, Any]:
+    """``unmodelled`` plus the supply and direction effects the product models as scenario fields
+    (docs/model.md): ``valve.opening_flow_factor`` / ``closing_flow_factor`` (a missing one is 1),
+    ``valve.supply_sag_fraction`` (the static sag, time constant 0) and
+    ``truth_factors.viscous_damping_rate_per_s`` / ``leakage_rate_per_s`` (linear drift), written
+    as the same effects of ``UNMODELLED_KEYS``; an effect given both ways is refused."""
+    valve, tf = scenario.get("valve", {}), scenario.get("truth_factors", {})
+    fields: dict[str, Any] = {}
+    fo, fc = valve.get("opening_flow_factor"), valve.get("closing_flow_factor")
+    if fo is not None or fc is not None:
+        fields["flow_gain_asymmetry"] = {"opening_factor": 1.0 if fo is None else float(fo),
+                                         "closing_factor": 1.0 if fc is None else float(fc)}
+    if valve.get("supply_sag_fraction") is not None:
+        fields["supply_sag"] = {"gain": float(valve["supply_sag_fraction"]), "time_constant_s": 0.0}
+    rb, rc = tf.get("viscous_damping_rate_per_s"), tf.get("leakage_rate_per_s")
+    if rb is not None or rc is not None:
+        fields["viscosity_drift"] = {"damping_rate_per_s": float(rb or 0.0), "leakage_rate_per_s": float(rc or 0.0)}
+    both = sorted(set(fields) & {k for k, v in unmodelled.items() if v})
+    if both:
+        raise ValueError(f"unmodelled.{both[0]}: also given by the scenario's fields")
+    return {**{k: v for k, v in unmodelled.items() if v}, **fields}
+
+
 class _RigPlant(_Plant):
     """The truth plant plus the unmodelled effects (``UNMODELLED_KEYS``); only used when some
     effect is given, so the plain plant's arithmetic is untouched."""
@@ -507,7 +530,8 @@ def simulate_reference(
     ref = scenario["reference"]
     limits = scenario["limits"]
     sensors = scenario["sensors"]
-    plant = _RigPlant(scenario, unmodelled) if unmodelled else _Plant(scenario)
+    effects = _modelled_effects(scenario, unmodelled or {})
+    plant = _RigPlant(scenario, effects) if effects else _Plant(scenario)
     r = plant.r
     qr = plant.qr
     envelope = 10.0 * r * math.pi

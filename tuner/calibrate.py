@@ -10,7 +10,8 @@ is affine in every scenario field (values, or a nominal times its factor), so
 own map and the affinity is checked (a field that multiplies another fitted one is refused).
 The integers `control_delay_samples` and `sensors.encoder_latency_samples` are searched over their
 ranges (shifts of the commands and of the replayed angle). `valve.natural_frequency_hz` fitted on a
-base without it turns the spool second order; `sensors.pressure_lag_s` replays the transducer lag.
+base without it turns the spool second order (so do the flow factors, the supply sag and the drift
+rates of docs/model.md: `OPTIONAL_STARTS`); `sensors.pressure_lag_s` replays the transducer lag.
 
 Fit: `scipy.optimize.least_squares` (trust-region reflective inside the bounds) on the residuals
 `(replayed - measured) / noise` of every fitted run, angle [deg] and load pressure [MPa], with the
@@ -60,6 +61,16 @@ DELAY_PATH = "control_delay_samples"
 LATENCY_PATH = "sensors.encoder_latency_samples"
 INTEGER_PATHS = (DELAY_PATH, LATENCY_PATH)  # searched over their range, not differentiated
 SPOOL_PATH = "valve.natural_frequency_hz"  # absent (null) in a base: fitting it adds the spool's 2nd order
+# Fields absent (null, off) in a base that a fit switches on, and where the fit starts them: at
+# their neutral value (the plant as without them), or mid-range (None: the spool frequency).
+OPTIONAL_STARTS: dict[str, float | None] = {
+    SPOOL_PATH: None,
+    "valve.opening_flow_factor": 1.0,
+    "valve.closing_flow_factor": 1.0,
+    "valve.supply_sag_fraction": 0.0,
+    "truth_factors.viscous_damping_rate_per_s": 0.0,
+    "truth_factors.leakage_rate_per_s": 0.0,
+}
 CORRELATION_WARNING = 0.95
 Z95 = 1.959963984540054
 DIVERGED = 1e9  # weighted residual of a non-finite replayed sample
@@ -296,9 +307,11 @@ def prepare_problem(
         DELAY_PATH: (base.control_delay_samples,), LATENCY_PATH: (base.sensors.encoder_latency_samples,)}
     for path, b in spec.parameters.items():
         field = f"parameters.{path}"
-        if path == SPOOL_PATH and get_path(doc, path) is None:
-            # No second-order spool in the base: fitting its frequency adds it, from mid-range.
-            value: float | int = math.sqrt(b.low * b.high) if b.log else 0.5 * (b.low + b.high)
+        if path in OPTIONAL_STARTS and get_path(doc, path) is None:
+            # Off in the base: fitting it switches it on, from its neutral value or mid-range.
+            start = OPTIONAL_STARTS[path]
+            value: float | int = (start if start is not None
+                                  else math.sqrt(b.low * b.high) if b.log else 0.5 * (b.low + b.high))
         else:
             value = numeric_target(doc, path)
         if path in INTEGER_PATHS or isinstance(value, int):

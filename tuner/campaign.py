@@ -171,6 +171,18 @@ def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
 
 # -- calibration --------------------------------------------------------------------------------
 
+# The supply and direction effects (docs/model.md) every candidate fits: what moves a rig's
+# open-loop replay furthest from the model of spec sections 3-14 (a flow gain 10 % off in one
+# direction drifts a replay by degrees; so does a supply that sags with the flow).
+SUPPLY_DIRECTION_PARAMETERS: dict[str, dict[str, Any]] = {
+    "valve.opening_flow_factor": {"low": 0.5, "high": 1.6},
+    "valve.closing_flow_factor": {"low": 0.5, "high": 1.6},
+    "valve.supply_sag_fraction": {"low": 0.0, "high": 0.6},
+    "truth_factors.viscous_damping_rate_per_s": {"low": -0.08, "high": 0.1},
+    "truth_factors.leakage_rate_per_s": {"low": -0.08, "high": 0.25},
+}
+
+
 def common_parameters(base: Scenario) -> dict[str, dict[str, Any]]:
     """What every candidate structure fits: the truth factors the runs can see, friction, the dead
     band, the time-varying loads' amplitudes, the control delay and the encoder latency."""
@@ -181,6 +193,7 @@ def common_parameters(base: Scenario) -> dict[str, dict[str, Any]]:
         "control_delay_samples": {"low": 0, "high": 3},
         "sensors.encoder_latency_samples": {"low": 0, "high": 2},
     }
+    out |= SUPPLY_DIRECTION_PARAMETERS
     fr = base.friction
     if fr.active:  # a box inside Fs >= Fc: coulomb up to the base's static force, static above it
         out["friction.coulomb_n"] = {"low": 0.0, "high": max(fr.static_n, 1.0)}

@@ -679,7 +679,7 @@ class _Step:
 def _plant_functions(sc: Scenario, substeps: int) -> tuple[ca.Function, ca.Function, list[float]]:
     """The plant half of `tuner.steps.build_step` for the closed loop with an outside controller:
     `read(X, S, noise, p) -> ((x1m [m], x3m [MPa], phi [deg], xp [m]), S_next)` (the sensors,
-    `S` their state: lagged pressure, latency register) and `advance(X, u, f_stage, p) -> X_next`
+    `S` their state: lagged pressure, latency register) and `advance(X, u, f_stage, p, t) -> X_next`
     (valve, delay, RK4), `X` = plant state + delay register; and `X0, S0` flattened."""
     st = PlantStructure.of(sc)
     p = ca.SX.sym("p", len(plant_parameters(sc)))
@@ -699,9 +699,10 @@ def _plant_functions(sc: Scenario, substeps: int) -> tuple[ca.Function, ca.Funct
                                                    ca.vertcat(*s_next)])
     u = ca.SX.sym("u")
     f_stage = ca.SX.sym("f", 2 * substeps + 1)
+    t = ca.SX.sym("t")
     i_drive, register_next = delay_shift(register, valve_input(st, plant_p, u))
-    x_next = rk4_interval(st, plant_p, plant_x, i_drive, ts, substeps, ca.vertsplit(f_stage))
-    advance = ca.Function("advance", [X, u, f_stage, p], [ca.vertcat(*x_next, *register_next)])
+    x_next = rk4_interval(st, plant_p, plant_x, i_drive, ts, substeps, ca.vertsplit(f_stage), t)
+    advance = ca.Function("advance", [X, u, f_stage, p, t], [ca.vertcat(*x_next, *register_next)])
     p_num = plant_parameters(sc)
     x0 = initial_state(st, p_num)
     s0 = initial_sensor_state(ss, sens, r, x0[0], x0[2])
@@ -746,7 +747,7 @@ def closed_loop(directory: str | Path, scenario: Any = None, substeps: int | Non
             S = np.array(s_next).ravel()
             u = step(gains, config, k, x1m / r * (180 / np.pi), x3m)
             acc = fold(acc, ca.vertcat(cols[0, k], phi, cols[1, k] * to_deg, u, xp))
-            X = np.array(advance(X, u, cols[6:, k], p)).ravel()
+            X = np.array(advance(X, u, cols[6:, k], p, cols[0, k])).ravel()
     summary: NDArray[np.float64] = np.array(finish(acc)).ravel()
     from models.metrics import reference_entry_s
 

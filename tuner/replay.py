@@ -91,7 +91,7 @@ def _step(key: ReplayKey, x: ca.SX, col: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX]
     f_stage = [load_at(key.plant, plant_p, tm, 0, 0, part="time") for tm in stage_times(t, ts, key.substeps)]
     xs = ca.vertsplit(x)
     npx = key.plant.n_states
-    x_next = rk4_interval(key.plant, plant_p, xs[:npx], i, ts, key.substeps, f_stage)
+    x_next = rk4_interval(key.plant, plant_p, xs[:npx], i, ts, key.substeps, f_stage, t)
     pl_mpa = xs[2] / 1e6
     if key.pressure_lag:
         pl_mpa = pressure_lag(xs[npx], pl_mpa, p[key.plant.n_parameters], ts)

@@ -115,7 +115,7 @@ def build_step(key: ModelKey) -> Step:
     u, c_next, diag = law.step(gains, th, Measurement(x1m, x2m, x3m), Reference(x1d, d1, d2, d3), cstate, ts)
     i_cmd = valve_input(key.plant, plant_p, u)  # clipped to [-1, 1], then the dead band
     i_drive, register_next = delay_shift(register, i_cmd)
-    x_next = rk4_interval(key.plant, plant_p, plant_x, i_drive, ts, key.substeps, f_stage)
+    x_next = rk4_interval(key.plant, plant_p, plant_x, i_drive, ts, key.substeps, f_stage, t)
     X_next = ca.vertcat(*x_next, *c_next, x1m, x2m, *register_next, *sensor_next)
     phi_deg = plant_x[0] / P["r"] * (180 / ca.pi)
     y = ca.vertcat(phi_deg, u, x1m, x2m, x3m, *plant_x[:4], *(diag[n] for n in law.diagnostics))
