@@ -1,9 +1,14 @@
 """Rigs the product cannot model, for tests and benchmarks only (issue 17).
 
 A rig is a scenario document (spec sections 3-6, 11, with the section-12 and -14 fields whose
-values a calibration has to find) plus ``unmodelled`` effects that no scenario field describes
+values a calibration has to find) plus ``unmodelled`` effects given to the reference only
 (``tests.reference_model.UNMODELLED_KEYS``: supply sag with the flow drawn, viscosity drift over
-a run, flow gain and friction that differ by direction, linkage play). Everything here runs on
+a run, flow gain and friction that differ by direction, linkage play). The product has since come
+to model some of them in a simpler form, which a calibration has to find from the runs
+(docs/model.md, "Supply and direction effects": a direction-dependent flow gain, a quasi-static
+sag, linear drift); a sag with a time constant, exponential drift, asymmetric friction and play
+it does not model. ``unseen-50m-sag-asym`` (static sag, flow asymmetry, linear drift) is inside
+the product's family since then; ``unseen-sagdyn-fricasym`` was added outside it. Everything here runs on
 the tests' independent reference simulator (``tests.reference_model``); nothing imports the
 product, so a rig is the same whatever the product does.
 
@@ -156,6 +161,21 @@ def _rigs() -> dict[str, Rig]:
              "friction_asymmetry": {"opening_factor": 0.7, "closing_factor": 1.3},
              "supply_sag": {"gain": 0.15, "time_constant_s": 0.05},
              "viscosity_drift": {"leakage_rate_per_s": 0.1, "form": "exp"}},
+        ),
+        # Added when the product came to model direction-dependent flow, a quasi-static supply sag
+        # and linear drift (docs/model.md), which put unseen-50m-sag-asym inside the family: an
+        # unseen rig whose sag lags, whose drift is exponential and whose friction is asymmetric.
+        Rig(
+            "unseen-sagdyn-fricasym", "unseen",
+            "friction 450/650 N, 1.5 % dead band, 2-sample delay, ~90 Hz spool (zeta 0.7), 0.4 ms "
+            "pressure lag; supply sag (0.25, 40 ms), flow gain 1.05x opening / 0.9x closing, friction "
+            "1.25x opening / 0.8x closing, exponential drift: damping -4 %/s, leakage +6 %/s",
+            _with(_base("unseen-sagdyn-fricasym", coulomb=450.0, static=650.0, deadband=0.015, delay=2),
+                  valve={"natural_frequency_hz": 90.0, "damping_ratio": 0.7}, sensors={"pressure_lag_s": 4e-4}),
+            {"supply_sag": {"gain": 0.25, "time_constant_s": 0.04},
+             "flow_gain_asymmetry": {"opening_factor": 1.05, "closing_factor": 0.9},
+             "friction_asymmetry": {"opening_factor": 1.25, "closing_factor": 0.8},
+             "viscosity_drift": {"damping_rate_per_s": -0.04, "leakage_rate_per_s": 0.06, "form": "exp"}},
         ),
     ]
     return {r.name: r for r in rigs}

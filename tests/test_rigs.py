@@ -168,6 +168,27 @@ def test_the_set_of_rigs() -> None:
         Scenario.model_validate(rig.document())  # a scenario the product accepts (spec 12/14 fields)
 
 
+def beyond_the_product(unmodelled: dict) -> set[str]:
+    """The unmodelled effects the product's scenario fields cannot express (docs/model.md models a
+    direction-dependent flow gain, a quasi-static sag and linear drift)."""
+    out = {k for k in unmodelled if k in ("friction_asymmetry", "linkage_play")}
+    if unmodelled.get("supply_sag", {}).get("time_constant_s", 0.0) > 0:
+        out.add("supply_sag with a time constant")
+    if unmodelled.get("viscosity_drift", {}).get("form") == "exp":
+        out.add("exponential drift")
+    return out
+
+
+def test_rigs_outside_the_family_hold_what_the_product_cannot_model() -> None:
+    """Every outside rig, and every unseen one but the one the product's family grew to hold,
+    has an effect the product cannot express: the campaign's gains are judged on such rigs."""
+    inside = {"unseen-50m-sag-asym"}  # static sag, flow asymmetry, linear drift: all modelled now
+    for name in rigs.OUTSIDE + rigs.UNSEEN:
+        found = beyond_the_product(rigs.RIGS[name].unmodelled)
+        assert bool(found) == (name not in inside), (name, found)
+    assert len([n for n in rigs.UNSEEN if n not in inside]) >= 2
+
+
 def test_log_run_parses_and_holds_what_the_controller_read() -> None:
     rig = rigs.RIGS["spool55-latency-sag-drift"]  # pressure lag and encoder latency
     ref = {"target_deg": 60, "move_time_s": 4}

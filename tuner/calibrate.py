@@ -126,6 +126,9 @@ class CalibrationSpec(Strict):
     max_evaluations: Annotated[int, Field(ge=10, le=5000)] = 200
     # RK4 steps per sample of the replays; None: chosen (`replay_substeps`)
     substeps: Annotated[int, Field(ge=1, le=16)] | None = None
+    # Fit over growing prefixes of the runs (open-loop drift grows with time, and with it the local
+    # minima); false: the whole runs at once, for a base whose values are a fit already.
+    continuation: bool = True
 
     @model_validator(mode="after")
     def _distinct_runs(self) -> CalibrationSpec:
@@ -609,6 +612,8 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
     finalists = [s for s in screened[:POLISH] if s[0] <= POLISH_RATIO * screened[0][0]]
     longest = max(len(r.t_s) for r in prob.runs)
     stages = [n_screen * 2**i for i in range(1, 32) if n_screen * 2**i < longest] + [longest]
+    if not spec.continuation:
+        stages = [longest]
     for _cost, d, k, z in finalists:
         # Continuation over growing prefixes of the runs: the open-loop drift, and with it the
         # number of local minima, grows with the replayed time.

@@ -229,12 +229,22 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
 
     common = common_parameters(c.base)
     fits: dict[str, dict[str, Any]] = {}
-    chosen, report = choose_structure(spec, c.base, fitted, c.spec.holdout, c.texts, common, calibrate, progress, fits)
+    # After round 0 the structure is chosen forward: fitted on the runs the earlier rounds had,
+    # scored on the runs new in this round (logged with the last round's gains: closed-loop data
+    # no fit has seen, at the gains the next ones will be near). One fold instead of one per run.
+    previous = c.rounds[-1]["runs"] if c.rounds else []
+    new = [n for n in fitted if n not in previous]
+    old = [n for n in fitted if n in previous]
+    forward = not c.spec.holdout and bool(old) and bool(new)
+    runs, scored = (old, new) if forward else (fitted, list(c.spec.holdout))
+    chosen, report = choose_structure(spec, c.base, runs, scored, c.texts, common, calibrate, progress, fits)
+    if forward:
+        report["scored_on"] = "the runs new in this round, fitted on the earlier rounds' runs"
     integers = dict(report.get("integers", {}).get("values") or {})
     if progress:
         progress(f"calibrating {chosen.name} on every run")
     result = _final(spec, base_doc, chosen, fitted, c, integers, fits.get(chosen.name), should_stop)
-    reduced = drop_unseen_effects(chosen, result, report, spec, c.base, fitted, c.spec.holdout, c.texts, calibrate,
+    reduced = drop_unseen_effects(chosen, result, report, spec, c.base, runs, scored, c.texts, calibrate,
                                   progress, fits)
     if reduced is not chosen:
         result = _final(spec, base_doc, reduced, fitted, c, integers, fits.get(reduced.name), should_stop)
@@ -260,8 +270,10 @@ def final_spec(spec: Mapping[str, Any], base_doc: dict[str, Any], cand: Candidat
             else cand.base_document(base_doc))  # every field present: the integers are set below
     for path, value in integers.items():
         base = set_path(base, path, int(value))
+    # From a fold fit (the whole runs of that fold, fitted): no continuation over run prefixes.
     return doc | {"starts": 1 if start is not None else 2, "base": base, "runs": fitted, "holdout": holdout,
-                  "parameters": {k: v for k, v in cand.parameters.items() if k not in integers}}
+                  "parameters": {k: v for k, v in cand.parameters.items() if k not in integers},
+                  "continuation": start is None}
 
 
 # -- tuning -------------------------------------------------------------------------------------
@@ -359,6 +371,7 @@ def measured_tracking(run: Recording, reference: QuinticReference, limits: Any) 
     err = run.angle_deg - ref
     return {"rmse_deg": float(np.sqrt(np.mean(err**2))), "max_deg": float(np.max(run.angle_deg)),
             "final_err_deg": float(run.angle_deg[-1] - reference.target_deg),
+            "u_tv": float(np.sum(np.abs(np.diff(run.command_m3_per_s)))),
             "hard_constraints_met": bool(np.max(run.angle_deg) <= limits.max_angle_deg
                                          and limits.in_place_low_deg <= run.angle_deg[-1] <= limits.in_place_high_deg)}
 
@@ -383,6 +396,7 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     margin = MARGIN_DEG[verdict]
     warm = []
     comparison = []
+    proven: dict[str, float] | None = None
     if previous is not None and previous.get("gains"):
         for name in new_runs:
             m = measured_tracking(c.runs[name], c.base.reference, c.base.limits)
@@ -393,6 +407,10 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     tuning = [calibrated, *model_error_corners(calibrated, cal)]
     job = merge(default_tuning(calibrated, tuning, cal, margin, c.spec.seed, warm), c.spec.tuning)
     spec = parse_job(job)
+    u_max = spec.constraints.u_tv_max
+    if warm and all(x["measured"]["max_deg"] <= c.base.limits.max_angle_deg - margin
+                    and (u_max is None or x["measured"]["u_tv"] <= u_max) for x in comparison):
+        proven = warm[0]  # ... with the round's margin and the valve-wear bound: kept unless beaten
     say(f"round {n}: model {structure['chosen']} ({verdict}); tuning over {len(tuning)} scenarios + 6 draws")
     last = [0.0]
 
@@ -401,7 +419,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
             last[0] = time.monotonic()
             say(f"round {n}: tuning, {simulations} simulations, best {best if best is None else f'{best:.4g}'} deg")
 
-    gainset = run_tuning(spec, progress=tune_progress, should_stop=should_stop)
+    gainset = run_tuning(spec, progress=tune_progress, should_stop=should_stop,
+                         on_phase=lambda phase: say(f"round {n}: {phase} (the best gains at converged substeps)"))
     if should_stop is not None and should_stop():
         raise Stopped("the round was stopped while tuning")
     safe, reason, predicted = judge_prediction(gainset, job_scenarios(spec), spec.constraints)
@@ -410,8 +429,12 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
         safe, reason = False, (f"the calibrated model's replays miss the runs by {misfit:.3g} deg RMS (angle), more than "
                                f"the widest margin a round keeps ({max(MARGIN_DEG.values())} deg): its predictions "
                                "cannot vouch for the limit on this rig (the tuned gains are in gains.json, not deployed)")
+    kept = None
+    if proven is not None and previous is not None:
+        gainset, safe, reason, predicted, kept = keep_proven(gainset, safe, reason, predicted, proven, spec, previous,
+                                                             comparison, say)
     gainset["campaign"] = {
-        "round": n, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
+        "round": n, "kept_from_round": kept, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
         "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
         "margin_deg": margin, "replay_misfit_deg": misfit, "predicted": predicted, "safe": safe, "reason": reason,
         "measured_vs_predicted": comparison, "wall_s": round(time.monotonic() - t0, 1),
@@ -420,6 +443,44 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
               "predicted": predicted, "safe": safe, "structure": structure["chosen"], "verdict": verdict}
     out = _write_round(c, n, cal, gainset, record, structure, comparison)
     return RoundResult(n, safe, reason, gainset, out)
+
+
+def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dict[str, Any],
+                proven: Mapping[str, float], spec: JobSpec, previous: Mapping[str, Any],
+                comparison: list[dict[str, Any]], say: ProgressFn) -> tuple[dict[str, Any], bool, str, dict[str, Any],
+                                                                           int | None]:
+    """The newly tuned gains, or the last round's if they are not beaten: gains whose logged runs
+    kept every hard constraint on the rig with the round's margin (`proven`) are evidence no model
+    is; the new gains replace them only when judged safe and predicted to track better on the
+    calibrated scenario (the model's best guess of the rig; the corners and draws are for
+    safety, not for ranking). Returns (gain set, safe, why, predicted, round kept or None)."""
+    say(f"round {previous['round'] + 1}: the gains of round {previous['round']} ran safely on the rig; comparing")
+    old = gainset_for_job(spec, proven)
+    o_safe, o_reason, o_pred = judge_prediction(old, job_scenarios(spec), spec.constraints)
+
+    def nominal(g: Mapping[str, Any]) -> float:
+        m = next(iter((g.get("metrics") or {}).values()), None) or {}
+        return math.inf if m.get("rmse_deg") is None else float(m["rmse_deg"])
+
+    new_rmse, old_rmse = nominal(gainset), nominal(old)
+    if safe and new_rmse < old_rmse:
+        return gainset, safe, reason + (f"; predicted {new_rmse:.4g} deg on the calibrated scenario against "
+                                        f"{old_rmse:.4g} for round {previous['round']}'s gains"), predicted, None
+    runs = ", ".join(f"{x['run']}: rmse {x['measured']['rmse_deg']:.4g}, max {x['measured']['max_deg']:.4f} deg"
+                     for x in comparison)
+    why = (f"round {previous['round']}'s gains kept: they ran on the rig within every hard constraint and the "
+           f"margin ({runs}), and the newly tuned gains " + (f"are predicted {new_rmse:.4g} deg on the calibrated "
+                                                              f"scenario against their {old_rmse:.4g}" if safe else
+                                                              f"are not safe ({reason})"))
+    if not o_safe:
+        why += f"; the model alone would not vouch for them ({o_reason})"
+    return old, True, why, o_pred, int(previous["round"])
+
+
+def gainset_for_job(spec: JobSpec, gains: Mapping[str, float]) -> dict[str, Any]:
+    from tuner.tune import gainset_for
+
+    return gainset_for(spec, gains)
 
 
 def replay_misfit_deg(cal: Mapping[str, Any]) -> float | None:

@@ -44,7 +44,15 @@ from tuner.steps import COLUMN_ROWS, ModelKey, build_step, build_time_load, eval
 SIGNALS = ("rmse_deg", "max_deg", "final_deg")
 DEFAULT_SUBSTEPS = 2
 BATCH_THREADS = 2
-BLOCK = 8  # samples unrolled into one compiled SX block
+BLOCK = 8  # samples unrolled into one compiled SX block at the default substeps
+
+
+def block_samples(substeps: int) -> int:
+    """Samples unrolled per block: `BLOCK` at the default substeps, fewer at more substeps, so that a
+    block holds about as many RK4 steps whatever the substeps (the C, and the compiler's time, grow
+    with the steps in a block: at 8 substeps and 8 samples per block a model took ~85 s to compile
+    on a loaded 2-core machine, against ~13 s at 2)."""
+    return max(1, BLOCK * DEFAULT_SUBSTEPS // max(substeps, 1))
 MAPACCUM_BASE = 25  # nesting base of the chains of blocks (fewer levels: fewer copies)
 NOISE_ROW = COLUMN_ROWS.index("noise_mpa")  # the row of `cols` whose sample 0 `init` reads
 
@@ -251,9 +259,10 @@ class CompiledModel:
         acc_step = _accumulating(st.fast, rows)
         r = p[PLANT_FIELDS.index("r")]
         Xa0, da = loop_start(X0, d, p, lim)
-        _, Y, Xa_end = _BlockPlan(acc_step, n).forward(Xa0, cols, da)
+        block = block_samples(key.substeps)
+        _, Y, Xa_end = _BlockPlan(acc_step, n, block=block).forward(Xa0, cols, da)
         assert Y is not None
-        starts, _, Xa_end_only = _BlockPlan(acc_step, n, outputs=False).forward(Xa0, cols, da)
+        starts, _, Xa_end_only = _BlockPlan(acc_step, n, outputs=False, block=block).forward(Xa0, cols, da)
         args, names = [g, p, cols, lim], ["g", "p", "cols", "lim"]
         summary = summary_finish(ca.vertsplit(Xa_end[X0.numel() :]))
         rollout = ca.Function("rollout", args, [summary, Y], names, ["summary", "Y"])
@@ -270,7 +279,7 @@ class CompiledModel:
             acc = dict(zip(ACCUMULATORS, ca.vertsplit(Xa_end_only[nx:]), strict=True))
             signals = summary_only[[SUMMARY.index(s) for s in SIGNALS]]
             aux = ca.vertcat(1 / (n * signals[0]), acc["t_max_phi"], cols[0, n - 1], 180 / np.pi / r)
-            plan = _BlockPlan(st.fast, n)
+            plan = _BlockPlan(st.fast, n, block=block)
             dX0_dg, dd_dg = ca.jacobian(X0, g), ca.jacobian(d, g)  # X0 and d carry the gains
             # Only the entries of d that depend on the gains need adjoints (15 of 44 for the ABSMC):
             # the reverse sweep skips the accumulation into plant-parameter entries.
@@ -396,20 +405,20 @@ class CompiledModel:
 
 
 class _BlockPlan:
-    """The N samples as `m` blocks of `BLOCK` unrolled steps followed by one block of the rest.
+    """The N samples as `m` blocks of `block` unrolled steps followed by one block of the rest.
     With `outputs=False` the blocks return their final state only (no `Y` is formed or copied
     through the levels of the `mapaccum`: a loop that folds what it needs into its state)."""
 
-    def __init__(self, fast: ca.Function, n: int, outputs: bool = True) -> None:
-        self.fast, self.n, self.outputs = fast, n, outputs
-        self.m, self.rest = divmod(n, BLOCK)
-        self.split = self.m * BLOCK  # samples [0, split) in full blocks, [split, n) in the rest
+    def __init__(self, fast: ca.Function, n: int, outputs: bool = True, block: int = BLOCK) -> None:
+        self.fast, self.n, self.outputs, self.block = fast, n, outputs, block
+        self.m, self.rest = divmod(n, block)
+        self.split = self.m * block  # samples [0, split) in full blocks, [split, n) in the rest
 
     def forward(self, X0: ca.MX, cols: ca.MX, d: ca.MX) -> tuple[ca.MX, ca.MX | None, ca.MX]:
         """(state at the start of every block [nx x blocks], outputs Y [ny x n] or None, final state)."""
         starts, parts, x = [X0], [], X0
         if self.m:
-            loop = _unrolled(self.fast, BLOCK, self.outputs).mapaccum("loop", self.m, {"base": MAPACCUM_BASE})
+            loop = _unrolled(self.fast, self.block, self.outputs).mapaccum("loop", self.m, {"base": MAPACCUM_BASE})
             ends, *Yf = loop.call([X0, cols[:, : self.split], d])
             parts += Yf
             starts.append(ends)
@@ -433,10 +442,10 @@ class _BlockPlan:
             lam, db = adj(lam, starts[:, self.m], cols[:, self.split :], d, aux)
             d_bar = d_bar + db
         if self.m:
-            adj = _block_adjoint(self.fast, BLOCK, nsig, row, d_rows)
+            adj = _block_adjoint(self.fast, self.block, nsig, row, d_rows)
             back = list(range(self.m - 1, -1, -1))
             nc = cols.size1()
-            cols_back = ca.reshape(ca.reshape(cols[:, : self.split], nc * BLOCK, self.m)[:, back], nc, self.split)
+            cols_back = ca.reshape(ca.reshape(cols[:, : self.split], nc * self.block, self.m)[:, back], nc, self.split)
             loop = adj.mapaccum("adjoint", self.m, {"base": MAPACCUM_BASE})
             lams, dbs = loop(lam, starts[:, back], cols_back, d, aux)
             lam = lams[:, (self.m - 1) * nsig :]

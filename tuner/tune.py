@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from models.scenario import Scenario
@@ -11,7 +11,7 @@ from tuner.executor import Executor
 from tuner.gainset import build_gainset, scenario_hash, unique_names
 from tuner.jobspec import Constraints, JobSpec, resolve_scenario
 from tuner.objective import Objective, scenario_violations
-from tuner.search import ProgressFn, Search, StopFn
+from tuner.search import ProgressFn, Search, SearchResult, StopFn
 from tuner.variations import draw_scenarios
 
 
@@ -93,9 +93,27 @@ def run_tuning(
     objective = Objective(spec.controller, tuning, spec.aggregation, spec.constraints, spec.substeps, executor)
     search = Search(spec, objective, storage=storage, study_name=study_name, progress=progress, should_stop=should_stop)
     result = search.run()
-    best = result.best
     if on_phase:
         on_phase("validation")
+    return _document(spec, tuning, objective, result, t0, executor)
+
+
+def gainset_for(spec: JobSpec, gains: Mapping[str, float], executor: Executor | None = None) -> dict[str, Any]:
+    """The gain-set document of given `gains` on the job's scenarios, as `run_tuning` documents
+    its best (metrics at converged substeps, validation, integration check, certificate), with no
+    search: e.g. to set gains that already ran on a rig beside newly tuned ones."""
+    t0 = time.monotonic()
+    tuning = tuning_scenarios(spec)
+    objective = Objective(spec.controller, tuning, spec.aggregation, spec.constraints, spec.substeps, executor)
+    (ev,) = objective.evaluate([dict(gains)])
+    result = SearchResult(best=ev, history=[], importances={}, stats={"kept": "given gains, not searched"})
+    return _document(spec, tuning, objective, result, t0, executor)
+
+
+def _document(spec: JobSpec, tuning: list[Scenario], objective: Objective, result: SearchResult, t0: float,
+              executor: Executor | None) -> dict[str, Any]:
+    """The gain-set document of a search's best."""
+    best = result.best
     validation = validation_scenarios(spec)
     val_doc: dict[str, Any] = {}
     if validation:
