@@ -237,7 +237,12 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
     old = [n for n in fitted if n in previous]
     forward = not c.spec.holdout and bool(old) and bool(new)
     runs, scored = (old, new) if forward else (fitted, list(c.spec.holdout))
-    chosen, report = choose_structure(spec, c.base, runs, scored, c.texts, common, calibrate, progress, fits)
+    # The delay and latency each candidate found in round 0 are held: properties of the rig, and
+    # searching them costs each candidate 12 (delay, latency) screening fits.
+    held = (c.rounds[0].get("integers") or {}) if c.rounds else {}
+    chosen, report = choose_structure(spec, c.base, runs, scored, c.texts, common, calibrate, progress, fits, held)
+    if held:
+        report["integers_held_from_round"] = 0
     if forward:
         report["scored_on"] = "the runs new in this round, fitted on the earlier rounds' runs"
     integers = dict(report.get("integers", {}).get("values") or {})
@@ -440,7 +445,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
         "measured_vs_predicted": comparison, "wall_s": round(time.monotonic() - t0, 1),
     }
     record = {"round": n, "runs": list(c.runs), "gains": gainset["gains"] if safe else None,
-              "predicted": predicted, "safe": safe, "structure": structure["chosen"], "verdict": verdict}
+              "predicted": predicted, "safe": safe, "structure": structure["chosen"], "verdict": verdict,
+              "integers": {e["name"]: e["integers"] for e in structure.get("candidates", []) if e.get("integers")}}
     out = _write_round(c, n, cal, gainset, record, structure, comparison)
     return RoundResult(n, safe, reason, gainset, out)
 

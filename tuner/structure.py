@@ -14,7 +14,8 @@ does not score worse. The report lists every candidate, its score per fold, and 
 Two shortcuts keep the choice within a round's time (issue 17: a round in 5 minutes):
 
 - **the integers are searched once per candidate**: the control delay and the encoder latency
-  are searched (over their whole ranges) in the candidate's first fold; its other folds fit the
+  are searched (over their whole ranges) in the candidate's first fold (in a campaign's later
+  rounds not at all: they hold what round 0 found for the candidate, `held`); its other folds fit the
   continuous parameters with the delay and latency that fold found (a property of the rig and
   the structure, not of which run is held out), which saves fitting every other (delay,
   latency) pair there. Not once for all candidates: a second-order spool absorbs a sample of
@@ -94,11 +95,14 @@ def choose_structure(
     spec: Mapping[str, Any], base: Scenario, runs: Sequence[str], holdout: Sequence[str], texts: Mapping[str, str],
     common: Mapping[str, dict[str, Any]], calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]],
     progress: ProgressFn | None = None, fits: dict[str, dict[str, Any]] | None = None,
+    held: Mapping[str, Mapping[str, int]] | None = None,
 ) -> tuple[Candidate, dict[str, Any]]:
     """The structure chosen and the report (`candidates`: name, parameters, per-fold scores,
     score; `chosen`, `reason`, `scored_on`, `integers`: the delay and latency every fit held).
     `calibrate(spec_doc, texts)` runs one calibration; `fits` (if given) receives every
-    candidate's first-fold result by name (a start for the final fit)."""
+    candidate's first-fold result by name (a start for the final fit); `held` (candidate name ->
+    delay and latency) holds those integers instead of searching them (a campaign's earlier
+    round searched them on the same rig)."""
     af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa,
                     float(spec.get("noise", {}).get("angle_deg", 0.0027)), 0.01)
     plan = folds(runs, holdout)
@@ -109,7 +113,10 @@ def choose_structure(
     cands = spool_candidates(base, common)
     # Each candidate searches the integers on its first fold (a more flexible spool absorbs a
     # sample of delay: the integers belong to the structure) and holds them on its other folds.
-    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, fits=fits) for cand in cands]
+    held = held or {}
+    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, dict(held[cand.name]) or None, fits=fits)
+             if held.get(cand.name) else _fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, fits=fits)
+             for cand in cands]
     lead = min(score for score, _ in first)
     entries: list[dict[str, Any]] = []
     for cand, (score, fixed) in zip(cands, first, strict=True):

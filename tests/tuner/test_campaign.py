@@ -16,13 +16,18 @@ from tuner.campaign import (
     common_parameters,
     final_spec,
     judge_prediction,
+    keep_proven,
+    measured_tracking,
     merge,
     model_error_corners,
     replay_misfit_deg,
 )
 from tuner.cli import main
-from tuner.jobspec import Constraints
+from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
+from tuner.jobspec import Constraints, parse_job
+from tuner.recordings import parse_recording
 from tuner.structure import RACE_DROP, choose_structure, spool_candidates
+from tuner.tune import gainset_for
 
 REFS = [({"target_deg": 95, "move_time_s": 6}, 1), ({"target_deg": 70, "move_time_s": 4}, 2),
         ({"target_deg": 85, "move_time_s": 5}, 3)]
@@ -200,6 +205,82 @@ def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
     assert scenario_from_document(doc["base"]).sensors.encoder_latency_samples == 1
     doc = final_spec(spec, spec["base"], cand, ["a.csv"], ["b.csv"], ints)
     assert doc["starts"] == 2 and doc["holdout"] == ["b.csv"] and doc["base"]["control_delay_samples"] == 2
+
+
+def test_later_rounds_hold_the_integers_round_0_found():
+    """`held`: a candidate with integers from an earlier round fits with them set in its base
+    and never searches them; one without searches as in round 0."""
+    base = preset("rig-30m")
+    common = {"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0},
+              "control_delay_samples": {"low": 0, "high": 3}, "sensors.encoder_latency_samples": {"low": 0, "high": 2}}
+    cands = spool_candidates(base, common)
+    held = {c.name: {"control_delay_samples": 1 + (i % 2), "sensors.encoder_latency_samples": i % 3}
+            for i, c in enumerate(cands) if c.name != "second-order spool"}
+    calls = []
+
+    def calibrate(doc, texts):
+        name = next(c.name for c in cands if set(doc["parameters"]) | set(common) == set(c.parameters))
+        searched = "control_delay_samples" in doc["parameters"]
+        calls.append((name, searched, doc["base"].get("control_delay_samples"),
+                      doc["base"].get("sensors", {}).get("encoder_latency_samples")))
+        result = {"fit": {}, "holdout": {h: {"angle_rmse_deg": 0.00078} for h in doc["holdout"]}, "parameters": {}}
+        if searched:
+            result["parameters"] = {"control_delay_samples": {"estimate": 3},
+                                    "sensors.encoder_latency_samples": {"estimate": 0}}
+        return result
+
+    spec = {"base": base.model_dump(mode="json"), "noise": {"angle_deg": 0.0027}}
+    _, report = choose_structure(spec, base, ["a", "b"], ["c"], {}, common, calibrate, held=held)
+    assert {n for n, searched, *_ in calls if searched} == {"second-order spool"}
+    for name, searched, delay, latency in calls:
+        if not searched:
+            assert (delay, latency) == (held[name]["control_delay_samples"], held[name]["sensors.encoder_latency_samples"])
+    ints = {e["name"]: e["integers"] for e in report["candidates"]}
+    assert ints["second-order spool"] == {"control_delay_samples": 3, "sensors.encoder_latency_samples": 0}
+    assert all(ints[n] == held[n] for n in held)
+
+
+def tiny_job() -> dict:
+    sc = preset("paper-30m").document() | {"duration_s": 2.0, "name": "tiny"}
+    sc["reference"] = {**sc["reference"], "target_deg": 40.0, "move_time_s": 1.5}
+    return {"name": "t", "controller": "absmc", "scenarios": [sc], "seed": 0,
+            "constraints": {"u_tv_max": 0.3, "angle_margin_deg": 0.1}}
+
+
+def test_gains_that_ran_safely_are_kept_unless_new_ones_are_safe_and_predicted_better():
+    """`keep_proven` on a real job: newly tuned gains replace the ones a logged run proved only
+    when judged safe and better on the calibrated (first) scenario; otherwise the proven gains
+    are deployed (safe), with the logged run and both predictions in the reason."""
+    spec = parse_job(tiny_job())
+    sim, exp = gainset_for(spec, PAPER_SIMULATION_GAINS), gainset_for(spec, PAPER_EXPERIMENT_GAINS)
+    rmse = {k: next(iter(g["metrics"].values()))["rmse_deg"] for k, g in (("sim", sim), ("exp", exp))}
+    assert rmse["sim"] != rmse["exp"] and exp["search"]["kept"] == "given gains, not searched"
+    better, worse = ("sim", "exp") if rmse["sim"] < rmse["exp"] else ("exp", "sim")
+    gs = {"sim": sim, "exp": exp}
+    gains = {"sim": PAPER_SIMULATION_GAINS, "exp": PAPER_EXPERIMENT_GAINS}
+    comparison = [{"run": "run-3.csv", "measured": {"rmse_deg": 0.01, "max_deg": 95.0}}]
+    previous = {"round": 0}
+
+    def keep(new: str, proven: str, safe: bool = True):
+        return keep_proven(gs[new], safe, "new ok", {}, gains[proven], spec, previous, comparison, lambda _m: None)
+
+    g, safe, why, _, kept = keep(better, worse)
+    assert kept is None and safe and g["gains"] == gs[better]["gains"] and "against" in why
+    g, safe, why, _, kept = keep(worse, better)
+    assert kept == 0 and safe and g["gains"] == gs[better]["gains"] and "run-3.csv" in why
+    g, safe, why, _, kept = keep(better, worse, safe=False)
+    assert kept == 0 and safe and g["gains"] == gs[worse]["gains"] and "not safe (new ok)" in why
+
+
+def test_measured_tracking_holds_the_valve_wear():
+    """A logged run's u_tv is the total variation of its logged command (the rig's own)."""
+    text = log_run("in-family", paper_gains(), reference=REFS[0][0], seed=1, substeps=4, duration_s=2.0)
+    run = parse_recording(text, "r.csv", 0.001)
+    sc = preset("rig-30m")
+    m = measured_tracking(run, sc.reference, sc.limits)
+    assert m["u_tv"] == pytest.approx(float(sum(abs(b - a) for a, b in zip(run.command_m3_per_s[:-1],
+                                                                           run.command_m3_per_s[1:], strict=True))))
+    assert m["u_tv"] > 0
 
 
 def test_replay_misfit_is_the_worst_angle_residual():
