@@ -28,6 +28,7 @@ CROSS_FIELD_RULES: tuple[tuple[str, str], ...] = (
     ("must be below in_place_high_deg", "limits: in_place_low_deg < in_place_high_deg"),
     ("must not be below coulomb_n", "friction: static_n >= coulomb_n"),
     ("must be a whole number of sample_time_s", "duration_s = N * sample_time_s"),
+    ("must stay > 0 over the run", "truth_factors' drift rates: 1 + rate * duration_s > 0"),
     ("must not exceed 200000 samples", "duration_s / sample_time_s <= 200000"),
     ("not a path into the scenario", "a calibration result's parameter names a number of its scenario"),
     ("no such field in the scenario", "a calibration result's parameter names a number of its scenario"),
