@@ -9,7 +9,8 @@ runs/*.csv, rounds/K/round.json), runs the round there and returns the round fol
 job's result (`round_result`): ``round``, ``safe``, ``reason``, ``record`` (round.json),
 ``gainset`` (gains.json, also when not safe), ``calibrated`` (calibrated.json), ``report``
 (report.md) and ``fit_png`` (fit.png, base64). A round that finds no safe gains succeeds with
-``safe: false``. Progress: ``phase`` (structure, calibration, tuning) and ``message`` (the
+``safe: false``. Progress: ``phase`` (structure, calibration, tuning, validation, comparing: with
+the gains a logged run proved) and ``message`` (the
 CLI's progress line); a stop request raises `tuner.service.JobStopped`.
 """
 
@@ -106,6 +107,8 @@ def run_round_job(spec: dict[str, Any], ctx: RoundContext) -> dict[str, Any]:
 
     def progress(message: str) -> None:
         phase = ("structure" if message.startswith("structure") or "choosing" in message
+                 else "validation" if ": validation" in message
+                 else "comparing" if "ran safely on the rig" in message
                  else "tuning" if "tuning" in message else "calibration")  # fmt: skip
         m = _SIMULATIONS.search(message)
         if m:
