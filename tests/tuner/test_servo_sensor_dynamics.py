@@ -2,17 +2,15 @@
 spool, pressure transducer lag, encoder latency) in the compiled rollout agree with the
 independent reference, keep exact gradients exact, are structure, and are refused when bad."""
 
-import json
 
 import numpy as np
 import pytest
 
 import tuner
-from models.errors import InvalidInput
 from models.scenario import Scenario, preset, scenario_from_document
 from tests.reference_model import simulate_reference
+from tests.tuner import reference_checks
 from tests.tuner.central_differences import check_gradients
-from tuner.cli import main
 from tuner.rollout import model_key
 
 GAINS = tuner.PAPER_EXPERIMENT_GAINS
@@ -25,27 +23,12 @@ FIELDS = {
 
 
 def with_fields(base: str, name: str) -> dict:
-    doc = preset(base).document()
-    for block, values in FIELDS[name].items():
-        doc[block] = {**doc[block], **values}
-    doc["name"] = f"{base}-{name}"
-    return doc
+    return reference_checks.with_fields(base, name, FIELDS[name])
 
 
 @pytest.mark.parametrize("name", list(FIELDS))
 def test_section_14_matches_reference(name, tmp_path, capsys):
-    doc = with_fields("rig-30m", name)
-    path = tmp_path / "scenario.json"
-    path.write_text(json.dumps(doc))
-    assert main(["simulate", "--scenario", str(path), "--json"]) == 0  # the user's command
-    ours = json.loads(capsys.readouterr().out)["metrics"]
-    ref = simulate_reference(doc, GAINS, substeps=8)["metrics"]  # converged
-    assert not ours["diverged"] and not ref["diverged"]
-    assert ours["rmse_deg"] == pytest.approx(ref["rmse_deg"], rel=5e-3)
-    assert abs(ours["max_deg"] - ref["max_deg"]) <= 0.002
-    # Each field really acts: rig-30m without it tracks measurably differently.
-    base = tuner.simulate("rig-30m", GAINS, substeps=8).metrics["rmse_deg"]
-    assert abs(ours["rmse_deg"] / base - 1) > 0.02
+    reference_checks.assert_cli_matches_reference(with_fields("rig-30m", name), GAINS, tmp_path, capsys)
 
 
 def test_section_14_trajectories_match_reference_sample_by_sample():
@@ -88,15 +71,7 @@ def test_fields_are_structure():
      ("sensors", "encoder_latency_samples", -1)],
 )
 def test_bad_values_are_refused_naming_the_field(block, field, value, tmp_path, capsys):
-    doc = preset("paper-30m").document()
-    doc[block] = {**doc[block], field: value}
-    with pytest.raises(InvalidInput, match=f"{block}.{field}"):
-        scenario_from_document(doc)
-    path = tmp_path / "bad.json"
-    path.write_text(json.dumps(doc))
-    assert main(["simulate", "--scenario", str(path)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and f"{block}.{field}" in err
+    reference_checks.assert_bad_field_refused(block, field, value, tmp_path, capsys)
 
 
 def test_section_14_gradients_match_central_differences():

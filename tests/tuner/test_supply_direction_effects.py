@@ -6,19 +6,17 @@ finds them on runs made with them."""
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 import numpy as np
 import pytest
 
 import tuner
-from models.errors import InvalidInput
 from models.scenario import Scenario, load_scenario, preset, scenario_from_document
 from tests.reference_model import simulate_reference
+from tests.tuner import reference_checks
 from tests.tuner.central_differences import check_gradients
 from tuner.calibrate import replay_recording, run_calibration
-from tuner.cli import main
 from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
 from tuner.recordings import format_recording, parse_recording
 from tuner.rollout import model_key
@@ -35,27 +33,12 @@ FIELDS: dict[str, dict[str, dict[str, float]]] = {
 
 
 def with_fields(base: str, name: str) -> dict[str, Any]:
-    doc = preset(base).document()
-    for block, values in FIELDS[name].items():
-        doc[block] = {**doc[block], **values}
-    doc["name"] = f"{base}-{name}"
-    return doc
+    return reference_checks.with_fields(base, name, FIELDS[name])
 
 
 @pytest.mark.parametrize("name", [n for n in FIELDS if n != "opening-only"])
 def test_effects_match_the_reference(name: str, tmp_path: Any, capsys: Any) -> None:
-    doc = with_fields("rig-30m", name)
-    path = tmp_path / "scenario.json"
-    path.write_text(json.dumps(doc))
-    assert main(["simulate", "--scenario", str(path), "--json"]) == 0  # the user's command
-    ours = json.loads(capsys.readouterr().out)["metrics"]
-    ref = simulate_reference(doc, GAINS, substeps=8)["metrics"]  # converged
-    assert not ours["diverged"] and not ref["diverged"]
-    assert ours["rmse_deg"] == pytest.approx(ref["rmse_deg"], rel=5e-3)
-    assert abs(ours["max_deg"] - ref["max_deg"]) <= 0.002
-    # Each effect really acts: rig-30m without it tracks measurably differently.
-    base = tuner.simulate("rig-30m", GAINS, substeps=8).metrics["rmse_deg"]
-    assert abs(ours["rmse_deg"] / base - 1) > 0.02
+    reference_checks.assert_cli_matches_reference(with_fields("rig-30m", name), GAINS, tmp_path, capsys)
 
 
 def test_effects_match_the_reference_sample_by_sample() -> None:
@@ -104,15 +87,7 @@ def test_fields_are_structure() -> None:
 )
 def test_bad_values_are_refused_naming_the_field(block: str, field: str, value: Any, tmp_path: Any,
                                                  capsys: Any) -> None:
-    doc = preset("paper-30m").document()
-    doc[block] = {**doc[block], field: value}
-    with pytest.raises(InvalidInput, match=f"{block}.{field}"):
-        scenario_from_document(doc)
-    path = tmp_path / "bad.json"
-    path.write_text(json.dumps(doc))
-    assert main(["simulate", "--scenario", str(path)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and f"{block}.{field}" in err
+    reference_checks.assert_bad_field_refused(block, field, value, tmp_path, capsys)
 
 
 def test_gradients_match_central_differences() -> None:
