@@ -72,7 +72,7 @@ def campaign_rows(rig: str, work: Path, rounds: int) -> list[dict[str, Any]]:
         rows.append({
             "rig": rig, "kind": RIGS[rig].kind, "round": k, "structure": camp.get("structure", {}).get("chosen"),
             "adequacy": camp.get("adequacy", {}).get("verdict"), "margin_deg": camp.get("margin_deg"),
-            "safe_predicted": res.safe, "reason": res.reason,
+            "safe_predicted": res.safe, "reason": res.reason, "kept_from_round": camp.get("kept_from_round"),
             "rmse_deg": on_rig and on_rig["rmse_deg"], "max_deg": on_rig and on_rig["max_deg"],
             "final_err_deg": on_rig and on_rig["final_err_deg"], "u_tv": on_rig and on_rig["u_tv"],
             "constraints_on_rig": on_rig and on_rig["constraints"], "ok_on_rig": ok,
@@ -110,7 +110,9 @@ def _line(r: dict[str, Any]) -> str:
     if r["rmse_deg"] is not None and not r["ok_on_rig"]:
         held += " (" + ", ".join(k for k, v in (r["constraints_on_rig"] or {}).items() if not v) + ")"
     target = RATIO_MAX.get(r["round"], RATIO_MAX[1])
-    return (f"| {r['rig']} | {r['kind']} | {r['round']} | {r['structure']} | {r['adequacy']} | {_f(r['rmse_deg'])} | "
+    kept = r.get("kept_from_round")
+    structure = r["structure"] if kept is None else f"{r['structure']} (kept round {kept}'s gains)"
+    return (f"| {r['rig']} | {r['kind']} | {r['round']} | {structure} | {r['adequacy']} | {_f(r['rmse_deg'])} | "
             f"{_f(r['max_deg'])} | {_f(r['u_tv'])} | {held} | {_f(r['ratio'], 3)} ({_f(r['optimum_rmse_deg'])}) | "
             f"<= {target:g}: {'pass' if r['accept_4'] else 'FAIL'} | {r['wall_s']} ({r['cpu_s']}) | "
             f"{r['load_1min'][0]}-{r['load_1min'][1]} | {'pass' if r['accept_5'] else 'FAIL'} |")
