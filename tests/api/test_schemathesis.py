@@ -6,6 +6,12 @@ stateful: links from POST /v1/jobs and POST /v1/calibrations to their status, re
 events and cancel) of every operation, in process through schemathesis' engine on the ASGI app.
 Any failure fails the test, not only 5xx.
 
+Two tests in two files, so that pytest-xdist runs them on two workers at once: the coverage
+phase (~3 min) is tests/api/test_schemathesis_coverage.py, the same in the default and the
+acceptance run; the examples, fuzzing and stateful phases are `test_examples_fuzzing_stateful`
+here, with 50 generated cases per operation and phase in the default run and 100 (the live
+run's --max-examples 100) in the acceptance run (`bash scripts/test -m acceptance`).
+
 The store is a real SQLite database seeded with tuning jobs and calibrations in every state
 (a real calibration run to success by a real worker); their ids are the `job_id` and
 `calibration_id` examples, so the examples and coverage phases hit existing ones too. The only
@@ -59,7 +65,8 @@ from tests.api.conftest import gainset_doc, make_settings
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
-MAX_EXAMPLES = 100  # per operation and phase, as the live run's --max-examples 100
+MAX_EXAMPLES = 100  # per operation and phase, as the live run's --max-examples 100 (`-m acceptance`)
+DEFAULT_EXAMPLES = 50  # the same in the default run (fuzzing: ~30 s instead of ~60 s)
 CAMPAIGN_EXAMPLES = 15  # the same for /v1/campaigns operations
 SEED = 20261216
 RECORDINGS = Path(__file__).resolve().parents[2] / "examples" / "recordings"
@@ -228,7 +235,15 @@ def _failures(event: events.ScenarioFinished, out: dict[str, str]) -> None:
                 out.setdefault(head, check.failure_info.code_sample[:1500])
 
 
-def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[Any]]]) -> None:
+PHASES = ("examples", "coverage", "fuzzing", "stateful")
+
+
+def run_phases(
+    seeded: tuple[JobStore, dict[str, list[Any]]], phases: tuple[str, ...], max_examples: int
+) -> None:
+    """Every check over `phases` of every operation (the others off), `max_examples` per operation
+    and phase (the /v1/campaigns operations: at most `CAMPAIGN_EXAMPLES`); fails on any failure
+    or error, or when an operation, a phase or a document media type was never reached."""
     store, ids = seeded
     app = create_app(make_settings(sse_poll_s=0.01, sse_max_s=0.05), store=store)
     _with_id_examples(app.openapi(), ids)
@@ -243,19 +258,18 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[Any]]]) 
             "continue-on-failure": True,  # every failure in one run, each operation to its end
             "checks": {name: {"enabled": True} for name in CHECKS.get_all_names()
                        if name != "max_response_time"},  # fmt: skip
-            "phases": {name: {"enabled": True}
-                       for name in ("examples", "coverage", "fuzzing", "stateful")}  # fmt: skip
+            "phases": {name: {"enabled": name in phases} for name in PHASES}
             | {
                 # Schemathesis' error feedback (a generation heuristic, not a check or a phase:
                 # it rewrites the schema from the 422s it reads) takes the `body.` prefix of our
                 # problem fields for a property named `body`, then sends `{"body": {}, ...}` as
                 # schema-valid data: a false positive_data_acceptance failure
-                "fuzzing": {"enabled": True, "error-feedback": {"enabled": False}},
+                "fuzzing": {"enabled": "fuzzing" in phases, "error-feedback": {"enabled": False}},
             },
-            "generation": {"max-examples": MAX_EXAMPLES, "mode": "all"},
+            "generation": {"max-examples": max_examples, "mode": "all"},
             # the campaign routes: fewer examples (their bodies are small; the run keeps its time)
             "operations": [{"include-path-regex": "^/v1/campaigns",
-                            "generation": {"max-examples": CAMPAIGN_EXAMPLES}}],  # fmt: skip
+                            "generation": {"max-examples": min(CAMPAIGN_EXAMPLES, max_examples)}}],  # fmt: skip
         }
     )
     schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
@@ -320,13 +334,28 @@ def test_every_check_every_phase(seeded: tuple[JobStore, dict[str, list[Any]]]) 
         f"{head}\n{sample}" for head, sample in sorted(failures.items())
     )
     operations = {f"{m.upper()} {p}" for p, item in app.openapi()["paths"].items() for m in item}
-    for phase in ("coverage", "fuzzing"):
+    for phase in {"coverage", "fuzzing"} & set(phases):
         missing = operations - tested.get(phase, set())
         assert not missing, (phase, missing)
-    assert "stateful" in tested, tested
+    assert set(phases) <= set(tested), (phases, sorted(tested))
+    if "coverage" not in phases:
+        return
     # every media type of every document body reached the server in the coverage phase
     for path, item in app.openapi()["paths"].items():
         for method, operation in item.items():
             label = f"{method.upper()} {path}"
             for media in operation.get("requestBody", {}).get("content", {}):
                 assert repeats.sent[(label, media)] > 0, (label, media, summary)
+
+
+@pytest.mark.parametrize(
+    "max_examples", [pytest.param(MAX_EXAMPLES, marks=pytest.mark.acceptance), DEFAULT_EXAMPLES]
+)
+def test_examples_fuzzing_stateful(
+    seeded: tuple[JobStore, dict[str, list[Any]]], max_examples: int
+) -> None:
+    """The examples, fuzzing and stateful phases (the coverage phase, its own ~3 min, is
+    tests/api/test_schemathesis_coverage.py: another file, so another xdist worker runs it at the
+    same time). Default run: `DEFAULT_EXAMPLES` (50) generated cases per operation and phase;
+    `-m acceptance`: `MAX_EXAMPLES` (100), as the live run's --max-examples 100."""
+    run_phases(seeded, ("examples", "fuzzing", "stateful"), max_examples)

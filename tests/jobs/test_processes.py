@@ -206,14 +206,19 @@ def test_every_job_runs_exactly_once(
 
 @pytest.mark.slow
 @pytest.mark.timeout(180)
+@pytest.mark.parametrize(
+    "kills_wanted", [pytest.param(20, marks=pytest.mark.acceptance), 8], ids=lambda n: f"{n}-kills"
+)
 def test_sigkilled_workers_lose_no_job(
-    db_url: str, store: SqlJobStore, worker_procs: WorkerProcs, rec: Path
+    db_url: str, store: SqlJobStore, worker_procs: WorkerProcs, rec: Path, kills_wanted: int
 ) -> None:
-    """20 times in a row, SIGKILL a worker process in the middle of an Optuna job: every job
-    still ends with exactly one result, and its study keeps the trials of the killed attempts."""
+    """`kills_wanted` times in a row, SIGKILL a worker process in the middle of an Optuna job:
+    every job still ends with exactly one result, and its study keeps the trials of the killed
+    attempts. Default run: 8 kills over the 6 jobs (each kill costs a worker start and a lease
+    expiry: ~2.5 s); `-m acceptance`: 20 kills, the full-size check."""
     import optuna
 
-    kills_wanted, n_jobs, trials = 20, 6, 16
+    n_jobs, trials = 6, 16
     prepare_optuna_storage(db_url)
     spec = {"trials": trials, "sleep": 0.08, "record_dir": str(rec)}
     ids = [store.submit(spec, max_attempts=100)[0].id for _ in range(n_jobs)]
