@@ -64,9 +64,10 @@ def test_wall_budget_is_enforced():
     s = doc["search"]
     assert s["simulations"] < 10_000_000  # the wall, not the simulation budget, ended it
     # At most a few batches past the limit, measured in this run's own batch time (on a
-    # loaded machine a batch takes longer; the budget is checked between batches).
+    # loaded machine a batch takes longer; the budget is checked between batches), plus the fine
+    # pick after it (a few batches at 4x the substeps: ~4 s seen on a 2-core machine at load 5).
     per_batch = s["wall_s"] / max(1.0, s["simulations"] / spec.strategy.batch_size)
-    assert s["wall_s"] < 3 + max(2.0, 6 * per_batch), s  # the fine pick after it costs a few batches
+    assert s["wall_s"] < 3 + max(4.0, 10 * per_batch), s
 
 
 @pytest.mark.parametrize(
