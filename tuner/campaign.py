@@ -185,7 +185,8 @@ SUPPLY_DIRECTION_PARAMETERS: dict[str, dict[str, Any]] = {
 
 def common_parameters(base: Scenario) -> dict[str, dict[str, Any]]:
     """What every candidate structure fits: the truth factors the runs can see, friction, the dead
-    band, the time-varying loads' amplitudes, the control delay and the encoder latency."""
+    band, the time-varying loads' amplitudes, the supply and direction effects
+    (`SUPPLY_DIRECTION_PARAMETERS`), the control delay and the encoder latency."""
     out: dict[str, dict[str, Any]] = {
         "truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0, "log": True},
         "truth_factors.viscous_damping": {"low": 0.3, "high": 3.0, "log": True},
@@ -428,7 +429,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
                          on_phase=lambda phase: say(f"round {n}: {phase} (the best gains at converged substeps)"))
     if should_stop is not None and should_stop():
         raise Stopped("the round was stopped while tuning")
-    safe, reason, predicted = judge_prediction(gainset, job_scenarios(spec), spec.constraints)
+    scenarios = job_scenarios(spec)
+    safe, reason, predicted = judge_prediction(gainset, scenarios, spec.constraints)
     misfit = replay_misfit_deg(cal)
     if safe and misfit is not None and misfit > max(MARGIN_DEG.values()):
         safe, reason = False, (f"the calibrated model's replays miss the runs by {misfit:.3g} deg RMS (angle), more than "
@@ -436,8 +438,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
                                "cannot vouch for the limit on this rig (the tuned gains are in gains.json, not deployed)")
     kept = None
     if proven is not None and previous is not None:
-        gainset, safe, reason, predicted, kept = keep_proven(gainset, safe, reason, predicted, proven, spec, previous,
-                                                             comparison, say)
+        gainset, safe, reason, predicted, kept = keep_proven(gainset, safe, reason, predicted, proven, spec, scenarios,
+                                                             previous, comparison, say)
     gainset["campaign"] = {
         "round": n, "kept_from_round": kept, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
         "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
@@ -452,17 +454,20 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
 
 
 def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dict[str, Any],
-                proven: Mapping[str, float], spec: JobSpec, previous: Mapping[str, Any],
-                comparison: list[dict[str, Any]], say: ProgressFn) -> tuple[dict[str, Any], bool, str, dict[str, Any],
-                                                                           int | None]:
+                proven: Mapping[str, float], spec: JobSpec, scenarios: Mapping[str, Scenario],
+                previous: Mapping[str, Any], comparison: list[dict[str, Any]],
+                say: ProgressFn) -> tuple[dict[str, Any], bool, str, dict[str, Any], int | None]:
     """The newly tuned gains, or the last round's if they are not beaten: gains whose logged runs
     kept every hard constraint on the rig with the round's margin (`proven`) are evidence no model
     is; the new gains replace them only when judged safe and predicted to track better on the
     calibrated scenario (the model's best guess of the rig; the corners and draws are for
-    safety, not for ranking). Returns (gain set, safe, why, predicted, round kept or None)."""
+    safety, not for ranking). `scenarios`: the job's (`job_scenarios`). Returns (gain set, safe,
+    why, predicted, round kept or None)."""
+    from tuner.tune import gainset_for
+
     say(f"round {previous['round'] + 1}: the gains of round {previous['round']} ran safely on the rig; comparing")
-    old = gainset_for_job(spec, proven)
-    o_safe, o_reason, o_pred = judge_prediction(old, job_scenarios(spec), spec.constraints)
+    old = gainset_for(spec, proven)
+    o_safe, o_reason, o_pred = judge_prediction(old, scenarios, spec.constraints)
 
     def nominal(g: Mapping[str, Any]) -> float:
         m = next(iter((g.get("metrics") or {}).values()), None) or {}
@@ -481,12 +486,6 @@ def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dic
     if not o_safe:
         why += f"; the model alone would not vouch for them ({o_reason})"
     return old, True, why, o_pred, int(previous["round"])
-
-
-def gainset_for_job(spec: JobSpec, gains: Mapping[str, float]) -> dict[str, Any]:
-    from tuner.tune import gainset_for
-
-    return gainset_for(spec, gains)
 
 
 def replay_misfit_deg(cal: Mapping[str, Any]) -> float | None:

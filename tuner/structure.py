@@ -114,9 +114,8 @@ def choose_structure(
     # Each candidate searches the integers on its first fold (a more flexible spool absorbs a
     # sample of delay: the integers belong to the structure) and holds them on its other folds.
     held = held or {}
-    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, dict(held[cand.name]) or None, fits=fits)
-             if held.get(cand.name) else _fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, fits=fits)
-             for cand in cands]
+    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, dict(held.get(cand.name) or {}) or None,
+                   fits=fits) for cand in cands]
     lead = min(score for score, _ in first)
     entries: list[dict[str, Any]] = []
     for cand, (score, fixed) in zip(cands, first, strict=True):

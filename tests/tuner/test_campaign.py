@@ -15,6 +15,7 @@ from tuner.campaign import (
     FINAL_EVALUATIONS,
     common_parameters,
     final_spec,
+    job_scenarios,
     judge_prediction,
     keep_proven,
     measured_tracking,
@@ -262,7 +263,8 @@ def test_gains_that_ran_safely_are_kept_unless_new_ones_are_safe_and_predicted_b
     previous = {"round": 0}
 
     def keep(new: str, proven: str, safe: bool = True):
-        return keep_proven(gs[new], safe, "new ok", {}, gains[proven], spec, previous, comparison, lambda _m: None)
+        return keep_proven(gs[new], safe, "new ok", {}, gains[proven], spec, job_scenarios(spec), previous,
+                           comparison, lambda _m: None)
 
     g, safe, why, _, kept = keep(better, worse)
     assert kept is None and safe and g["gains"] == gs[better]["gains"] and "against" in why
