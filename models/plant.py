@@ -37,6 +37,8 @@ SPOOL_FIELDS = ("fn", "zeta")
 FLOW_FIELDS = ("fo", "fc")
 SAG_FIELDS = ("ks",)
 DRIFT_FIELDS = ("rb", "rc")
+# Linkage play (docs/model.md): the gap [deg of cover angle] and the load that crosses it [N].
+PLAY_FIELDS = ("gap", "Fp")
 # Floor of the normalised pressure drop under the square root: keeps its derivative finite.
 SQRT_FLOOR = 1e-12
 
@@ -55,6 +57,7 @@ class PlantStructure:
     flow_factors: bool = False  # direction-dependent flow gain (either flow factor given)
     supply_sag: bool = False  # the supply sags with the flow (supply_sag_fraction given)
     drift: bool = False  # damping and leakage drift over the run (either rate given)
+    linkage_play: bool = False  # play between piston and cover (linkage_play_deg given)
 
     @classmethod
     def of(cls, sc: Scenario) -> PlantStructure:
@@ -63,13 +66,15 @@ class PlantStructure:
             load_kinds(sc.load), second or sc.valve.time_constant_s > 0, sc.valve.pressure_flow_nonlinearity,
             sc.friction.active, sc.valve.deadband_fraction > 0, sc.control_delay_samples, second,
             sc.valve.flow_factors, sc.valve.supply_sag_fraction is not None, sc.truth_factors.drifts,
+            sc.kinematics.play,
         )
 
     @property
     def rig_fields(self) -> tuple[str, ...]:
         """The names of the rig-effect parameters after the loads, in vector order."""
         return (FRICTION_FIELDS * self.friction + DEADBAND_FIELDS * self.deadband + SPOOL_FIELDS * self.second_order
-                + FLOW_FIELDS * self.flow_factors + SAG_FIELDS * self.supply_sag + DRIFT_FIELDS * self.drift)
+                + FLOW_FIELDS * self.flow_factors + SAG_FIELDS * self.supply_sag + DRIFT_FIELDS * self.drift
+                + PLAY_FIELDS * self.linkage_play)
 
     @property
     def n_parameters(self) -> int:
@@ -85,7 +90,8 @@ class PlantStructure:
 
 def plant_parameters(sc: Scenario) -> list[float]:
     """`PLANT_FIELDS` values, the load parameters, then `FRICTION_FIELDS` (friction on),
-    `DEADBAND_FIELDS` (dead band on) and `SPOOL_FIELDS` (second-order spool)."""
+    `DEADBAND_FIELDS` (dead band on), `SPOOL_FIELDS` (second-order spool), then the supply and
+    direction effects and the linkage play (`PlantStructure.rig_fields`)."""
     n, f = sc.nominal, sc.truth_factors
     values = {
         "Ap": n.piston_area_m2,
@@ -116,6 +122,8 @@ def plant_parameters(sc: Scenario) -> list[float]:
         out += [float(v.supply_sag_fraction or 0.0)]
     if st.drift:
         out += [tf.viscous_damping_rate_per_s or 0.0, tf.leakage_rate_per_s or 0.0]
+    if st.linkage_play:
+        out += [float(sc.kinematics.linkage_play_deg or 0.0), sc.kinematics.linkage_play_smoothing_force_n]
     return [float(v) for v in out]
 
 
@@ -127,7 +135,8 @@ def unpack(p: Sequence[Any]) -> tuple[dict[str, Any], Sequence[Any]]:
 
 def rig_values(st: PlantStructure, p: Sequence[Any]) -> dict[str, Any]:
     """The rig-effect parameters present in a plant parameter vector, by `FRICTION_FIELDS` /
-    `DEADBAND_FIELDS` / `SPOOL_FIELDS` / `FLOW_FIELDS` / `SAG_FIELDS` / `DRIFT_FIELDS` name."""
+    `DEADBAND_FIELDS` / `SPOOL_FIELDS` / `FLOW_FIELDS` / `SAG_FIELDS` / `DRIFT_FIELDS` /
+    `PLAY_FIELDS` name."""
     names = st.rig_fields
     tail = list(p[st.n_parameters - len(names) : st.n_parameters])
     return dict(zip(names, tail, strict=True))
@@ -173,6 +182,18 @@ def load_at(st: PlantStructure, p: Sequence[Any], t: Any, xp: Any, vp: Any, part
     """`F_L` [N] at time t for piston position/velocity (or only its time/state part)."""
     P, pl = unpack(p)
     return load_force(st.load_kinds, pl, t, xp / P["r"], vp / P["r"], P["r"], part)
+
+
+def cover_position(st: PlantStructure, p: Sequence[Any], xp: Any, vp: Any, f_time: Any) -> Any:
+    """The cover's position [m at the piston] for the piston at `xp` [m], `vp` [m/s], `f_time` [N]
+    the time-only part of `F_L` now: `xp` itself, or with linkage play (docs/model.md)
+    `xp - (r g/2) tanh(F_L/Fp)`, the load holding the cover on one side of the gap."""
+    if not st.linkage_play:
+        return xp
+    P, _ = unpack(p)
+    rig = rig_values(st, p)
+    f_load = f_time + load_at(st, p, 0, xp, vp, part="state")
+    return xp - ((P["r"] * ca.pi / 360) * rig["gap"]) * ca.tanh(f_load / rig["Fp"])
 
 
 def initial_state(st: PlantStructure, p: Sequence[Any]) -> list[Any]:

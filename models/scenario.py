@@ -164,7 +164,22 @@ class Friction(StrictModel):
 
 
 class Kinematics(StrictModel):
+    """The lever from the piston to the cover (spec section 3), and play in the linkage between
+    them (docs/model.md, "Linkage play"; absent: off): a gap of `linkage_play_deg` [deg of cover
+    angle], across which the load holds the cover on one side. Quasi-static (the cover is
+    massless in the gap): the cover sits at `xc = xp - (r g/2) tanh(F_L/Fp)` [m at the piston],
+    `g` the gap [rad], `F_L` the load force [N] at the piston's angle and rate, `Fp` =
+    `linkage_play_smoothing_force_n` the load over which it crosses the gap. The encoder and
+    the metrics read the cover; the loads act on the piston."""
+
     lever_arm_m: PositiveFloat = 0.3
+    linkage_play_deg: Annotated[float, Field(ge=0, le=5), NO_BOOL] | None = None
+    linkage_play_smoothing_force_n: Annotated[float, Field(gt=0, le=1e6), NO_BOOL] = 100.0
+
+    @property
+    def play(self) -> bool:
+        """Play in the linkage (`linkage_play_deg` given)."""
+        return self.linkage_play_deg is not None
 
 
 class GravityLoad(StrictModel):
@@ -252,6 +267,7 @@ _SENSOR_DEFAULTS: dict[str, Any] = {"pressure_lag_s": 0.0, "encoder_latency_samp
 _SUPPLY_DEFAULTS: dict[str, Any] = {"opening_flow_factor": None, "closing_flow_factor": None,
                                     "supply_sag_fraction": None}
 _DRIFT_DEFAULTS: dict[str, Any] = {"viscous_damping_rate_per_s": None, "leakage_rate_per_s": None}
+_PLAY_DEFAULTS: dict[str, Any] = {"linkage_play_deg": None, "linkage_play_smoothing_force_n": 100.0}
 
 
 class Scenario(StrictModel):
@@ -305,7 +321,7 @@ class Scenario(StrictModel):
             for k in _RIG_DEFAULTS:
                 del doc["valve"][k]
         for block, defaults in (("valve", _SPOOL_DEFAULTS), ("sensors", _SENSOR_DEFAULTS), ("valve", _SUPPLY_DEFAULTS),
-                                ("truth_factors", _DRIFT_DEFAULTS)):
+                                ("truth_factors", _DRIFT_DEFAULTS), ("kinematics", _PLAY_DEFAULTS)):
             for k, v in defaults.items():
                 if doc[block][k] == v:
                     del doc[block][k]

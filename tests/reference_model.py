@@ -357,7 +357,8 @@ def _modelled_effects(scenario: dict[str, Any], unmodelled: dict[str, Any]) -> d
     """``unmodelled`` plus the supply and direction effects the product models as scenario fields
     (docs/model.md): ``valve.opening_flow_factor`` / ``closing_flow_factor`` (a missing one is 1),
     ``valve.supply_sag_fraction`` (the static sag, time constant 0) and
-    ``truth_factors.viscous_damping_rate_per_s`` / ``leakage_rate_per_s`` (linear drift), written
+    ``truth_factors.viscous_damping_rate_per_s`` / ``leakage_rate_per_s`` (linear drift) and
+    ``kinematics.linkage_play_deg`` / ``linkage_play_smoothing_force_n`` (linkage play), written
     as the same effects of ``UNMODELLED_KEYS``; an effect given both ways is refused."""
     valve, tf = scenario.get("valve", {}), scenario.get("truth_factors", {})
     fields: dict[str, Any] = {}
@@ -370,6 +371,10 @@ def _modelled_effects(scenario: dict[str, Any], unmodelled: dict[str, Any]) -> d
     rb, rc = tf.get("viscous_damping_rate_per_s"), tf.get("leakage_rate_per_s")
     if rb is not None or rc is not None:
         fields["viscosity_drift"] = {"damping_rate_per_s": float(rb or 0.0), "leakage_rate_per_s": float(rc or 0.0)}
+    kin = scenario.get("kinematics", {})
+    if kin.get("linkage_play_deg") is not None:
+        fields["linkage_play"] = {"gap_deg": float(kin["linkage_play_deg"]),
+                                  "smoothing_force_n": float(kin.get("linkage_play_smoothing_force_n", 100.0))}
     both = sorted(set(fields) & {k for k, v in unmodelled.items() if v})
     if both:
         raise ValueError(f"unmodelled.{both[0]}: also given by the scenario's fields")

@@ -70,6 +70,7 @@ OPTIONAL_STARTS: dict[str, float | None] = {
     "valve.supply_sag_fraction": 0.0,
     "truth_factors.viscous_damping_rate_per_s": 0.0,
     "truth_factors.leakage_rate_per_s": 0.0,
+    "kinematics.linkage_play_deg": 0.0,
 }
 CORRELATION_WARNING = 0.95
 Z95 = 1.959963984540054

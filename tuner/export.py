@@ -49,8 +49,10 @@ from models.errors import InvalidInput, TunerError
 from models.metrics import metrics_from_summary, summary_finish, summary_start, summary_update
 from models.plant import (
     PlantStructure,
+    cover_position,
     delay_shift,
     initial_state,
+    load_at,
     plant_parameters,
     rk4_interval,
     valve_input,
@@ -678,7 +680,8 @@ class _Step:
 
 def _plant_functions(sc: Scenario, substeps: int) -> tuple[ca.Function, ca.Function, list[float]]:
     """The plant half of `tuner.steps.build_step` for the closed loop with an outside controller:
-    `read(X, S, noise, p) -> ((x1m [m], x3m [MPa], phi [deg], xp [m]), S_next)` (the sensors,
+    `read(X, S, noise, p, f_now) -> ((x1m [m], x3m [MPa], phi [deg], xp [m]), S_next)` (the sensors
+    on the cover, `f_now` [N] the time-only load now,
     `S` their state: lagged pressure, latency register) and `advance(X, u, f_stage, p, t) -> X_next`
     (valve, delay, RK4), `X` = plant state + delay register; and `X0, S0` flattened."""
     st = PlantStructure.of(sc)
@@ -694,9 +697,11 @@ def _plant_functions(sc: Scenario, substeps: int) -> tuple[ca.Function, ca.Funct
     r = sc.kinematics.lever_arm_m
     S = ca.SX.sym("S", ss.n_states)
     noise = ca.SX.sym("noise")
-    x1m, _, x3m, s_next = measure(ss, sens, r, ts, plant_x[0], plant_x[1], plant_x[2], noise, 0, 0, ca.vertsplit(S))
-    read = ca.Function("read", [X, S, noise, p], [ca.vertcat(x1m, x3m, plant_x[0] / r * (180 / ca.pi), plant_x[0]),
-                                                   ca.vertcat(*s_next)])
+    f_now = ca.SX.sym("f_now")  # the time-only load now [N]: the cover's side of a linkage's play
+    xc = cover_position(st, plant_p, plant_x[0], plant_x[1], f_now)
+    x1m, _, x3m, s_next = measure(ss, sens, r, ts, xc, plant_x[1], plant_x[2], noise, 0, 0, ca.vertsplit(S))
+    read = ca.Function("read", [X, S, noise, p, f_now], [ca.vertcat(x1m, x3m, xc / r * (180 / ca.pi), plant_x[0]),
+                                                          ca.vertcat(*s_next)])
     u = ca.SX.sym("u")
     f_stage = ca.SX.sym("f", 2 * substeps + 1)
     t = ca.SX.sym("t")
@@ -705,7 +710,8 @@ def _plant_functions(sc: Scenario, substeps: int) -> tuple[ca.Function, ca.Funct
     advance = ca.Function("advance", [X, u, f_stage, p, t], [ca.vertcat(*x_next, *register_next)])
     p_num = plant_parameters(sc)
     x0 = initial_state(st, p_num)
-    s0 = initial_sensor_state(ss, sens, r, x0[0], x0[2])
+    xc0 = cover_position(st, p_num, x0[0], x0[1], load_at(st, p_num, 0, 0, 0, part="time"))
+    s0 = initial_sensor_state(ss, sens, r, xc0, x0[2])
     start = [float(v) for v in ca.vertsplit(ca.DM(ca.vertcat(*x0, *[0] * st.delay_samples, *s0)))]
     return read, advance, start
 
@@ -742,7 +748,7 @@ def closed_loop(directory: str | Path, scenario: Any = None, substeps: int | Non
         acc = ca.DM(summary_start())
         to_deg = 180 / np.pi / r
         for k in range(sc.n_samples + 1):
-            y, s_next = read(X, S, cols[5, k], p)
+            y, s_next = read(X, S, cols[5, k], p, cols[6, k])
             x1m, x3m, phi, xp = np.array(y).ravel()
             S = np.array(s_next).ravel()
             u = step(gains, config, k, x1m / r * (180 / np.pi), x3m)

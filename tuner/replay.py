@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 
 from models.plant import (
     PlantStructure,
+    cover_position,
     initial_state,
     load_at,
     plant_parameters,
@@ -96,7 +97,8 @@ def _step(key: ReplayKey, x: ca.SX, col: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX]
     if key.pressure_lag:
         pl_mpa = pressure_lag(xs[npx], pl_mpa, p[key.plant.n_parameters], ts)
         x_next = [*x_next, pl_mpa]
-    y = ca.vertcat(xs[0] / P["r"] * (180 / ca.pi), pl_mpa)
+    xc = cover_position(key.plant, plant_p, xs[0], xs[1], f_stage[0])  # the encoder reads the cover
+    y = ca.vertcat(xc / P["r"] * (180 / ca.pi), pl_mpa)
     return ca.vertcat(*x_next), y
 
 

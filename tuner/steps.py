@@ -30,6 +30,7 @@ from models.controllers import CONTROLLERS, ControllerLaw, Measurement, Referenc
 from models.plant import (
     PLANT_FIELDS,
     PlantStructure,
+    cover_position,
     delay_shift,
     initial_state,
     load_at,
@@ -109,15 +110,18 @@ def build_step(key: ModelKey) -> Step:
     plant_x, cstate, x1m_prev, v_prev = xs[:npx], xs[npx : npx + nc], xs[npx + nc], xs[npx + nc + 1]
     register = xs[npx + nc + 2 : npx + nc + 2 + nd]  # the delayed spool inputs, oldest first
     sensor_x = xs[npx + nc + 2 + nd :]
+    # The encoder and the metrics read the cover (the piston's position unless the linkage has
+    # play); f_stage[0] is the time-only load at t.
+    xc = cover_position(key.plant, plant_p, plant_x[0], plant_x[1], f_stage[0])
     x1m, x2m, x3m, sensor_next = measure(
-        key.sensors, sens, P["r"], ts, plant_x[0], plant_x[1], plant_x[2], noise, x1m_prev, v_prev, sensor_x
+        key.sensors, sens, P["r"], ts, xc, plant_x[1], plant_x[2], noise, x1m_prev, v_prev, sensor_x
     )
     u, c_next, diag = law.step(gains, th, Measurement(x1m, x2m, x3m), Reference(x1d, d1, d2, d3), cstate, ts)
     i_cmd = valve_input(key.plant, plant_p, u)  # clipped to [-1, 1], then the dead band
     i_drive, register_next = delay_shift(register, i_cmd)
     x_next = rk4_interval(key.plant, plant_p, plant_x, i_drive, ts, key.substeps, f_stage, t)
     X_next = ca.vertcat(*x_next, *c_next, x1m, x2m, *register_next, *sensor_next)
-    phi_deg = plant_x[0] / P["r"] * (180 / ca.pi)
+    phi_deg = xc / P["r"] * (180 / ca.pi)
     y = ca.vertcat(phi_deg, u, x1m, x2m, x3m, *plant_x[:4], *(diag[n] for n in law.diagnostics))
     both = ca.cse(ca.vertcat(X_next, y))  # merge repeated parameter-only subexpressions
     X_next, y = both[:nx], both[nx:]
@@ -125,8 +129,9 @@ def build_step(key: ModelKey) -> Step:
 
     noise0 = ca.SX.sym("noise0")
     x0 = initial_state(key.plant, plant_p)
-    s0 = initial_sensor_state(key.sensors, sens, P["r"], x0[0], x0[2])
-    x1m0, _, x3m0, _ = measure(key.sensors, sens, P["r"], ts, x0[0], x0[1], x0[2], noise0, 0, 0, s0)
+    xc0 = cover_position(key.plant, plant_p, x0[0], x0[1], load_at(key.plant, plant_p, 0, 0, 0, part="time"))
+    s0 = initial_sensor_state(key.sensors, sens, P["r"], xc0, x0[2])
+    x1m0, _, x3m0, _ = measure(key.sensors, sens, P["r"], ts, xc0, x0[1], x0[2], noise0, 0, 0, s0)
     # The measured velocity at k = 0 is 0 (v_raw_0 = 0, v_-1 = 0), or the true one (0) unfiltered.
     c0 = law.init(gains, th, Measurement(x1m0, 0, x3m0))
     # The delay's first commands are 0; the sensor state is the one before sample 0 (the step
