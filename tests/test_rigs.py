@@ -170,8 +170,8 @@ def test_the_set_of_rigs() -> None:
 
 def beyond_the_product(unmodelled: dict) -> set[str]:
     """The unmodelled effects the product's scenario fields cannot express (docs/model.md models a
-    direction-dependent flow gain, a quasi-static sag and linear drift)."""
-    out = {k for k in unmodelled if k in ("friction_asymmetry", "linkage_play")}
+    direction-dependent flow gain, a quasi-static sag, linear drift and quasi-static linkage play)."""
+    out = {k for k in unmodelled if k in ("friction_asymmetry",)}
     if unmodelled.get("supply_sag", {}).get("time_constant_s", 0.0) > 0:
         out.add("supply_sag with a time constant")
     if unmodelled.get("viscosity_drift", {}).get("form") == "exp":
