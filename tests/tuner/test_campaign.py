@@ -15,6 +15,7 @@ from tuner.campaign import (
     FINAL_EVALUATIONS,
     common_parameters,
     final_spec,
+    integer_evidence,
     job_scenarios,
     judge_prediction,
     keep_proven,
@@ -147,6 +148,102 @@ def test_judge_prediction_uses_each_scenarios_limits():
     assert not ok and "above 95.000" in why and "u_tv 0.1 above 0.05" in why
     ok, why, _ = judge_prediction({**gs, "certificate": {"admissible": False}}, {"a": sc, "validation:b": sc}, c)
     assert not ok and "certificate" in why
+
+
+def _searched(verdict: str, delay: int, latency: int, cost: float, delays: dict, latencies: dict,
+              **extra: dict) -> dict:
+    """A calibration that searched the integers: `searched` costs per delay and per latency, and
+    the fit's own (whole-run) cost."""
+    cal = _calibration(verdict)
+    cal["parameters"] |= {
+        "control_delay_samples": {"estimate": delay, "ci95": [delay, delay], "bounds": [0, 3],
+                                  "searched": {str(k): v for k, v in delays.items()}, **extra},
+        "sensors.encoder_latency_samples": {"estimate": latency, "ci95": [latency, latency], "bounds": [0, 2],
+                                            "searched": {str(k): v for k, v in latencies.items()}}}
+    return cal | {"statistics": {"cost": cost}}
+
+
+def test_the_delay_and_latency_corners_follow_the_search_of_the_integers():
+    """Not adequate: one more sample of delay (latency) is tuned on unless the search of the
+    integers found 10x the fit's cost there (or, per pair, 10x the chosen pair's screen); without
+    evidence, or past the searched range, it stays."""
+    sc = preset("rig-30m")
+    d, n = sc.control_delay_samples, sc.sensors.encoder_latency_samples
+    assert d + 1 <= 3 and n + 1 <= 2
+    lat = {k: 1e5 for k in range(3)}
+
+    def names(cal, integers=None):
+        return [c.name.removeprefix("rig-30m-") for c in model_error_corners(sc, cal, integers)]
+
+    def corner(cal, name, integers=None):
+        return next(c for c in model_error_corners(sc, cal, integers) if c.name == f"rig-30m-{name}")
+
+    ruled_out = _searched("inadequate", d, n, 4e6, {0: 3e5, 1: 3e5, 2: 3e5, 3: 3e5} | {d + 1: 4e7}, lat)
+    assert names(ruled_out) == ["slow-spool", "sensors-late"]
+    assert corner(ruled_out, "sensors-late").sensors.encoder_latency_samples == n + 1  # latency not ruled out
+    assert names(_searched("marginal", d, n, 4e6, {d: 3e5, d + 1: 4e7}, lat)) == ["slow-spool", "sensors-late"]
+    # Within 10x of the fit's cost (a screen on the runs' first 0.5 s, 10x the chosen delay's screen, too):
+    # not ruled out.
+    assert "delay+1" in names(_searched("inadequate", d, n, 4e6, {d: 3e5, d + 1: 3.9e7}, lat))
+    # Without evidence the corner stays: no calibration, no searched costs, no cost at one more sample.
+    assert "delay+1" in names(None) and "delay+1" in names(_calibration("inadequate"))
+    assert "delay+1" in names(_searched("inadequate", d, n, 4e6, {d: 3e5}, lat))
+    no_cost = _searched("inadequate", d, n, 4e6, {d: 3e5, d + 1: 4e7}, lat)
+    del no_cost["statistics"]
+    assert "delay+1" in names(no_cost)
+    # One more sample outside the searched range: no evidence.
+    at_top = _searched("inadequate", 3, n, 4e6, {0: 4e7, 1: 4e7, 2: 4e7, 3: 3e5}, lat)
+    assert "delay+1" in names(at_top)
+    # The latency by the same rule: sensors-late keeps the fitted latency, its pressure lag slowed.
+    late = corner(_searched("inadequate", d, n, 4e6, {d: 3e5}, lat | {n + 1: 5e7}), "sensors-late")
+    assert late.sensors.encoder_latency_samples == n
+    assert late.sensors.pressure_lag_s == pytest.approx(2 * sc.sensors.pressure_lag_s + 0.0005)
+    # An adequate model has no delay corner at all.
+    assert names(_searched("adequate", d, n, 4e6, {d: 3e5}, lat)) == ["interval-ends"]
+    # Per-pair screens where recorded decide on their own footing: the chosen pair's screen against
+    # the pair with one more sample.
+    pairs = {f"{d},{n}": 1e4, f"{d + 1},{n}": 1e5}
+    assert names(_searched("inadequate", d, n, 4e6, {d: 3e5}, lat, screened=pairs)) == ["slow-spool", "sensors-late"]
+    close = {f"{d},{n}": 1e4, f"{d + 1},{n}": 9e4}
+    assert "delay+1" in names(_searched("inadequate", d, n, 4e6, {d: 3e5, d + 1: 4e7}, lat, screened=close))
+    # In a round the final fit holds the integers (nothing searched): the evidence comes from the
+    # structure report's `integers` (the chosen structure's first-fold fit).
+    final = _calibration("inadequate")
+    fold = _searched("inadequate", d, n, 4e6, {d: 3e5, d + 1: 4e7}, lat)
+    ints = {"values": {"control_delay_samples": d}, "evidence": integer_evidence(fold)}
+    assert names(final, ints) == ["slow-spool", "sensors-late"] and "delay+1" in names(final)
+    assert "delay+1" in names(final, {"values": {}, "evidence": None})  # held integers: no evidence
+    assert integer_evidence(final) is None
+
+
+def test_judge_prediction_keeps_half_the_margin_on_the_validation_draws():
+    """The validation's Monte-Carlo draws keep half the margin to the limit; the tuning scenarios
+    (the calibrated one, corners, tuning draws) and explicit validation scenarios keep all of it."""
+    sc = preset("rig-30m")
+    assert sc.limits.max_angle_deg == 95.2
+    c = Constraints(angle_margin_deg=0.10, u_tv_max=0.3)
+    names = {"a": sc, "validation:mc-0": sc, "validation:mc-7": sc, "validation:mc-1#1": sc, "validation:b": sc}
+
+    def judge_at(tuned: float = 95.0, **draws: float) -> tuple[bool, str]:
+        """The judgement with the tuning scenario `a` at `tuned` deg and validation scenarios at `draws`."""
+        gs = {"metrics": {"a": _metrics(max_deg=tuned)}, "certificate": {"admissible": True},
+              "validation": {"scenarios": {k: _metrics(max_deg=v) for k, v in draws.items()}}}
+        ok, why, _ = judge_prediction(gs, names, c)
+        return ok, why
+
+    ok, why = judge_at(95.09, **{"mc-0": 95.104, "mc-7": 95.149})  # unseen-sagdyn-fricasym's draw: 95.104 deg
+    assert ok, why
+    assert "0.1 deg margin (0.05 deg, half, on the 2 validation draws)" in why
+    ok, why = judge_at(**{"mc-0": 95.151})
+    assert not ok and "validation:mc-0: max 95.1510 deg above 95.150 (the limit less half the margin" in why
+    ok, why = judge_at(**{"mc-1#1": 95.16})
+    assert not ok and "validation:mc-1#1: max 95.1600" in why
+    ok, why = judge_at(95.104)  # a tuning scenario just over: the full margin
+    assert not ok and "a: max 95.1040 deg above 95.100 (the limit less the margin, 0.1 deg)" in why
+    ok, why = judge_at(b=95.104)  # an explicit validation scenario: not a draw, the full margin
+    assert not ok and "validation:b: max 95.1040 deg above 95.100 (the limit less the margin" in why
+    ok, why = judge_at(95.1)  # at the margin: holds
+    assert ok and "half" not in why
 
 
 def test_structure_race_searches_the_integers_once_per_candidate_and_drops_the_far_behind():
