@@ -539,6 +539,9 @@ class FitResult:
     wall_s: float
     iterations: int
     latency: int = 0
+    # (delay, latency) -> the best screening cost (every pair on the same run prefixes and
+    # evaluations, so comparable with each other; `shift_costs` mixes in whole-run costs)
+    screen_costs: dict[tuple[int, int], float] = dataclasses.field(default_factory=dict)
 
     def costs_of(self, which: int) -> dict[int, float]:
         """The best cost per delay (`which` 0) or per encoder latency (1)."""
@@ -606,6 +609,7 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
             sol = solve(res, z0, SCREEN_NFEV)
             screened.append((float(sol.cost), d, k, sol.x))
             shift_costs[d] = min(shift_costs.get(d, math.inf), float(sol.cost))
+    screen_costs = dict(shift_costs)
     screened.sort(key=lambda s: (s[0], s[1], s[2]))
     final: tuple[float, tuple[int, int], NDArray[np.float64], int] | None = None
     polished: set[tuple[int, int]] = set()
@@ -632,7 +636,7 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
     theta = np.array([p.theta(np.array(zj)) for p, zj in zip(prob.params, z, strict=True)], dtype=float)
     if progress is not None:
         progress(counter.replays + counter.jacobians, best[0], phase="done")
-    return FitResult(theta, d[0], cost, shift_costs, counter, time.monotonic() - t0, nfev, d[1])
+    return FitResult(theta, d[0], cost, shift_costs, counter, time.monotonic() - t0, nfev, d[1], screen_costs)
 
 
 def _shift_label(prob: Problem, shift: tuple[int, int]) -> str:
@@ -730,6 +734,8 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
                 "estimate": est, "std_error": None, "ci95": [est, est], "initial": initial,
                 "bounds": [min(values), max(values)], "searched": {str(v): c for v, c in fr.costs_of(which).items()},
             }
+            if which == 0 and fr.screen_costs:  # per (delay, latency) pair, "d,n" -> screening cost
+                parameters[path]["screened"] = {f"{a},{b}": c for (a, b), c in sorted(fr.screen_costs.items())}
     d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(d, d)
     warnings = []

@@ -93,6 +93,12 @@ def test_calibration_finds_the_servo_and_sensor_dynamics(texts: dict[str, str]) 
     assert p["sensors.encoder_latency_samples"]["estimate"] == 1
     assert p["control_delay_samples"]["estimate"] == 2
     assert set(p["sensors.encoder_latency_samples"]["searched"]) == {"0", "1", "2"}
+    # Every (delay, latency) pair's screening cost, comparable with each other: the true pair
+    # screens lowest, one more sample of either far above it (a campaign's corners read this).
+    screened = p["control_delay_samples"]["screened"]
+    assert len(screened) == len(p["control_delay_samples"]["searched"]) * 3
+    assert min(screened, key=screened.get) == "2,1"
+    assert screened["3,1"] > 10 * screened["2,1"] and screened["2,2"] > 10 * screened["2,1"]
     assert out["holdout"]["h.csv"]["angle_rmse_deg"] <= 0.002
     # The fitted scenario has the second-order spool the base did not have.
     fitted = load_scenario(out["scenario"])
