@@ -182,12 +182,21 @@ SUPPLY_DIRECTION_PARAMETERS: dict[str, dict[str, Any]] = {
     "truth_factors.viscous_damping_rate_per_s": {"low": -0.08, "high": 0.1},
     "truth_factors.leakage_rate_per_s": {"low": -0.08, "high": 0.25},
 }
+# Linkage play (docs/model.md), fitted by every candidate too: a few hundredths of a degree of it
+# make a high-gain loop limit-cycle across the gap (on unseen-play-latency, 0.02 deg: gains the
+# model without it predicted at 95.01 deg reached 95.21 deg on the rig); the runs pin it where
+# the load turns over (0.0205 deg fitted there).
+LINKAGE_PLAY_PARAMETERS: dict[str, dict[str, Any]] = {
+    "kinematics.linkage_play_deg": {"low": 0.0, "high": 0.1},
+    "kinematics.linkage_play_smoothing_force_n": {"low": 20.0, "high": 2000.0, "log": True},
+}
 
 
 def common_parameters(base: Scenario) -> dict[str, dict[str, Any]]:
     """What every candidate structure fits: the truth factors the runs can see, friction, the dead
     band, the time-varying loads' amplitudes, the supply and direction effects
-    (`SUPPLY_DIRECTION_PARAMETERS`), the control delay and the encoder latency."""
+    (`SUPPLY_DIRECTION_PARAMETERS`), the linkage play (`LINKAGE_PLAY_PARAMETERS`), the control
+    delay and the encoder latency."""
     out: dict[str, dict[str, Any]] = {
         "truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0, "log": True},
         "truth_factors.viscous_damping": {"low": 0.3, "high": 3.0, "log": True},
@@ -195,7 +204,7 @@ def common_parameters(base: Scenario) -> dict[str, dict[str, Any]]:
         "control_delay_samples": {"low": 0, "high": 3},
         "sensors.encoder_latency_samples": {"low": 0, "high": 2},
     }
-    out |= SUPPLY_DIRECTION_PARAMETERS
+    out |= SUPPLY_DIRECTION_PARAMETERS | LINKAGE_PLAY_PARAMETERS
     fr = base.friction
     if fr.active:  # a box inside Fs >= Fc: coulomb up to the base's static force, static above it
         out["friction.coulomb_n"] = {"low": 0.0, "high": max(fr.static_n, 1.0)}

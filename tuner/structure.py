@@ -24,6 +24,9 @@ Two shortcuts keep the choice within a round's time (issue 17: a round in 5 minu
 - **a race over the folds**: every candidate is scored on the first fold; one that misses the
   held-out run by more than `RACE_DROP` x the best candidate's first-fold score is not scored on
   the other folds and cannot win (its report entry says `dropped`; its score is that fold's).
+  Nor is a candidate with the pressure lag whose first-fold fit cannot tell the lag from 0 and
+  that scores no better there than the same spool without it (`_lag_adds_nothing`): the same
+  model with one more parameter, which the simpler one beats within `SIMPLER_WITHIN`.
 """
 
 from __future__ import annotations
@@ -114,20 +117,27 @@ def choose_structure(
     # Each candidate searches the integers on its first fold (a more flexible spool absorbs a
     # sample of delay: the integers belong to the structure) and holds them on its other folds.
     held = held or {}
+    fits = fits if fits is not None else {}
     first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, dict(held.get(cand.name) or {}) or None,
                    fits=fits) for cand in cands]
     lead = min(score for score, _ in first)
+    by_name = {cand.name: score for cand, (score, _) in zip(cands, first, strict=True)}
     entries: list[dict[str, Any]] = []
     for cand, (score, fixed) in zip(cands, first, strict=True):
         scores = [score]
-        dropped = len(plan) > 1 and score > RACE_DROP * lead
-        if not dropped:
+        why_dropped = None
+        if len(plan) > 1 and score > RACE_DROP * lead:
+            why_dropped = f"over {RACE_DROP:g}x the best first-fold score, {lead:.3g}"
+        elif len(plan) > 1 and (parent := _lag_adds_nothing(cand, fits.get(cand.name), by_name)) is not None:
+            why_dropped = (f"its pressure lag's interval holds 0 on the first fold and it scores no better than "
+                           f"{parent} there: the same model with one more parameter")
+        if why_dropped is None:
             scores += [_fold(cand, k, plan, spec, texts, calibrate, af, pf, progress, fixed)[0]
                        for k in range(1, len(plan))]
         entry: dict[str, Any] = {"name": cand.name, "parameters": sorted(cand.parameters), "fold_scores": scores,
                                  "score": float(sum(scores) / len(scores)), "integers": fixed}
-        if dropped:
-            entry["dropped"] = f"over {RACE_DROP:g}x the best first-fold score, {lead:.3g}"
+        if why_dropped is not None:
+            entry["dropped"] = why_dropped
         report["candidates"].append(entry)
         entries.append(entry)
     # The race's survivors compete; a dropped candidate cannot win on its one fold.
@@ -142,6 +152,23 @@ def choose_structure(
            f"{chosen.name}: within {SIMPLER_WITHIN:.0%} of the best ({best['name']}, {best['score']:.3g}) with fewer parameters")
     report.update(chosen=chosen.name, reason=why, integers={"values": entry["integers"], "searched_by": chosen.name})
     return chosen, report
+
+
+def _lag_adds_nothing(cand: Candidate, result: Mapping[str, Any] | None, first_scores: Mapping[str, float]) -> str | None:
+    """The candidate without the pressure lag (its name) when `cand` adds the lag and its
+    first-fold fit (`result`) cannot tell the lag from 0 (its 95 % interval holds 0) while it
+    scores no better than that candidate on the same fold (not below it by `SIMPLER_WITHIN`):
+    such a candidate could not win (a simpler one within 5 % does), so its other folds are not
+    run. None otherwise."""
+    suffix = " + pressure lag"
+    if not cand.name.endswith(suffix) or result is None:
+        return None
+    parent = cand.name[: -len(suffix)]
+    lag = (result.get("parameters") or {}).get("sensors.pressure_lag_s") or {}
+    ci = lag.get("ci95")
+    if parent not in first_scores or ci is None or float(ci[0]) > 0.0:
+        return None
+    return parent if first_scores[cand.name] * (1 + SIMPLER_WITHIN) >= first_scores[parent] else None
 
 
 def _fold(cand: Candidate, k: int, plan: Sequence[tuple[list[str], list[str]]], spec: Mapping[str, Any],

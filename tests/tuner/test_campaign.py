@@ -284,6 +284,42 @@ def test_structure_race_searches_the_integers_once_per_candidate_and_drops_the_f
     assert set(fits) == {c.name for c in cands}  # every first-fold fit kept (the final starts from one)
 
 
+def test_a_pressure_lag_that_fits_zero_is_not_scored_further():
+    """A "+ pressure lag" candidate whose first-fold fit cannot tell the lag from 0 and that scores
+    no better than the same spool without it (within SIMPLER_WITHIN) is not run on the other
+    folds (it could not win); one whose lag is pinned, or that scores clearly better, is."""
+    base = preset("rig-30m")
+    common = {"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0}}
+    misfit = {"first-order spool": 1.0, "second-order spool": 1.2, "first-order spool + pressure lag": 0.99,
+              "second-order spool + pressure lag": 1.0}
+    lag_ci = {"first-order spool + pressure lag": [0.0, 2e-4], "second-order spool + pressure lag": [0.0, 1e-4]}
+    cands = spool_candidates(base, common)
+    calls = []
+
+    def calibrate(doc, texts):
+        name = next(c.name for c in cands if set(doc["parameters"]) | set(common) == set(c.parameters))
+        calls.append(name)
+        params = {"sensors.pressure_lag_s": {"estimate": 1e-5, "ci95": lag_ci[name]}} if name in lag_ci else {}
+        return {"fit": {}, "holdout": {h: {"angle_rmse_deg": misfit[name] * 0.00078} for h in doc["holdout"]},
+                "parameters": params}
+
+    spec = {"base": base.model_dump(mode="json"), "noise": {"angle_deg": 0.0027}}
+    chosen, report = choose_structure(spec, base, ["a", "b", "c"], [], {}, common, calibrate)
+    by = {c["name"]: c for c in report["candidates"]}
+    # First order + lag: its lag holds 0 and 0.99 is within 5 % of 1.0: dropped after one fold.
+    assert "pressure lag" in by["first-order spool + pressure lag"].get("dropped", "")
+    assert calls.count("first-order spool + pressure lag") == 1
+    # Second order + lag scores 1.0 against its parent's 1.2 (better by more than 5 %): run on.
+    assert "dropped" not in by["second-order spool + pressure lag"]
+    assert calls.count("second-order spool + pressure lag") == 3
+    assert chosen.name == "first-order spool"
+    # A lag the fit pins (its interval above 0) is scored on every fold.
+    lag_ci["first-order spool + pressure lag"] = [1e-4, 3e-4]
+    calls.clear()
+    _, report = choose_structure(spec, base, ["a", "b", "c"], [], {}, common, calibrate)
+    assert calls.count("first-order spool + pressure lag") == 3
+
+
 def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
     """The final calibration spec: the structure's parameters without the integers, which are set
     in its base (also where the start's document leaves them out, at their defaults), from the
