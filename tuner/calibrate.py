@@ -783,9 +783,12 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
 
 
 def _interval(prm: Param, est: float, s: float) -> list[float]:
-    """The 95 % interval of an estimate with standard error s (log parameters: multiplicative)."""
+    """The 95 % interval of an estimate with standard error s (log parameters: multiplicative,
+    at most a factor e^50 either way: a parameter the runs do not see, such as the smoothing
+    force of a linkage play fitted to no gap, has an error of many times its value)."""
     if prm.log and est > 0:
-        return [float(est * math.exp(-Z95 * s / est)), float(est * math.exp(Z95 * s / est))]
+        w = min(Z95 * s / est, 50.0) if math.isfinite(s) else 50.0
+        return [float(est * math.exp(-w)), float(est * math.exp(w))]
     return [float(est - Z95 * s), float(est + Z95 * s)]
 
 

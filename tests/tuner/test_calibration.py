@@ -4,6 +4,7 @@ and acceptance on recordings made from a known truth with every rig effect on.""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -174,3 +175,17 @@ def truth_doc(truth: dict[str, Any]) -> dict[str, Any]:
     from models.scenario import load_scenario
 
     return load_scenario(truth).model_dump(mode="json")
+
+
+def test_an_unseen_log_parameter_has_a_finite_interval():
+    """A log-scaled parameter the runs do not see (the error many times the estimate; a linkage
+    play's smoothing force fitted to no gap) gets a wide but finite interval, not an overflow."""
+    from tuner.calibrate import Z95, Param, _interval
+
+    prm = Param("kinematics.linkage_play_smoothing_force_n", 20.0, 2000.0, True, 100.0)
+    lo, hi = _interval(prm, 150.0, 1e6)
+    assert 0 < lo < 1e-15 and 1e20 < hi < math.inf
+    assert _interval(prm, 150.0, math.inf) == [lo, hi]
+    lo, hi = _interval(prm, 150.0, 15.0)  # an ordinary one: multiplicative around the estimate
+    assert lo == pytest.approx(150.0 * math.exp(-Z95 * 0.1)) and hi == pytest.approx(150.0 * math.exp(Z95 * 0.1))
+
