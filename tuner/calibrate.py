@@ -130,6 +130,11 @@ class CalibrationSpec(Strict):
     # Fit over growing prefixes of the runs (open-loop drift grows with time, and with it the local
     # minima); false: the whole runs at once, for a base whose values are a fit already.
     continuation: bool = True
+    # With `substeps` null: fit at these RK4 substeps (at most the chosen ones), then polish at the
+    # substeps the replays need at the solution, with at most `polish_evaluations` evaluations
+    # (null: `max_evaluations`). For a start that is a fit already: most of the way is cheap.
+    fit_substeps: Annotated[int, Field(ge=1, le=16)] | None = None
+    polish_evaluations: Annotated[int, Field(ge=1, le=5000)] | None = None
 
     @model_validator(mode="after")
     def _distinct_runs(self) -> CalibrationSpec:
@@ -812,19 +817,22 @@ def run_calibration(
     t0 = time.monotonic()
     spec = parse_spec(spec_doc)
     prob = prepare_problem(spec, runs, base_dir)
+    if spec.substeps is None and spec.fit_substeps is not None and spec.fit_substeps < prob.key.substeps:
+        prob = dataclasses.replace(prob, key=dataclasses.replace(prob.key, substeps=spec.fit_substeps))
     fr = fit(prob, progress=progress, should_stop=should_stop)
     if spec.substeps is None:  # the substeps chosen at the fit's start point, checked at its end
         n = replay_substeps(prob.key, prob.p_of(fr.theta), [*prob.runs, *prob.holdout], fr.delay, fr.latency,
                             prob.base, spec.noise)
         if n > prob.key.substeps:
             prob = dataclasses.replace(prob, key=dataclasses.replace(prob.key, substeps=n))
-            fr = polish(prob, fr, should_stop)
+            fr = polish(prob, fr, should_stop, spec.polish_evaluations)
     return build_result(prob, fr, time.monotonic() - t0)
 
 
-def polish(prob: Problem, fr: FitResult, should_stop: StopFn | None = None) -> FitResult:
+def polish(prob: Problem, fr: FitResult, should_stop: StopFn | None = None,
+           max_evaluations: int | None = None) -> FitResult:
     """The fit run on to convergence again from its solution (its delay and latency kept), e.g.
-    after the replays' substeps were raised."""
+    after the replays' substeps were raised; at most `max_evaluations` (None: the spec's)."""
     from scipy.optimize import least_squares
     from threadpoolctl import threadpool_limits
 
@@ -839,7 +847,7 @@ def polish(prob: Problem, fr: FitResult, should_stop: StopFn | None = None) -> F
     z0 = np.clip([p.z(float(t)) for p, t in zip(prob.params, fr.theta, strict=True)], 0.0, 1.0)
     with threadpool_limits(1, user_api="blas"):
         sol = least_squares(res.residual, z0, jac=res.jacobian, bounds=(0.0, 1.0), method="trf", tr_solver="exact",
-                            ftol=1e-12, xtol=1e-10, gtol=1e-10, max_nfev=prob.spec.max_evaluations)
+                            ftol=1e-12, xtol=1e-10, gtol=1e-10, max_nfev=max_evaluations or prob.spec.max_evaluations)
     theta = np.array([p.theta(np.array(zj)) for p, zj in zip(prob.params, sol.x, strict=True)], dtype=float)
     costs = dict(fr.shift_costs) | {(fr.delay, fr.latency): float(sol.cost)}
     return dataclasses.replace(fr, theta=theta, cost=float(sol.cost), shift_costs=costs,

@@ -64,7 +64,8 @@ U_TV_MAX = 0.3  # [m^3/s] valve-wear bound of every campaign's tuning
 MARGIN_DEG = {"adequate": 0.03, "marginal": 0.06, "inadequate": 0.10}  # kept to the angle limit
 SCREEN_SUBSTEPS = 4  # RK4 substeps of the structure candidates' fits
 SCREEN_EVALUATIONS = 30  # least-squares evaluations of each candidate's fit (per continuation stage)
-FINAL_EVALUATIONS = 60  # ... of the final fit (it starts from the chosen structure's fold fit)
+FINAL_EVALUATIONS = 60  # ... of the final fit (it starts from the chosen structure's fold fit) ...
+POLISH_EVALUATIONS = 15  # ... at the screening substeps, then these at the substeps its replays need
 TUNING_WALL_S = 100  # [s] the search's wall budget (validation and converged metrics come on top)
 ProgressFn = Callable[[str], None]
 
@@ -279,11 +280,14 @@ def _final(spec: dict[str, Any], base_doc: dict[str, Any], cand: Candidate, fitt
 
 def final_spec(spec: Mapping[str, Any], base_doc: dict[str, Any], cand: Candidate, fitted: list[str],
                holdout: list[str], integers: Mapping[str, int], start: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The calibration spec of the final fit: the chosen structure on every run, to convergence at
-    the substeps the replays need. It holds the delay and latency the structure choice searched
+    """The calibration spec of the final fit: the chosen structure on every run, fitted at the
+    screening substeps (`SCREEN_SUBSTEPS`) and polished at the substeps the replays need
+    (`POLISH_EVALUATIONS`: from a near solution a few suffice; at 16 substeps the whole fit
+    took 72-107 s of a round). It holds the delay and latency the structure choice searched
     (`integers`) and starts from the structure's first-fold fit (`start`: that calibration
     result, one start; without it the base values and one seeded random start)."""
-    doc = {k: v for k, v in spec.items() if k != "substeps"} | {"max_evaluations": FINAL_EVALUATIONS}
+    doc = {k: v for k, v in spec.items() if k != "substeps"} | {
+        "max_evaluations": FINAL_EVALUATIONS, "fit_substeps": SCREEN_SUBSTEPS, "polish_evaluations": POLISH_EVALUATIONS}
     base = (scenario_from_document(start["scenario"], prefix="scenario").model_dump(mode="json") if start is not None
             else cand.base_document(base_doc))  # every field present: the integers are set below
     for path, value in integers.items():

@@ -104,3 +104,22 @@ def test_calibration_finds_the_servo_and_sensor_dynamics(texts: dict[str, str]) 
     fitted = load_scenario(out["scenario"])
     assert fitted.valve.second_order and not preset("rig-30m").valve.second_order
     assert fitted.sensors.encoder_latency_samples == 1
+
+
+def test_a_fit_at_few_substeps_is_polished_at_the_substeps_the_replays_need(texts: dict[str, str]) -> None:
+    """`fit_substeps`: fitted at 2 RK4 substeps, then polished (at most `polish_evaluations`) at
+    the substeps the replays need at the solution, which the result reports: the same answer as
+    the fit at those substeps throughout, from a start that is near it (as a campaign's final fit
+    starts from a fold's fit)."""
+    near = truth()
+    near["truth_factors"]["bulk_modulus"] *= 1.1
+    near["valve"]["natural_frequency_hz"] = 70.0
+    spec = {**SPEC, "base": near, "starts": 1, "continuation": False, "max_evaluations": 30,
+            "parameters": {k: v for k, v in SPEC["parameters"].items() if k not in
+                           ("sensors.encoder_latency_samples", "control_delay_samples")}}
+    full = run_calibration(spec, texts)
+    fast = run_calibration({**spec, "fit_substeps": 2, "polish_evaluations": 8}, texts)
+    assert fast["search"]["substeps"] == full["search"]["substeps"] > 2
+    for path in ("valve.natural_frequency_hz", "valve.damping_ratio", "sensors.pressure_lag_s"):
+        assert fast["parameters"][path]["estimate"] == pytest.approx(full["parameters"][path]["estimate"], rel=0.02)
+    assert fast["holdout"]["h.csv"]["angle_rmse_deg"] <= 0.002

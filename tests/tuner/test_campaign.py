@@ -13,6 +13,8 @@ from models.scenario import preset, scenario_from_document
 from tests.rigs import judge, log_run, paper_gains
 from tuner.campaign import (
     FINAL_EVALUATIONS,
+    POLISH_EVALUATIONS,
+    SCREEN_SUBSTEPS,
     common_parameters,
     final_spec,
     integer_evidence,
@@ -333,6 +335,7 @@ def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
     spec = {"name": "x", "base": base.model_dump(mode="json"), "substeps": 4, "max_evaluations": 30, "starts": 1}
     doc = final_spec(spec, spec["base"], cand, ["a.csv", "b.csv"], [], ints, {"scenario": start_doc})
     assert doc["starts"] == 1 and "substeps" not in doc and doc["max_evaluations"] == FINAL_EVALUATIONS
+    assert doc["fit_substeps"] == SCREEN_SUBSTEPS and doc["polish_evaluations"] == POLISH_EVALUATIONS
     assert not set(ints) & set(doc["parameters"]) and "valve.time_constant_s" in doc["parameters"]
     assert doc["base"]["control_delay_samples"] == 2 and doc["base"]["sensors"]["encoder_latency_samples"] == 1
     assert doc["base"]["truth_factors"]["bulk_modulus"] == 0.8
