@@ -17,8 +17,10 @@ Fit: `scipy.optimize.least_squares` (trust-region reflective inside the bounds) 
 `(replayed - measured) / noise` of every fitted run, angle [deg] and load pressure [MPa], with the
 exact Jacobian of `tuner.replay`, in coordinates scaled to [0, 1] per bound (log for `log: true`),
 from `starts` starting points: the base's values and seeded random points inside the bounds,
-each delay in range. Every (delay, start) pair gets a short screening fit; the best two are run
-to convergence. Same spec and seed -> same result.
+each delay in range. Every (delay, start) pair gets a short screening fit; the best (at most
+`POLISH`, within `POLISH_RATIO` of the best screen) are run side by side over growing prefixes of
+the runs, a finalist over `STAGE_RATIO` x the best cost of a stage not carried to the next, and
+the survivors to convergence. Same spec and seed -> same result.
 
 Uncertainty: `cov = s^2 (J^T J)^-1` at the optimum with `s^2 = sum(r^2) / (m - n)` (the
 Gauss-Newton covariance scaled by the residual variance); see docs/calibration.md for what that
@@ -80,6 +82,7 @@ SCREEN_S = 0.5  # the screening fits use the first seconds of every run (open-lo
 MIN_SCREEN_SAMPLES = 500
 POLISH = 3  # screened (delay, start) pairs run to convergence (at most)
 POLISH_RATIO = 10.0  # ... if their screened cost is within this factor of the best
+STAGE_RATIO = 2.0  # ... and carried to the next continuation stage while within this factor of the best there
 
 ProgressFn = Callable[..., None]
 StopFn = Callable[[], bool]
@@ -624,18 +627,27 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
     stages = [n_screen * 2**i for i in range(1, 32) if n_screen * 2**i < longest] + [longest]
     if not spec.continuation:
         stages = [longest]
-    for _cost, d, k, z in finalists:
-        # Continuation over growing prefixes of the runs: the open-loop drift, and with it the
-        # number of local minima, grows with the replayed time.
-        for n in stages:
+    # Continuation over growing prefixes of the runs (the open-loop drift, and with it the number
+    # of local minima, grows with the replayed time), the finalists side by side: after each
+    # stage but the last, a finalist whose cost on that prefix is over `STAGE_RATIO` x the best
+    # one's is not carried on (successive halving: a wrong delay is plain on a few seconds).
+    alive: list[tuple[tuple[int, int], int, NDArray[np.float64]]] = [(d, k, z) for _c, d, k, z in finalists]
+    for si, n in enumerate(stages):
+        staged = []
+        for d, k, z in alive:
             phase[0] = f"fitting {_shift_label(prob, d)} start {k + 1} on {n} samples"
             res = Residuals(prob, [_prefix(r, n) for r in prob.runs], d, counter, check)
             sol = solve(res, z, spec.max_evaluations)
-            z = sol.x
-        shift_costs[d] = float(sol.cost) if d not in polished else min(shift_costs[d], float(sol.cost))
+            staged.append((float(sol.cost), d, k, sol))
+        if si < len(stages) - 1:
+            lead = min(c for c, *_ in staged)
+            staged = [s for s in staged if s[0] <= STAGE_RATIO * lead]
+        alive = [(d, k, sol.x) for _c, d, k, sol in staged]
+    for cost_d, d, _k, sol in staged:
+        shift_costs[d] = cost_d if d not in polished else min(shift_costs[d], cost_d)
         polished.add(d)
-        if final is None or sol.cost < final[0]:
-            final = (float(sol.cost), d, sol.x, int(sol.nfev))
+        if final is None or cost_d < final[0]:
+            final = (cost_d, d, sol.x, int(sol.nfev))
     assert final is not None
     cost, d, z, nfev = final
     theta = np.array([p.theta(np.array(zj)) for p, zj in zip(prob.params, z, strict=True)], dtype=float)
