@@ -15,7 +15,8 @@ far, spec section 13 format). A round:
    limit that grows as the adequacy falls (`MARGIN_DEG`), the valve-wear bound `u_tv <= 0.3` and
    the switching term searched where friction or a dead band is present;
 4. validates on fresh draws and decides: exit 0 when every hard constraint holds with its margin
-   on every tuning and validation scenario, 1 when no gains can be called safe;
+   on every tuning scenario and with half of it on the fresh validation draws
+   (`DRAW_MARGIN_FRACTION`), 1 when no gains can be called safe;
 5. writes `DIR/rounds/N/` (calibrated.json, gains.json, report.md, fit.png) atomically (a
    folder renamed into place) and, if safe, the gain set to deploy (`gainset/v1` with a
    `campaign` block).
