@@ -54,7 +54,15 @@ from models.scenario import (
     read_document,
     scenario_from_document,
 )
-from tuner.calibrate import StopFn, Stopped, run_calibration, set_path
+from tuner.calibrate import (
+    DELAY_PATH,
+    LATENCY_PATH,
+    POLISH_RATIO,
+    StopFn,
+    Stopped,
+    run_calibration,
+    set_path,
+)
 from tuner.gains import PAPER_EXPERIMENT_GAINS
 from tuner.jobspec import Constraints, JobSpec, parse_job
 from tuner.recordings import Recording, parse_recording
@@ -301,16 +309,13 @@ def final_spec(spec: Mapping[str, Any], base_doc: dict[str, Any], cand: Candidat
 
 # -- tuning -------------------------------------------------------------------------------------
 
-DELAY_PATH, LATENCY_PATH = "control_delay_samples", "sensors.encoder_latency_samples"
-
-
 def integer_evidence(result: Mapping[str, Any] | None) -> dict[str, Any] | None:
     """What a calibration that searched the control delay and the encoder latency says of them
     (`result`: its `calibration/v1` document; in a round, the chosen structure's first-fold fit,
     `calibrate_campaign` keeps it as the structure report's `integers.evidence`): the fitted
-    values, the best cost found per delay and per latency (`searched`), per (delay, latency) pair
-    where the result records them (`screened`: "d,n" -> cost), and the fit's own cost on its
-    whole runs. None when it did not search them (the integers were held)."""
+    values, the best cost found per delay and per latency (`searched`), every (delay, latency)
+    pair's screening cost (`screened`: "d,n" -> cost; absent in results from before it was
+    recorded), and the fit's own cost on its whole runs. None when it did not search them (the integers were held)."""
     prm = (result or {}).get("parameters") or {}
     d, n = prm.get(DELAY_PATH) or {}, prm.get(LATENCY_PATH) or {}
     cost = ((result or {}).get("statistics") or {}).get("cost")
@@ -345,8 +350,6 @@ def one_more_sample_ruled_out(evidence: Mapping[str, Any] | None, which: str) ->
 
     False (the corner stays) without evidence, or when one more sample is outside what was
     searched."""
-    from tuner.calibrate import POLISH_RATIO
-
     if not evidence:
         return False
     d, n = evidence.get("delay"), evidence.get("latency")

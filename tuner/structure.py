@@ -38,10 +38,10 @@ from typing import Any
 
 from models.scenario import Scenario
 from tuner.adequacy import floors
+from tuner.calibrate import INTEGER_PATHS
 
 SIMPLER_WITHIN = 0.05  # a simpler candidate within 5 % of the best score wins
 RACE_DROP = 1.5  # a candidate this many times worse than the best on the first fold is not scored further
-INTEGER_PATHS = ("control_delay_samples", "sensors.encoder_latency_samples")
 ProgressFn = Callable[[str], None]
 
 

@@ -22,7 +22,6 @@ from tuner.recordings import format_recording, parse_recording
 from tuner.rollout import model_key
 
 GAINS = tuner.PAPER_EXPERIMENT_GAINS
-PLAY = {"kinematics": {"linkage_play_deg": 0.2, "linkage_play_smoothing_force_n": 150.0}}
 
 
 def with_play(base: str, gap_deg: float = 0.2, force_n: float = 150.0) -> dict[str, Any]:
