@@ -33,6 +33,11 @@ log = logging.getLogger(__name__)
 CFLAGS = ("-O2", "-fno-math-errno", "-fno-semantic-interposition", "-fPIC", "-shared")
 # x86-64-v3 (AVX2 + FMA) where this CPU has it: fused multiply-adds shorten the step's serial
 # chain (~10 % faster rollouts); results then differ from a non-FMA build in the last bits.
+# The derivative code (the gradient loop, the replay with sensitivities: 1-3.5 MB of C per model
+# structure) is built at -O1: gcc takes 1.6-1.8x less time on it (a rig-30m gradient library:
+# 16.7 s against 10.5 s) and it runs within 0-15 % of -O2 (12.6 ms against 10.8-12.7 ms per
+# rig-30m gradient); the rollouts, the hot path of every search, stay at -O2.
+DERIVATIVE_OPT = "-O1"
 X86_64_V3 = frozenset({"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave"})
 
 
@@ -88,23 +93,26 @@ def code_flavour() -> str:
     """How models run here, for provenance: the compiler flags (the last bits of the results
     depend on them, e.g. FMA) or `casadi-vm`."""
     cc = compiler()
-    return "casadi-vm" if cc is None else " ".join((Path(cc).name, CFLAGS[0], *arch_flags(), *CFLAGS[1:3]))
+    if cc is None:
+        return "casadi-vm"
+    return " ".join((Path(cc).name, CFLAGS[0], *arch_flags(), *CFLAGS[1:3])) + f" (derivatives {DERIVATIVE_OPT})"
 
 
 def compile_library(
     name: str, functions: list[ca.Function], extra_flags: tuple[str, ...] = (), extra_source: str = "",
-    libs: tuple[str, ...] = (),
+    libs: tuple[str, ...] = (), opt: str = CFLAGS[0],
 ) -> Path | None:
     """Generate C for `functions`, compile it once per machine (cached by a hash of the source
     and flags) and return the shared library's path; None when no compiler is available.
     `extra_flags` (e.g. `-ffp-contract=off`: no fused multiply-adds, the virtual machine's
     rounding) are added to the flags and to the cache key; `extra_source` is C appended to the
     generated code (it may call the generated functions by name); `libs` are linked after `-lm`
-    (e.g. `-lmvec`, glibc's vector math)."""
+    (e.g. `-lmvec`, glibc's vector math); `opt` is the optimisation level (`DERIVATIVE_OPT` for
+    the large derivative code)."""
     cc = compiler()
     if cc is None:
         return None
-    flags = (CFLAGS[0], *arch_flags(), *extra_flags, *CFLAGS[1:])
+    flags = (opt, *arch_flags(), *extra_flags, *CFLAGS[1:])
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for f in functions:
@@ -142,7 +150,7 @@ def model_fingerprint() -> str:
     files = sorted(Path(models.__file__).resolve().parent.rglob("*.py")) + [here / f for f in ("steps.py", "rollout.py", "compile.py", "lanes.py")]
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
-    h.update(" ".join((str(compiler()), *CFLAGS, *arch_flags(), str(ca.CasadiMeta.version()))).encode())
+    h.update(" ".join((str(compiler()), *CFLAGS, DERIVATIVE_OPT, *arch_flags(), str(ca.CasadiMeta.version()))).encode())
     return h.hexdigest()[:20]
 
 

@@ -48,7 +48,7 @@ from models.plant import (
 )
 from models.scenario import Scenario
 from models.sensors import pressure_lag
-from tuner.compile import NativeFunction, compile_library
+from tuner.compile import CFLAGS, DERIVATIVE_OPT, NativeFunction, compile_library
 
 CHUNK = 500  # samples per compiled call
 THREADS = 2  # runs replayed in parallel (the compiled code runs without the GIL)
@@ -147,7 +147,7 @@ class Replayer:
     def __init__(self, key: ReplayKey) -> None:
         self.key = key
         fns = _functions(key)
-        lib = compile_library("replay", fns)
+        lib = compile_library("replay", fns, opt=DERIVATIVE_OPT if key.n_dir else CFLAGS[0])
         self._fns: dict[str, Callable[..., list[NDArray[np.float64]]]] = {}
         for f in fns:
             if lib is None:

@@ -37,7 +37,13 @@ from models.plant import PLANT_FIELDS, PlantStructure, plant_parameters, stage_t
 from models.reference import quintic_deg
 from models.scenario import Scenario
 from models.sensors import SensorStructure, pressure_noise_mpa, sensor_parameters
-from tuner.compile import NativeFunction, cached_library, compile_library, record_library
+from tuner.compile import (
+    DERIVATIVE_OPT,
+    NativeFunction,
+    cached_library,
+    compile_library,
+    record_library,
+)
 from tuner.lanes import LaneModel, lane_model
 from tuner.steps import COLUMN_ROWS, ModelKey, build_step, build_time_load, evaluate_elementwise
 
@@ -308,7 +314,7 @@ class CompiledModel:
         lib = cached_library(name, self._structure)
         if lib is None:
             fns = self._graph[2]()
-            lib = compile_library(name, fns)
+            lib = compile_library(name, fns, opt=DERIVATIVE_OPT)
             if lib is None:
                 return _Derivatives(fns[0], fns[1], None, None)
             record_library(name, self._structure, lib)

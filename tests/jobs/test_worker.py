@@ -402,10 +402,13 @@ def test_a_lost_cluster_requeues_the_job(store: SqlJobStore, workers: Workers) -
 
 DASK_JOB = {
     "name": "dask-service", "scenarios": ["paper-30m", "paper-50m"],
-    "variations": {"base": "paper-30m", "draws": 2, "seed": 3},
-    "aggregation": {"kind": "worst"}, "budget": {"max_simulations": 200, "max_wall_s": 600},
-    "strategy": {"local": "none", "batch_size": 16},
+    "variations": {"base": "paper-30m", "draws": 6, "seed": 3},
+    "aggregation": {"kind": "worst"}, "budget": {"max_simulations": 1000, "max_wall_s": 600},
+    "strategy": {"local": "none", "batch_size": 64},
 }
+"""Batches of 64 candidates on 8 scenarios (~0.1-0.3 s of rollouts each): past the executor's
+`DEFAULT_MIN_REMOTE_S` (0.05 s) on any machine, so they go to the cluster. With 16 candidates on
+4 scenarios a fast machine kept every call in-process (`tasks` 0) and the test failed."""
 
 
 @pytest.fixture
