@@ -41,6 +41,13 @@ from tuner.adequacy import floors
 from tuner.calibrate import INTEGER_PATHS
 
 SIMPLER_WITHIN = 0.05  # a simpler candidate within 5 % of the best score wins
+UNSEEN_EFFECTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    # effect -> (the paths whose intervals must all hold 0, the paths no longer fitted without it)
+    "friction": (("friction.coulomb_n", "friction.static_n"), ("friction.coulomb_n", "friction.static_n")),
+    "dead band": (("valve.deadband_fraction",), ("valve.deadband_fraction",)),
+    "linkage play": (("kinematics.linkage_play_deg",),
+                     ("kinematics.linkage_play_deg", "kinematics.linkage_play_smoothing_force_n")),
+}
 RACE_DROP = 1.5  # a candidate this many times worse than the best on the first fold is not scored further
 ProgressFn = Callable[[str], None]
 
@@ -210,20 +217,24 @@ def drop_unseen_effects(
     calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]], progress: ProgressFn | None = None,
     fits: dict[str, dict[str, Any]] | None = None,
 ) -> Candidate:
-    """Friction and the dead band off (their values 0) when the chosen fit's interval holds 0
-    and the structure without them scores no worse on held-out data. The fits hold the integers
-    of `report["integers"]` (else those of `result`); `fits` as in `choose_structure`."""
+    """Friction, the dead band and the linkage play off (`UNSEEN_EFFECTS`: friction forces and
+    dead band 0, the play's fields out of the document) when the chosen fit's interval of each
+    of the effect's tested paths holds 0 and the structure without it scores no worse
+    (`SIMPLER_WITHIN`) on held-out data. A play the runs cannot tell from 0 is not harmless: it
+    moves the modelled cover by up to half its gap whatever the gains (spool55-latency-sag-drift,
+    a rig without play, fitted 0.09 deg, interval [-0.06, 0.24], and no gains kept the limit's
+    margin on that model). The fits hold the integers of `report["integers"]` (else those of
+    `result`); `fits` as in `choose_structure`."""
     af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa, 0.0027, 0.01)
     plan = folds(runs, holdout)
-    for effect, paths in (("friction", ("friction.coulomb_n", "friction.static_n")),
-                          ("dead band", ("valve.deadband_fraction",))):
-        present = [p for p in paths if p in chosen.parameters]
+    for effect, (tested, removed) in UNSEEN_EFFECTS.items():
+        present = [p for p in tested if p in chosen.parameters]
         if not present:
             continue
         if not all(result["parameters"][p]["ci95"][0] <= 0.0 for p in present):
             continue
         reduced = Candidate(f"{chosen.name} without {effect}",
-                            {k: v for k, v in chosen.parameters.items() if k not in present}, (*chosen.dropped, effect))
+                            {k: v for k, v in chosen.parameters.items() if k not in removed}, (*chosen.dropped, effect))
         fixed = dict((report.get("integers") or {}).get("values") or {}) or {
             path: int(result["parameters"][path]["estimate"]) for path in INTEGER_PATHS if path in result["parameters"]}
         base_doc = reduced.base_document(spec["base"])
@@ -241,10 +252,13 @@ def drop_unseen_effects(
 
 
 def _without(base: dict[str, Any], effect: str) -> dict[str, Any]:
-    """The base document with an effect switched off (friction forces 0, dead band 0)."""
+    """The base document with an effect switched off (friction forces 0, dead band 0, the
+    linkage play's fields left out: absent, the play is off and not part of the structure)."""
     doc = dict(base)
     if effect == "friction":
         doc["friction"] = {**doc.get("friction", {}), "coulomb_n": 0.0, "static_n": 0.0}
+    elif effect == "linkage play":
+        doc["kinematics"] = {k: v for k, v in (doc.get("kinematics") or {}).items() if not k.startswith("linkage_play_")}
     else:
         doc["valve"] = {**doc.get("valve", {}), "deadband_fraction": 0.0}
     return doc

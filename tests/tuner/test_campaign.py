@@ -13,6 +13,7 @@ from models.scenario import preset, scenario_from_document
 from tests.rigs import judge, log_run, paper_gains
 from tuner.campaign import (
     FINAL_EVALUATIONS,
+    LINKAGE_PLAY_PARAMETERS,
     POLISH_EVALUATIONS,
     SCREEN_SUBSTEPS,
     common_parameters,
@@ -30,7 +31,7 @@ from tuner.cli import main
 from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
 from tuner.jobspec import Constraints, parse_job
 from tuner.recordings import parse_recording
-from tuner.structure import RACE_DROP, choose_structure, spool_candidates
+from tuner.structure import RACE_DROP, choose_structure, drop_unseen_effects, spool_candidates
 from tuner.tune import gainset_for
 
 REFS = [({"target_deg": 95, "move_time_s": 6}, 1), ({"target_deg": 70, "move_time_s": 4}, 2),
@@ -320,6 +321,45 @@ def test_a_pressure_lag_that_fits_zero_is_not_scored_further():
     calls.clear()
     _, report = choose_structure(spec, base, ["a", "b", "c"], [], {}, common, calibrate)
     assert calls.count("first-order spool + pressure lag") == 3
+
+
+def test_a_linkage_play_the_runs_cannot_tell_from_zero_is_dropped():
+    """The chosen fit's play gap interval holds 0 and the structure without the play (neither
+    play field fitted, both out of its base: the play absent, off) scores within SIMPLER_WITHIN:
+    the play is dropped. A gap the fit pins (interval above 0), or a structure that scores worse
+    without it, keeps it."""
+    base = preset("rig-30m")
+    common = {"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0}} | LINKAGE_PLAY_PARAMETERS
+    (cand,) = [c for c in spool_candidates(base, common) if c.name == "first-order spool"]
+    play = ("kinematics.linkage_play_deg", "kinematics.linkage_play_smoothing_force_n")
+    doc = base.model_dump(mode="json")
+    doc["kinematics"] = {**doc["kinematics"], "linkage_play_deg": 0.09, "linkage_play_smoothing_force_n": 2000.0}
+    spec = {"base": doc, "noise": {"angle_deg": 0.0027}}
+    seen: list[dict] = []
+    misfit = {True: 1.0, False: 1.03}  # with play, without
+
+    def calibrate(d, texts):
+        seen.append(d)
+        with_play = "kinematics.linkage_play_deg" in d["parameters"]
+        return {"fit": {}, "holdout": {h: {"angle_rmse_deg": misfit[with_play] * 0.00078} for h in d["holdout"]},
+                "parameters": {}}
+
+    def run(ci):
+        seen.clear()
+        result = {"parameters": {"kinematics.linkage_play_deg": {"estimate": 0.09, "ci95": ci}}}
+        report = {"candidates": [{"name": cand.name, "score": 1.0}], "reason": "lowest score", "chosen": cand.name,
+                  "integers": {"values": {"control_delay_samples": 2}}}
+        return drop_unseen_effects(cand, result, report, spec, base, ["a", "b", "c"], [], {}, calibrate), report
+
+    reduced, report = run([-0.06, 0.24])
+    assert reduced.name == "first-order spool without linkage play" and report["chosen"] == reduced.name
+    assert not set(play) & set(reduced.parameters) and "linkage play dropped" in report["reason"]
+    assert len(seen) == 3 and all(not set(play) & set(d["parameters"]) for d in seen)  # one fit per fold
+    assert all(not any(k.startswith("linkage_play") for k in d["base"]["kinematics"]) for d in seen)
+    assert scenario_from_document(seen[0]["base"]).kinematics.linkage_play_deg is None  # absent: off
+    assert run([0.02, 0.16])[0] is cand and not seen  # pinned: not tried
+    misfit[False] = 1.2
+    assert run([-0.06, 0.24])[0] is cand and len(seen) == 3  # worse without: kept
 
 
 def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
