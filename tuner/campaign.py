@@ -35,7 +35,7 @@ import re
 import shutil
 import tempfile
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -522,6 +522,17 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
         raise Stopped("the round was stopped while tuning")
     scenarios = job_scenarios(spec)
     safe, reason, predicted = judge_prediction(gainset, scenarios, spec.constraints)
+    retuned = failed_draws_only(gainset, scenarios, spec.constraints)
+    if retuned:
+        say(f"round {n}: the gains fail {len(retuned)} validation draw(s) and nothing else; tuning again with "
+            "those draws among the tuning scenarios, judged on fresh draws")
+        spec = parse_job(retune_job(job, [scenarios[name] for name in retuned], gainset["gains"]))
+        gainset = run_tuning(spec, progress=tune_progress, should_stop=should_stop,
+                             on_phase=lambda phase: say(f"round {n}: {phase} (the best gains at converged substeps)"))
+        if should_stop is not None and should_stop():
+            raise Stopped("the round was stopped while tuning")
+        scenarios = job_scenarios(spec)
+        safe, reason, predicted = judge_prediction(gainset, scenarios, spec.constraints)
     misfit = replay_misfit_deg(cal)
     if safe and misfit is not None and misfit > max(MARGIN_DEG.values()):
         safe, reason = False, (f"the calibrated model's replays miss the runs by {misfit:.3g} deg RMS (angle), more than "
@@ -534,7 +545,7 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     gainset["campaign"] = {
         "round": n, "kept_from_round": kept, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
         "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
-        "margin_deg": margin, "replay_misfit_deg": misfit, "predicted": predicted, "safe": safe, "reason": reason,
+        "margin_deg": margin, "replay_misfit_deg": misfit, "retuned_for_draws": retuned, "predicted": predicted, "safe": safe, "reason": reason,
         "measured_vs_predicted": comparison, "wall_s": round(time.monotonic() - t0, 1),
     }
     record = {"round": n, "runs": list(c.runs), "gains": gainset["gains"] if safe else None,
@@ -591,10 +602,86 @@ def replay_misfit_deg(cal: Mapping[str, Any]) -> float | None:
     return float(max(rms)) if rms else None
 
 
+RETUNE_SEED_STEP = 1000  # the second tuning's validation draws: seed + this (`retune_job`)
 DRAW_MARGIN_FRACTION = 0.5  # of the round's margin, kept on each validation draw (`judge_prediction`)
 # The validation draws' names in a gain set: `tuner.tune.validation_scenarios` names the Monte-Carlo
 # draws `mc-<i>` (`tuner.variations.draw_scenarios`), `#<n>` added when a name repeats.
 _VALIDATION_DRAW = re.compile(r"validation:mc-\d+(#\d+)?")
+
+
+def prediction_problems(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenario], constraints: Constraints,
+                        ) -> tuple[list[tuple[str, str]], dict[str, Any], int, Constraints, Constraints]:
+    """What `judge_prediction` finds: (scenario name, what it broke) per problem (name "" for the
+    gain set as a whole: no metrics, the certificate), the metrics per scenario, the number of
+    validation draws, and the constraints applied to the tuning scenarios and to the draws."""
+    from tuner.objective import scenario_violations
+
+    full = Constraints(angle_margin_deg=constraints.angle_margin_deg, u_tv_max=constraints.u_tv_max)
+    half = Constraints(angle_margin_deg=DRAW_MARGIN_FRACTION * constraints.angle_margin_deg,
+                       u_tv_max=constraints.u_tv_max)
+    per = dict(gainset.get("metrics") or {})
+    per.update({f"validation:{k}": v for k, v in ((gainset.get("validation") or {}).get("scenarios") or {}).items()})
+    if not per or any(m is None for m in per.values()):
+        return [("", "some scenario has no metrics (the certificate refused the gains, or a run failed)")], per, 0, full, half
+    problems: list[tuple[str, str]] = []  # (scenario, what it broke)
+    draws = 0
+    for name, m in per.items():
+        sc = scenarios.get(name)
+        if sc is None:
+            problems.append((name, f"{name}: not a scenario of the job"))
+            continue
+        if m.get("diverged") or m.get("max_deg") is None or m.get("final_err_deg") is None:
+            problems.append((name, f"{name}: diverged"))
+            continue
+        if full.u_tv_max is not None and m.get("u_tv") is None:
+            problems.append((name, f"{name}: no u_tv"))
+            continue
+        draw = _VALIDATION_DRAW.fullmatch(name) is not None
+        draws += draw
+        hard = half if draw else full
+        viol = scenario_violations(sc, m, hard)
+        lim = sc.limits
+        if viol["max_angle"] > 0:
+            problems.append((name, f"{name}: max {m['max_deg']:.4f} deg above {lim.max_angle_deg - hard.angle_margin_deg:.3f} "
+                             + (f"(the limit less half the margin, {hard.angle_margin_deg:g} deg: a validation draw)"
+                                if draw else f"(the limit less the margin, {hard.angle_margin_deg:g} deg)")))
+        if viol["final_angle"] > 0:
+            problems.append((name, f"{name}: final angle {m['final_err_deg'] + sc.reference.target_deg:.4f} deg outside "
+                                   f"the in-place band [{lim.in_place_low_deg}, {lim.in_place_high_deg}]"))
+        if viol.get("u_tv", 0.0) > 0:
+            problems.append((name, f"{name}: u_tv {m['u_tv']:.4g} above {full.u_tv_max}"))
+    if not (gainset.get("certificate") or {}).get("admissible", False):
+        problems.append(("", "the Lyapunov certificate does not hold"))
+    return problems, per, draws, full, half
+
+
+def failed_draws_only(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenario],
+                      constraints: Constraints) -> list[str]:
+    """The validation draws (`validation:mc-<i>`) the gains fail when they fail nothing else (every
+    tuning scenario and the certificate held); else []."""
+    problems, *_ = prediction_problems(gainset, scenarios, constraints)
+    names = {name for name, _ in problems}
+    if not names or not all(_VALIDATION_DRAW.fullmatch(name) for name in names):
+        return []
+    return sorted(names)
+
+
+def retune_job(job: Mapping[str, Any], failed: Sequence[Scenario], gains: Mapping[str, float]) -> dict[str, Any]:
+    """The round's job for its one second tuning (`run_round`, when only validation draws failed):
+    those draws join the tuning scenarios (there with the full margin), the gains that failed them
+    are one more warm start, and the validation's Monte-Carlo draws are fresh (its seed moved by
+    `RETUNE_SEED_STEP`): the new gains are judged on draws nothing was tuned on.
+
+    Why: with 6 draws tuned on and 8 fresh ones, gains can sit on the tuned draws' edge and miss
+    fresh ones by more than half the margin; on spool55-latency-sag-drift 3 of 8 did, and on the
+    rig those gains reached 95.23 deg. The failed draws are the spread the tuning had not seen."""
+    out: dict[str, Any] = json.loads(json.dumps(job))
+    out["scenarios"] = [*out["scenarios"], *[sc.document() for sc in failed]]
+    out["warm_start"] = [*out.get("warm_start", []), dict(gains)]
+    mc = (out.get("validation") or {}).get("monte_carlo")
+    if isinstance(mc, dict):
+        mc["seed"] = int(mc.get("seed", 0)) + RETUNE_SEED_STEP
+    return out
 
 
 def judge_prediction(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenario],
@@ -617,44 +704,9 @@ def judge_prediction(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenari
     optimum). The draws are there to catch gains that only hold on the scenarios tuned on; such
     gains miss by more than half the margin, and the limit keeps at least half the margin on
     every scenario (0.015, 0.03, 0.05 deg)."""
-    from tuner.objective import scenario_violations
-
-    full = Constraints(angle_margin_deg=constraints.angle_margin_deg, u_tv_max=constraints.u_tv_max)
-    half = Constraints(angle_margin_deg=DRAW_MARGIN_FRACTION * constraints.angle_margin_deg,
-                       u_tv_max=constraints.u_tv_max)
-    per = dict(gainset.get("metrics") or {})
-    per.update({f"validation:{k}": v for k, v in ((gainset.get("validation") or {}).get("scenarios") or {}).items()})
+    problems, per, draws, full, half = prediction_problems(gainset, scenarios, constraints)
     if not per or any(m is None for m in per.values()):
-        return False, "some scenario has no metrics (the certificate refused the gains, or a run failed)", {}
-    problems = []
-    draws = 0
-    for name, m in per.items():
-        sc = scenarios.get(name)
-        if sc is None:
-            problems.append(f"{name}: not a scenario of the job")
-            continue
-        if m.get("diverged") or m.get("max_deg") is None or m.get("final_err_deg") is None:
-            problems.append(f"{name}: diverged")
-            continue
-        if full.u_tv_max is not None and m.get("u_tv") is None:
-            problems.append(f"{name}: no u_tv")
-            continue
-        draw = _VALIDATION_DRAW.fullmatch(name) is not None
-        draws += draw
-        hard = half if draw else full
-        viol = scenario_violations(sc, m, hard)
-        lim = sc.limits
-        if viol["max_angle"] > 0:
-            problems.append(f"{name}: max {m['max_deg']:.4f} deg above {lim.max_angle_deg - hard.angle_margin_deg:.3f} "
-                            + (f"(the limit less half the margin, {hard.angle_margin_deg:g} deg: a validation draw)"
-                               if draw else f"(the limit less the margin, {hard.angle_margin_deg:g} deg)"))
-        if viol["final_angle"] > 0:
-            problems.append(f"{name}: final angle {m['final_err_deg'] + sc.reference.target_deg:.4f} deg outside "
-                            f"the in-place band [{lim.in_place_low_deg}, {lim.in_place_high_deg}]")
-        if viol.get("u_tv", 0.0) > 0:
-            problems.append(f"{name}: u_tv {m['u_tv']:.4g} above {full.u_tv_max}")
-    if not (gainset.get("certificate") or {}).get("admissible", False):
-        problems.append("the Lyapunov certificate does not hold")
+        return False, problems[0][1], {}
     rm = [m["rmse_deg"] for m in per.values() if m.get("rmse_deg") is not None]
     mx = [m["max_deg"] for m in per.values() if m.get("max_deg") is not None]
     first = next(iter(gainset["metrics"].values()))
@@ -662,7 +714,8 @@ def judge_prediction(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenari
                  "max_deg": first.get("max_deg"), "max_deg_worst": max(mx) if mx else None,
                  "scenarios": len(per)}
     if problems:
-        return False, "; ".join(problems[:5]) + (f" (+{len(problems) - 5} more)" if len(problems) > 5 else ""), predicted
+        text = [msg for _, msg in problems]
+        return False, "; ".join(text[:5]) + (f" (+{len(text) - 5} more)" if len(text) > 5 else ""), predicted
     margins = (f"a {full.angle_margin_deg:g} deg margin"
                + (f" ({half.angle_margin_deg:g} deg, half, on the {draws} validation draws)" if draws else ""))
     return True, (f"every hard constraint holds on {len(per)} scenarios with {margins}"

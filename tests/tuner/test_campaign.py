@@ -15,8 +15,10 @@ from tuner.campaign import (
     FINAL_EVALUATIONS,
     LINKAGE_PLAY_PARAMETERS,
     POLISH_EVALUATIONS,
+    RETUNE_SEED_STEP,
     SCREEN_SUBSTEPS,
     common_parameters,
+    failed_draws_only,
     final_spec,
     integer_evidence,
     job_scenarios,
@@ -26,6 +28,7 @@ from tuner.campaign import (
     merge,
     model_error_corners,
     replay_misfit_deg,
+    retune_job,
 )
 from tuner.cli import main
 from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
@@ -247,6 +250,37 @@ def test_judge_prediction_keeps_half_the_margin_on_the_validation_draws():
     assert not ok and "validation:b: max 95.1040 deg above 95.100 (the limit less the margin" in why
     ok, why = judge_at(95.1)  # at the margin: holds
     assert ok and "half" not in why
+
+
+def test_only_failed_validation_draws_send_the_round_to_a_second_tuning():
+    """`failed_draws_only` names the failed validation draws when nothing else failed; `retune_job`
+    adds them to the tuning scenarios, the failed gains to the warm starts, and moves the
+    validation's seed (fresh draws), leaving the job it was given as it was."""
+    sc = preset("rig-30m")
+    c = Constraints(angle_margin_deg=0.10, u_tv_max=0.3)
+    names = {"a": sc, "validation:mc-0": sc, "validation:mc-1": sc, "validation:b": sc}
+
+    def failed(tuned: float = 95.0, certificate: bool = True, **draws: float) -> list[str]:
+        gs = {"metrics": {"a": _metrics(max_deg=tuned)}, "certificate": {"admissible": certificate},
+              "validation": {"scenarios": {k: _metrics(max_deg=v) for k, v in draws.items()}}}
+        return failed_draws_only(gs, names, c)
+
+    assert failed(**{"mc-0": 95.16, "mc-1": 95.12}) == ["validation:mc-0"]
+    assert failed(**{"mc-0": 95.16, "mc-1": 95.17}) == ["validation:mc-0", "validation:mc-1"]
+    assert failed(**{"mc-0": 95.14}) == []  # nothing failed
+    assert failed(95.104, **{"mc-0": 95.16}) == []  # a tuning scenario failed too: no second tuning helps
+    assert failed(certificate=False, **{"mc-0": 95.16}) == []
+    assert failed(b=95.104, **{"mc-0": 95.16}) == []  # an explicit validation scenario is not a draw
+    job = {"scenarios": [sc.document()], "warm_start": [dict(PAPER_EXPERIMENT_GAINS)],
+           "validation": {"monte_carlo": {"draws": 8, "seed": 3}}}
+    before = json.dumps(job, sort_keys=True)
+    draw = scenario_from_document({**sc.document(), "name": "mc-0", "truth_factors": {"bulk_modulus": 0.8}})
+    out = retune_job(job, [draw], {"k1": 1.0})
+    assert json.dumps(job, sort_keys=True) == before
+    assert out["scenarios"][-1]["name"] == "mc-0" and len(out["scenarios"]) == 2
+    assert scenario_from_document(out["scenarios"][-1]).truth_factors.bulk_modulus == 0.8
+    assert out["warm_start"][-1] == {"k1": 1.0} and out["validation"]["monte_carlo"]["seed"] == 3 + RETUNE_SEED_STEP
+    assert parse_job(out | {"controller": "absmc"}).validation.monte_carlo.seed == 3 + RETUNE_SEED_STEP
 
 
 def test_structure_race_searches_the_integers_once_per_candidate_and_drops_the_far_behind():
