@@ -516,22 +516,21 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
             last[0] = time.monotonic()
             say(f"round {n}: tuning, {simulations} simulations, best {best if best is None else f'{best:.4g}'} deg")
 
-    gainset = run_tuning(spec, progress=tune_progress, should_stop=should_stop,
-                         on_phase=lambda phase: say(f"round {n}: {phase} (the best gains at converged substeps)"))
-    if should_stop is not None and should_stop():
-        raise Stopped("the round was stopped while tuning")
-    scenarios = job_scenarios(spec)
+    def tune(spec: JobSpec) -> tuple[dict[str, Any], dict[str, Scenario]]:
+        gainset = run_tuning(spec, progress=tune_progress, should_stop=should_stop,
+                             on_phase=lambda phase: say(f"round {n}: {phase} (the best gains at converged substeps)"))
+        if should_stop is not None and should_stop():
+            raise Stopped("the round was stopped while tuning")
+        return gainset, job_scenarios(spec)
+
+    gainset, scenarios = tune(spec)
     safe, reason, predicted = judge_prediction(gainset, scenarios, spec.constraints)
     retuned = failed_draws_only(gainset, scenarios, spec.constraints)
     if retuned:
         say(f"round {n}: the gains fail {len(retuned)} validation draw(s) and nothing else; tuning again with "
             "those draws among the tuning scenarios, judged on fresh draws")
         spec = parse_job(retune_job(job, [scenarios[name] for name in retuned], gainset["gains"]))
-        gainset = run_tuning(spec, progress=tune_progress, should_stop=should_stop,
-                             on_phase=lambda phase: say(f"round {n}: {phase} (the best gains at converged substeps)"))
-        if should_stop is not None and should_stop():
-            raise Stopped("the round was stopped while tuning")
-        scenarios = job_scenarios(spec)
+        gainset, scenarios = tune(spec)
         safe, reason, predicted = judge_prediction(gainset, scenarios, spec.constraints)
     misfit = replay_misfit_deg(cal)
     if safe and misfit is not None and misfit > max(MARGIN_DEG.values()):
