@@ -436,7 +436,7 @@ def default_tuning(calibrated: Scenario, tuning: list[Scenario], calibration: di
     job: dict[str, Any] = {
         "name": f"campaign-{calibrated.name}", "controller": "absmc",
         "scenarios": [s.document() for s in tuning],
-        "aggregation": {"kind": "worst"},
+        "aggregation": {"kind": "nominal"},
         "constraints": {"u_tv_max": U_TV_MAX, "angle_margin_deg": margin_deg},
         "budget": {"max_simulations": 40000, "max_wall_s": TUNING_WALL_S},
         "strategy": {"global": "cmaes", "local": "slsqp", "local_fraction": 0.05, "batch_size": 16},

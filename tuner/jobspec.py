@@ -73,10 +73,11 @@ DEFAULT_BOUNDS: dict[str, dict[str, Bound]] = {
 
 
 class Aggregation(Strict):
-    """How per-scenario rmse_deg values become one objective: mean, worst (max), or CVaR_alpha
-    (mean of the worst ceil(alpha*n) scenarios)."""
+    """How per-scenario rmse_deg values become one objective: mean, worst (max), CVaR_alpha
+    (mean of the worst ceil(alpha*n) scenarios), or nominal (the first scenario's rmse alone:
+    the other scenarios only constrain, through the hard constraints they must all keep)."""
 
-    kind: Literal["mean", "worst", "cvar"] = "mean"
+    kind: Literal["mean", "worst", "cvar", "nominal"] = "mean"
     alpha: Fraction = 0.25
 
 

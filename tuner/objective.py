@@ -60,6 +60,8 @@ class Evaluation:
 
 
 def aggregate(values: Sequence[float], agg: Aggregation) -> float:
+    if agg.kind == "nominal":
+        return float(values[0])
     v = np.sort(np.asarray(values, dtype=float))[::-1]
     if agg.kind == "mean":
         return float(v.mean())

@@ -489,7 +489,8 @@ class Search:
         scs = self.obj.scenarios
         margin = self.spec.constraints.angle_margin_deg
         cache: dict[bytes, list[tuple[np.ndarray, np.ndarray]]] = {}
-        worst = self.spec.aggregation.kind != "mean"
+        worst = self.spec.aggregation.kind in ("worst", "cvar")
+        nominal = self.spec.aggregation.kind == "nominal"
 
         def gains_of(x: np.ndarray) -> dict[str, float]:
             g = dict(start)
@@ -522,12 +523,14 @@ class Search:
         def f(z: np.ndarray) -> float:
             if worst:
                 return float(z[n])
-            return float(rmse_and_grad(z[:n])[0].mean())
+            vals = rmse_and_grad(z[:n])[0]
+            return float(vals[0] if nominal else vals.mean())
 
         def df(z: np.ndarray) -> np.ndarray:
             if worst:
                 return np.r_[np.zeros(n), 1.0]
-            return rmse_and_grad(z[:n])[1].mean(axis=0)
+            grads = rmse_and_grad(z[:n])[1]
+            return grads[0] if nominal else grads.mean(axis=0)
 
         def cons(z: np.ndarray) -> np.ndarray:
             res = jac_at(z[:n])
@@ -576,7 +579,8 @@ class Search:
         # visited point with the best objective among those meeting the gradient-side constraints.
         def merit(item: tuple[bytes, list[tuple[np.ndarray, np.ndarray]]]) -> float:
             ok = worst or bool(np.all(cons(np.frombuffer(item[0])) >= -1e-9))
-            return float(np.mean([s[0] for s, _ in item[1]])) if ok else math.inf
+            vals = [s[0] for s, _ in item[1]]
+            return (float(vals[0]) if nominal else float(np.mean(vals))) if ok else math.inf
 
         visited = sorted(cache.items(), key=merit)[:1]
         tried = [np.frombuffer(k) for k, _ in visited]

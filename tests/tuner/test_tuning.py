@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+import tuner
 from models.errors import InvalidInput
 from models.scenario import preset
 from tuner.jobspec import parse_job
@@ -154,3 +155,22 @@ def test_integration_check_takes_the_fine_runs_it_is_given_scenario_by_scenario(
     assert integration_check(spec, tuning, g, coarse, fine[::-1]) != fresh
     for sc in tuning:
         assert fresh["scenarios"][sc.name]["rmse_deg_fine"] == simulate_many(sc, [g], substeps=8)[0]["rmse_deg"]
+
+
+def test_nominal_aggregation_ranks_on_the_first_scenario_and_constrains_on_all():
+    """`nominal`: the objective is the first scenario's rmse alone; a gain set that breaks a hard
+    constraint on another scenario is still infeasible."""
+    heavy = {"name": "heavy", "nominal": {"mass_kg": 300}}
+    spec = small_job(scenarios=["paper-ideal", heavy], aggregation={"kind": "nominal"})
+    obj = Objective("absmc", tuning_scenarios(spec), spec.aggregation, parse_job({"name": "c"}).constraints)
+    g = dict(tuner.PAPER_EXPERIMENT_GAINS)
+    (e,) = obj.evaluate([g])
+    rmse = [m["rmse_deg"] for m in e.metrics]
+    assert rmse[0] != rmse[1] and e.objective == rmse[0]
+    tight = Objective("absmc", tuning_scenarios(spec), spec.aggregation,
+                      parse_job({"name": "c", "constraints": {"u_tv_max": 1e-6}}).constraints)
+    (t,) = tight.evaluate([g])
+    assert t.objective == rmse[0] and not t.feasible and t.violations["u_tv"] > 0
+    doc = run_tuning(small_job(scenarios=["paper-ideal", heavy], aggregation={"kind": "nominal"},
+                               budget={"max_simulations": 300, "max_wall_s": 600}))
+    assert doc["objective"]["value_rmse_deg"] == pytest.approx(doc["metrics"]["paper-ideal"]["rmse_deg"], rel=0.02)
