@@ -525,11 +525,16 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
 
     gainset, scenarios = tune(spec)
     safe, reason, predicted = judge_prediction(gainset, scenarios, spec.constraints)
-    retuned = failed_draws_only(gainset, scenarios, spec.constraints)
-    if retuned:
-        say(f"round {n}: the gains fail {len(retuned)} validation draw(s) and nothing else; tuning again with "
+    retuned: list[str] = []
+    for _ in range(MAX_RETUNES):
+        failed = failed_draws_only(gainset, scenarios, spec.constraints)
+        if not failed:
+            break
+        say(f"round {n}: the gains fail {len(failed)} validation draw(s) and nothing else; tuning again with "
             "those draws among the tuning scenarios, judged on fresh draws")
-        spec = parse_job(retune_job(job, [scenarios[name] for name in retuned], gainset["gains"]))
+        job = retune_job(job, [scenarios[name] for name in failed], gainset["gains"])
+        retuned += [d["name"] for d in job["scenarios"][-len(failed):]]
+        spec = parse_job(job)
         gainset, scenarios = tune(spec)
         safe, reason, predicted = judge_prediction(gainset, scenarios, spec.constraints)
     misfit = replay_misfit_deg(cal)
@@ -601,7 +606,8 @@ def replay_misfit_deg(cal: Mapping[str, Any]) -> float | None:
     return float(max(rms)) if rms else None
 
 
-RETUNE_SEED_STEP = 1000  # the second tuning's validation draws: seed + this (`retune_job`)
+RETUNE_SEED_STEP = 1000  # each further tuning's validation draws: the last seed + this (`retune_job`)
+MAX_RETUNES = 2  # further tunings of a round whose gains fail validation draws and nothing else
 DRAW_MARGIN_FRACTION = 0.5  # of the round's margin, kept on each validation draw (`judge_prediction`)
 # The validation draws' names in a gain set: `tuner.tune.validation_scenarios` names the Monte-Carlo
 # draws `mc-<i>` (`tuner.variations.draw_scenarios`), `#<n>` added when a name repeats.
@@ -666,20 +672,22 @@ def failed_draws_only(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenar
 
 
 def retune_job(job: Mapping[str, Any], failed: Sequence[Scenario], gains: Mapping[str, float]) -> dict[str, Any]:
-    """The round's job for its one second tuning (`run_round`, when only validation draws failed):
-    those draws join the tuning scenarios (there with the full margin), the gains that failed them
-    are one more warm start, and the validation's Monte-Carlo draws are fresh (its seed moved by
-    `RETUNE_SEED_STEP`): the new gains are judged on draws nothing was tuned on.
+    """The round's job for a further tuning (`run_round`, when only validation draws failed, at
+    most `MAX_RETUNES` times): those draws join the tuning scenarios (there with the full margin,
+    named `<draw>-seed<validation seed>`, as draws of different seeds share names), the gains that
+    failed them are one more warm start, and the validation's Monte-Carlo draws are fresh (its
+    seed moved by `RETUNE_SEED_STEP`): the new gains are judged on draws nothing was tuned on.
 
     Why: with 6 draws tuned on and 8 fresh ones, gains can sit on the tuned draws' edge and miss
     fresh ones by more than half the margin; on spool55-latency-sag-drift 3 of 8 did, and on the
     rig those gains reached 95.23 deg. The failed draws are the spread the tuning had not seen."""
     out: dict[str, Any] = json.loads(json.dumps(job))
-    out["scenarios"] = [*out["scenarios"], *[sc.document() for sc in failed]]
-    out["warm_start"] = [*out.get("warm_start", []), dict(gains)]
     mc = (out.get("validation") or {}).get("monte_carlo")
+    seed = int(mc.get("seed", 0)) if isinstance(mc, dict) else 0
+    out["scenarios"] = [*out["scenarios"], *[{**sc.document(), "name": f"{sc.name}-seed{seed}"} for sc in failed]]
+    out["warm_start"] = [*out.get("warm_start", []), dict(gains)]
     if isinstance(mc, dict):
-        mc["seed"] = int(mc.get("seed", 0)) + RETUNE_SEED_STEP
+        mc["seed"] = seed + RETUNE_SEED_STEP
     return out
 
 

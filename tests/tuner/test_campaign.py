@@ -277,10 +277,13 @@ def test_only_failed_validation_draws_send_the_round_to_a_second_tuning():
     draw = scenario_from_document({**sc.document(), "name": "mc-0", "truth_factors": {"bulk_modulus": 0.8}})
     out = retune_job(job, [draw], {"k1": 1.0})
     assert json.dumps(job, sort_keys=True) == before
-    assert out["scenarios"][-1]["name"] == "mc-0" and len(out["scenarios"]) == 2
+    assert out["scenarios"][-1]["name"] == "mc-0-seed3" and len(out["scenarios"]) == 2
     assert scenario_from_document(out["scenarios"][-1]).truth_factors.bulk_modulus == 0.8
     assert out["warm_start"][-1] == {"k1": 1.0} and out["validation"]["monte_carlo"]["seed"] == 3 + RETUNE_SEED_STEP
     assert parse_job(out | {"controller": "absmc"}).validation.monte_carlo.seed == 3 + RETUNE_SEED_STEP
+    again = retune_job(out, [draw], {"k1": 2.0})  # a third tuning: the same draw name from the next seed
+    assert [d["name"] for d in again["scenarios"][1:]] == ["mc-0-seed3", f"mc-0-seed{3 + RETUNE_SEED_STEP}"]
+    assert again["validation"]["monte_carlo"]["seed"] == 3 + 2 * RETUNE_SEED_STEP
 
 
 def test_structure_race_searches_the_integers_once_per_candidate_and_drops_the_far_behind():
