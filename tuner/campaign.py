@@ -65,6 +65,7 @@ from tuner.calibrate import (
 )
 from tuner.gains import PAPER_EXPERIMENT_GAINS
 from tuner.jobspec import Constraints, JobSpec, parse_job
+from tuner.objective import aggregate
 from tuner.recordings import Recording, parse_recording
 from tuner.structure import Candidate, choose_structure, drop_unseen_effects
 
@@ -429,6 +430,9 @@ def model_error_corners(sc: Scenario, calibration: Mapping[str, Any] | None = No
     return [scenario_from_document({**d, "name": f"{sc.name}-{n}"}) for n, d in out]
 
 
+WORST_WITHIN = 3.0  # the objective: the calibrated scenario's rmse, or any other's over 3x it, /3
+
+
 def default_tuning(calibrated: Scenario, tuning: list[Scenario], calibration: dict[str, Any] | None,
                    margin_deg: float, seed: int, warm: list[dict[str, float]] | None = None) -> dict[str, Any]:
     """The campaign's job spec before the user's `tuning` fragment is merged over it."""
@@ -436,7 +440,7 @@ def default_tuning(calibrated: Scenario, tuning: list[Scenario], calibration: di
     job: dict[str, Any] = {
         "name": f"campaign-{calibrated.name}", "controller": "absmc",
         "scenarios": [s.document() for s in tuning],
-        "aggregation": {"kind": "nominal"},
+        "aggregation": {"kind": "nominal", "worst_within": WORST_WITHIN},
         "constraints": {"u_tv_max": U_TV_MAX, "angle_margin_deg": margin_deg},
         "budget": {"max_simulations": 40000, "max_wall_s": TUNING_WALL_S},
         "strategy": {"global": "cmaes", "local": "slsqp", "local_fraction": 0.05, "batch_size": 16},
@@ -565,9 +569,10 @@ def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dic
                 say: ProgressFn) -> tuple[dict[str, Any], bool, str, dict[str, Any], int | None]:
     """The newly tuned gains, or the last round's if they are not beaten: gains whose logged runs
     kept every hard constraint on the rig with the round's margin (`proven`) are evidence no model
-    is; the new gains replace them only when judged safe and predicted to track better on the
-    calibrated scenario (the model's best guess of the rig; the corners and draws are for
-    safety, not for ranking). `scenarios`: the job's (`job_scenarios`). Returns (gain set, safe,
+    is; the new gains replace them only when judged safe and predicted to track better by the
+    round's objective (the job's `aggregation` over the tuning scenarios' metrics at converged
+    substeps: the campaign's is the calibrated scenario's rmse, or another scenario's over
+    `WORST_WITHIN` x it). `scenarios`: the job's (`job_scenarios`). Returns (gain set, safe,
     why, predicted, round kept or None)."""
     from tuner.tune import gainset_for
 
@@ -575,19 +580,21 @@ def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dic
     old = gainset_for(spec, proven)
     o_safe, o_reason, o_pred = judge_prediction(old, scenarios, spec.constraints)
 
-    def nominal(g: Mapping[str, Any]) -> float:
-        m = next(iter((g.get("metrics") or {}).values()), None) or {}
-        return math.inf if m.get("rmse_deg") is None else float(m["rmse_deg"])
+    def objective(g: Mapping[str, Any]) -> float:
+        rmse = [m.get("rmse_deg") if m else None for m in (g.get("metrics") or {}).values()]
+        if not rmse or any(r is None for r in rmse):
+            return math.inf
+        return aggregate([float(r) for r in rmse], spec.aggregation)
 
-    new_rmse, old_rmse = nominal(gainset), nominal(old)
+    new_rmse, old_rmse = objective(gainset), objective(old)
     if safe and new_rmse < old_rmse:
-        return gainset, safe, reason + (f"; predicted {new_rmse:.4g} deg on the calibrated scenario against "
+        return gainset, safe, reason + (f"; predicted {new_rmse:.4g} deg by the round's objective against "
                                         f"{old_rmse:.4g} for round {previous['round']}'s gains"), predicted, None
     runs = ", ".join(f"{x['run']}: rmse {x['measured']['rmse_deg']:.4g}, max {x['measured']['max_deg']:.4f} deg"
                      for x in comparison)
     why = (f"round {previous['round']}'s gains kept: they ran on the rig within every hard constraint and the "
-           f"margin ({runs}), and the newly tuned gains " + (f"are predicted {new_rmse:.4g} deg on the calibrated "
-                                                              f"scenario against their {old_rmse:.4g}" if safe else
+           f"margin ({runs}), and the newly tuned gains " + (f"are predicted {new_rmse:.4g} deg by the round's "
+                                                              f"objective against their {old_rmse:.4g}" if safe else
                                                               f"are not safe ({reason})"))
     if not o_safe:
         why += f"; the model alone would not vouch for them ({o_reason})"

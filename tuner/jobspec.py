@@ -74,11 +74,19 @@ DEFAULT_BOUNDS: dict[str, dict[str, Bound]] = {
 
 class Aggregation(Strict):
     """How per-scenario rmse_deg values become one objective: mean, worst (max), CVaR_alpha
-    (mean of the worst ceil(alpha*n) scenarios), or nominal (the first scenario's rmse alone:
-    the other scenarios only constrain, through the hard constraints they must all keep)."""
+    (mean of the worst ceil(alpha*n) scenarios), or nominal (the first scenario's rmse: the
+    other scenarios constrain, through the hard constraints they must all keep, and, with
+    `worst_within` = r, count once their rmse exceeds r x it: max(rmse_0, max_i rmse_i / r))."""
 
     kind: Literal["mean", "worst", "cvar", "nominal"] = "mean"
     alpha: Fraction = 0.25
+    worst_within: Annotated[float, Field(ge=1), NO_BOOL] | None = None
+
+    @model_validator(mode="after")
+    def _worst_within_nominal(self) -> Aggregation:
+        if self.worst_within is not None and self.kind != "nominal":
+            raise ValueError("worst_within: only with kind nominal")
+        return self
 
 
 class Range(Strict):

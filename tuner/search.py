@@ -23,7 +23,7 @@ from scipy.optimize import minimize
 from models.certificate import q_minors
 from tuner.gains import DEFAULT_GAINS
 from tuner.jobspec import Bound, JobSpec
-from tuner.objective import GRADIENT_COST, INFEASIBLE, Evaluation, Objective
+from tuner.objective import GRADIENT_COST, INFEASIBLE, Evaluation, Objective, aggregate
 from tuner.rollout import DEFAULT_SUBSTEPS
 
 log = logging.getLogger(__name__)
@@ -489,8 +489,13 @@ class Search:
         scs = self.obj.scenarios
         margin = self.spec.constraints.angle_margin_deg
         cache: dict[bytes, list[tuple[np.ndarray, np.ndarray]]] = {}
-        worst = self.spec.aggregation.kind in ("worst", "cvar")
-        nominal = self.spec.aggregation.kind == "nominal"
+        agg = self.spec.aggregation
+        # the epigraph's weights: t >= w_k rmse_k (worst: all 1; nominal within r: 1, then 1/r)
+        weights = np.ones(len(scs))
+        if agg.kind == "nominal" and agg.worst_within:
+            weights[1:] = 1.0 / agg.worst_within
+        worst = agg.kind in ("worst", "cvar") or (agg.kind == "nominal" and bool(agg.worst_within))
+        nominal = agg.kind == "nominal" and not worst
 
         def gains_of(x: np.ndarray) -> dict[str, float]:
             g = dict(start)
@@ -535,22 +540,22 @@ class Search:
         def cons(z: np.ndarray) -> np.ndarray:
             res = jac_at(z[:n])
             c = []
-            for sc, (s, _) in zip(scs, res, strict=True):
+            for sc, (s, _), w in zip(scs, res, weights, strict=True):
                 lim = sc.limits
                 c += [lim.max_angle_deg - margin - s[1], s[2] - lim.in_place_low_deg, lim.in_place_high_deg - s[2]]
                 if worst:
-                    c.append(z[n] - s[0])
+                    c.append(z[n] - w * s[0])
             return np.array(c)
 
         def dcons(z: np.ndarray) -> np.ndarray:
             res = jac_at(z[:n])
             g = np.exp(z[:n])
             rows = []
-            for _, J in res:
+            for (_, J), w in zip(res, weights, strict=True):
                 dmax, dfin, drmse = J[1, idx] * g, J[2, idx] * g, J[0, idx] * g
                 rows += [np.r_[-dmax, [0.0] * worst], np.r_[dfin, [0.0] * worst], np.r_[-dfin, [0.0] * worst]]
                 if worst:
-                    rows.append(np.r_[-drmse, 1.0])
+                    rows.append(np.r_[-w * drmse, 1.0])
             return np.array(rows)
 
         def minors(g: Mapping[str, float]) -> tuple[float, ...]:
@@ -564,7 +569,7 @@ class Search:
                 return np.array([1.0])
             return np.array([m / s for m, s in zip(minors(gains_of(z[:n])), scale, strict=True)])
 
-        z0 = x0 if not worst else np.r_[x0, rmse_and_grad(x0)[0].max()]
+        z0 = x0 if not worst else np.r_[x0, (weights * rmse_and_grad(x0)[0]).max()]
         bnds = list(zip(lo, hi, strict=True)) + ([(0.0, None)] if worst else [])
         try:
             res = minimize(
@@ -580,7 +585,9 @@ class Search:
         def merit(item: tuple[bytes, list[tuple[np.ndarray, np.ndarray]]]) -> float:
             ok = worst or bool(np.all(cons(np.frombuffer(item[0])) >= -1e-9))
             vals = [s[0] for s, _ in item[1]]
-            return (float(vals[0]) if nominal else float(np.mean(vals))) if ok else math.inf
+            if agg.kind == "nominal":
+                return aggregate(vals, agg) if ok else math.inf
+            return float(np.mean(vals)) if ok else math.inf
 
         visited = sorted(cache.items(), key=merit)[:1]
         tried = [np.frombuffer(k) for k, _ in visited]

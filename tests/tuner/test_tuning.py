@@ -8,7 +8,7 @@ import tuner
 from models.errors import InvalidInput
 from models.scenario import preset
 from tuner.jobspec import parse_job
-from tuner.objective import Objective
+from tuner.objective import Objective, aggregate
 from tuner.tune import run_tuning, tuning_scenarios
 
 
@@ -81,6 +81,8 @@ def test_wall_budget_is_enforced():
         ({"bounds": {"k1": {"low": 5, "high": 2}}}, "bounds.k1.low"),
         ({"budget": {"max_simulations": 0}}, "budget.max_simulations"),
         ({"aggregation": {"kind": "cvar", "alpha": 2}}, "aggregation.alpha"),
+        ({"aggregation": {"kind": "mean", "worst_within": 2}}, "aggregation.worst_within"),
+        ({"aggregation": {"kind": "nominal", "worst_within": 0.5}}, "aggregation.worst_within"),
         ({"warm_start": [{"k1": float("nan")}]}, "warm_start.0.k1"),
         ({"strategy": {"global": "grid"}}, "strategy.global"),
         ({"bogus": 1}, "bogus"),
@@ -167,10 +169,16 @@ def test_nominal_aggregation_ranks_on_the_first_scenario_and_constrains_on_all()
     (e,) = obj.evaluate([g])
     rmse = [m["rmse_deg"] for m in e.metrics]
     assert rmse[0] != rmse[1] and e.objective == rmse[0]
+    agg = parse_job({"name": "w", "aggregation": {"kind": "nominal", "worst_within": 3}}).aggregation
+    assert aggregate([1.0, 2.0, 2.5], agg) == 1.0 and aggregate([1.0, 6.0, 2.5], agg) == 2.0  # max(v0, max/3)
     tight = Objective("absmc", tuning_scenarios(spec), spec.aggregation,
                       parse_job({"name": "c", "constraints": {"u_tv_max": 1e-6}}).constraints)
     (t,) = tight.evaluate([g])
     assert t.objective == rmse[0] and not t.feasible and t.violations["u_tv"] > 0
-    doc = run_tuning(small_job(scenarios=["paper-ideal", heavy], aggregation={"kind": "nominal"},
-                               budget={"max_simulations": 300, "max_wall_s": 600}))
-    assert doc["objective"]["value_rmse_deg"] == pytest.approx(doc["metrics"]["paper-ideal"]["rmse_deg"], rel=0.02)
+    for a in ({"kind": "nominal"}, {"kind": "nominal", "worst_within": 1.5}):  # the polish's both forms
+        doc = run_tuning(small_job(scenarios=["paper-ideal", heavy], aggregation=a,
+                                   budget={"max_simulations": 300, "max_wall_s": 600}))
+        rm = [doc["metrics"][k]["rmse_deg"] for k in ("paper-ideal", "heavy")]
+        assert doc["search"]["gradient_evaluations"] > 0
+        expect = aggregate(rm, parse_job({"name": "a", "aggregation": a}).aggregation)
+        assert doc["objective"]["value_rmse_deg"] == pytest.approx(expect, rel=0.02)
