@@ -582,9 +582,10 @@ def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dic
 
     def objective(g: Mapping[str, Any]) -> float:
         rmse = [m.get("rmse_deg") if m else None for m in (g.get("metrics") or {}).values()]
-        if not rmse or any(r is None for r in rmse):
+        values = [float(r) for r in rmse if r is not None]
+        if not values or len(values) < len(rmse):
             return math.inf
-        return aggregate([float(r) for r in rmse], spec.aggregation)
+        return aggregate(values, spec.aggregation)
 
     new_rmse, old_rmse = objective(gainset), objective(old)
     if safe and new_rmse < old_rmse:
