@@ -317,7 +317,7 @@ class RoundProgress(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     simulations: int = Field(default=0, description="tuning simulations so far")
-    best_objective: float | None = Field(default=None, description="best worst-case rmse_deg so far")
+    best_objective: float | None = Field(default=None, description="best rmse_deg so far on the calibrated scenario (the objective the round minimises)")
     phase: str | None = Field(default=None, description="structure, calibration, tuning or done")
     message: str | None = Field(default=None, description="the round's latest progress line")
 
