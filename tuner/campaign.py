@@ -615,7 +615,8 @@ def replay_misfit_deg(cal: Mapping[str, Any]) -> float | None:
 
 
 RETUNE_SEED_STEP = 1000  # each further tuning's validation draws: the last seed + this (`retune_job`)
-MAX_RETUNES = 2  # further tunings of a round whose gains fail validation draws and nothing else
+MAX_RETUNES = 1  # further tunings of a round whose gains fail validation draws and nothing else (2 cost
+# spool55-latency-sag-drift 70 s more and deployed nothing either: its third search missed the margin)
 DRAW_MARGIN_FRACTION = 0.5  # of the round's margin, kept on each validation draw (`judge_prediction`)
 # The validation draws' names in a gain set: `tuner.tune.validation_scenarios` names the Monte-Carlo
 # draws `mc-<i>` (`tuner.variations.draw_scenarios`), `#<n>` added when a name repeats.
