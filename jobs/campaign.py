@@ -143,7 +143,7 @@ def check_campaign(doc: dict[str, Any]) -> dict[str, Any]:
     from pydantic import ValidationError
 
     from models.scenario import first_error
-    from tuner.campaign import MARGIN_DEG, CampaignSpec, default_tuning, merge
+    from tuner.campaign import MARGIN_DEG, CampaignSpec, default_tuning, merge_tuning
     from tuner.jobspec import parse_job
 
     try:
@@ -152,7 +152,7 @@ def check_campaign(doc: dict[str, Any]) -> dict[str, Any]:
         raise first_error(exc) from None
     base = base_scenario(spec.model_dump(mode="json"))
     try:
-        parse_job(merge(default_tuning(base, [base], None, MARGIN_DEG["adequate"], spec.seed), spec.tuning))
+        parse_job(merge_tuning(default_tuning(base, [base], None, MARGIN_DEG["adequate"], spec.seed), spec.tuning))
     except InvalidInput as exc:
         raise InvalidInput(f"tuning.{exc.field}", f"{exc.message} (the tuning fragment merged over the "
                            "campaign's defaults)") from None

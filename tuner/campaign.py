@@ -168,9 +168,17 @@ def _resolve_base(base: str | dict[str, Any], d: Path, spec_path: Path) -> Scena
 def _check_tuning(spec: CampaignSpec, base: Scenario, spec_path: Path) -> None:
     """The `tuning` fragment merged over the defaults must be a valid job (checked up front)."""
     try:
-        parse_job(merge(default_tuning(base, [base], None, MARGIN_DEG["adequate"], spec.seed), spec.tuning))
+        parse_job(merge_tuning(default_tuning(base, [base], None, MARGIN_DEG["adequate"], spec.seed), spec.tuning))
     except InvalidInput as exc:
         raise InvalidInput(f"{spec_path}: tuning.{exc.field}", exc.message) from None
+
+
+def merge_tuning(default: Mapping[str, Any], fragment: Mapping[str, Any]) -> dict[str, Any]:
+    """The campaign's job: the user's `tuning` fragment merged over the defaults, except that an
+    `aggregation` in it replaces the default one whole (it is one choice: `{kind: worst}` over
+    the default `{kind: nominal, worst_within: 3}` means the worst case, not an invalid mix)."""
+    base = {k: v for k, v in default.items() if not (k == "aggregation" and "aggregation" in fragment)}
+    return merge(base, fragment)
 
 
 def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
@@ -506,7 +514,7 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
         if comparison and all(x["measured"]["hard_constraints_met"] for x in comparison):
             warm.append(previous["gains"])  # gains that ran safely: the search starts from them too
     tuning = [calibrated, *model_error_corners(calibrated, cal, structure.get("integers"))]
-    job = merge(default_tuning(calibrated, tuning, cal, margin, c.spec.seed, warm), c.spec.tuning)
+    job = merge_tuning(default_tuning(calibrated, tuning, cal, margin, c.spec.seed, warm), c.spec.tuning)
     spec = parse_job(job)
     u_max = spec.constraints.u_tv_max
     if warm and all(x["measured"]["max_deg"] <= c.base.limits.max_angle_deg - margin

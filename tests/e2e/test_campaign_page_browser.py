@@ -29,7 +29,12 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 SHORT = [({"target_deg": 60, "move_time_s": 1.0}, 4), ({"target_deg": 45, "move_time_s": 0.8}, 5),
          ({"target_deg": 50, "move_time_s": 1.0}, 6)]  # fmt: skip
 REFERENCE = {"target_deg": 95.0, "move_time_s": 3.0}
-TUNING = "budget: {max_wall_s: 8, max_simulations: 400}\nvariations: {draws: 1}\nvalidation: {monte_carlo: {draws: 1}}\n"
+# The page's flow, on a tiny budget (400 simulations of 0.25 s runs). Ranked by the campaign's
+# default objective (nominal within 3x) this search found no gains keeping u_tv on its one draw
+# (0.39, seed 2; measured 2026-12-22); ranked by the worst case it does. The objective's quality
+# is measured on full rounds (bench/campaign.py), not here.
+TUNING = ("budget: {max_wall_s: 8, max_simulations: 400}\naggregation: {kind: worst}\nvariations: {draws: 1}\n"
+          "validation: {monte_carlo: {draws: 1}}\n")
 ROUND_TIMEOUT_MS = 400_000
 
 

@@ -26,6 +26,7 @@ from tuner.campaign import (
     keep_proven,
     measured_tracking,
     merge,
+    merge_tuning,
     model_error_corners,
     replay_misfit_deg,
     retune_job,
@@ -95,6 +96,10 @@ def test_an_unknown_campaign_field_and_a_missing_holdout(tmp_path, capsys, logge
 
 def test_merge_and_corners():
     assert merge({"a": {"b": 1, "c": 2}, "d": 1}, {"a": {"b": 3}}) == {"a": {"b": 3, "c": 2}, "d": 1}
+    default = {"aggregation": {"kind": "nominal", "worst_within": 3.0}, "budget": {"max_simulations": 1}}
+    assert merge_tuning(default, {"aggregation": {"kind": "worst"}, "budget": {"max_wall_s": 5}}) == {
+        "aggregation": {"kind": "worst"}, "budget": {"max_simulations": 1, "max_wall_s": 5}}  # one choice, replaced
+    assert merge_tuning(default, {})["aggregation"] == default["aggregation"]
     names = [s.name for s in model_error_corners(preset("rig-30m"))]
     assert names == ["rig-30m-slow-spool", "rig-30m-delay+1", "rig-30m-sensors-late"]
 
