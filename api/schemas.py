@@ -317,7 +317,7 @@ class RoundProgress(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     simulations: int = Field(default=0, description="tuning simulations so far")
-    best_objective: float | None = Field(default=None, description="best rmse_deg so far on the calibrated scenario (the objective the round minimises)")
+    best_objective: float | None = Field(default=None, description="best value so far of the objective the round minimises [deg]: by default the calibrated scenario's rmse_deg, or another tuning scenario's over 3x it, divided by 3")
     phase: str | None = Field(default=None, description="structure, calibration, tuning or done")
     message: str | None = Field(default=None, description="the round's latest progress line")
 
