@@ -118,6 +118,10 @@ class Objective:
         self.gradients = 0
         self.rejected = 0  # candidates refused by the certificate, never simulated
         self.started = time.monotonic()
+        # [deg] per scenario, added to the largest angle before the angle limit is checked: what
+        # the search measured the converged run to exceed its own substeps' run by
+        # (`tuner.search.Search._substep_gap`); zero unless set.
+        self.angle_offsets_deg: list[float] = [0.0] * len(self.scenarios)
 
     def evaluate(self, candidates: Sequence[Mapping[str, float]]) -> list[Evaluation]:
         parsed = [parse_gains(self.controller, g) for g in candidates]
@@ -141,13 +145,23 @@ class Objective:
                 amount = 1.0 + (max(0.0, -min(minors)) if cert.gains_positive else 1.0)
                 out.append(Evaluation(g, False, None, {"certificate": amount}, []))
                 continue
-            out.append(self._score(g, per[i]))
+            out.append(self.score(g, per[i]))
         return out
 
-    def _score(self, g: dict[str, float], metrics: list[dict[str, Any]]) -> Evaluation:
+    def rescore(self, e: Evaluation) -> Evaluation:
+        """`e` judged again from its metrics (no simulation): after `angle_offsets_deg` changed."""
+        return self.score(e.gains, e.metrics) if e.admissible and e.metrics else e
+
+    def score(self, g: dict[str, float], metrics: list[dict[str, Any]],
+              angle_offsets_deg: Sequence[float] | None = None) -> Evaluation:
+        """The evaluation of gains `g` from their metrics per scenario (no simulation), with
+        `angle_offsets_deg` (default: the objective's own) added to each largest angle."""
         viol: dict[str, float] = {}
-        for sc, m in zip(self.scenarios, metrics, strict=True):
+        offsets = self.angle_offsets_deg if angle_offsets_deg is None else angle_offsets_deg
+        for sc, m, off in zip(self.scenarios, metrics, offsets, strict=True):
             for k, v in scenario_violations(sc, m, self.constraints).items():
+                if k == "max_angle":
+                    v += off
                 viol[k] = max(viol.get(k, -math.inf), v)
         rmse = [m["rmse_deg"] for m in metrics]
         obj = None if any(r is None for r in rmse) else aggregate(rmse, self.aggregation)

@@ -42,6 +42,12 @@ POLISH = 2  # basins (best points of the race's best runs) polished by the local
 FINE_PICK = 6  # finalists compared at FINE_FACTOR x the substeps (at most 2 % of the budget)
 FINE_FACTOR = 4
 FINE_SPREAD = 0.1  # finalists within this fraction of the best objective
+GAP_SLACK_DEG = 3e-3  # [deg] added to a measured substep gap of the largest angle (`Search._substep_gap`):
+# the quantiser moves it by up to ~3e-3 deg at random (`tuner.converge.MAX_DEG_TOLERANCE`)
+CONVERGED_PICK = 6  # finalists simulated at converged substeps for the final pick (at most 5 % of the budget)
+CONVERGED_COST = 31  # simulations a converged run costs at most (2 to 32 substeps: 1 + 2 + 4 + 8 + 16)
+GAP_POINTS = 3  # points the gap is measured at (at most; within 5 % of the budget, `_converged_count`)
+GAP_AT = 0.6  # fraction of the global phase (simulations or wall time) at which the gap is measured
 
 
 @dataclass
@@ -104,6 +110,12 @@ class Space:
         return out
 
 
+def converged_cost(metrics: list[dict[str, Any]]) -> int:
+    """Simulations that runs at converged substeps cost (`tuner.converge`: each doubled from
+    `DEFAULT_SUBSTEPS` to its `substeps`, a run at n substeps costing n / `DEFAULT_SUBSTEPS`)."""
+    return sum(2 * int(m.get("substeps", DEFAULT_SUBSTEPS)) // DEFAULT_SUBSTEPS - 1 for m in metrics)
+
+
 def _sampler(spec: JobSpec) -> optuna.samplers.BaseSampler:
     seed = spec.seed
     kind = spec.strategy.global_
@@ -144,6 +156,10 @@ class Search:
         self.fine_pick: dict[str, Any] = {}
         self.fine_metrics: list[dict[str, Any]] | None = None  # of `fine_best`, set by `_fine_pick`
         self.fine_best: Evaluation | None = None
+        self.substep_gap: dict[str, Any] = {}
+        self._gap_measured = False
+        self.finalists: list[Evaluation] = []  # the local phase's results (`_polish`)
+        self.converged_pick: dict[str, Any] = {}
 
     # -- bookkeeping -------------------------------------------------------------------------
     def _better(self, e: Evaluation) -> bool:
@@ -187,6 +203,7 @@ class Search:
             study = self._global(1.0 - local_frac)
             if self.spec.strategy.local == "slsqp" and not self._out_of_budget(1.0):
                 self._polish()
+            self._converged_pick()
         finally:  # also when stopped (cancel, drain): the checkpoint lets a retry continue
             self._mirror([], [], final=True)
         assert self.best is not None
@@ -203,6 +220,8 @@ class Search:
             "wall_s": round(self.obj.elapsed_s, 3),
             "race": self.race,
             "fine_pick": self.fine_pick,
+            "substep_gap": self.substep_gap,
+            "converged_pick": self.converged_pick,
         }
 
     def _warm_starts(self) -> list[dict[str, float]]:
@@ -381,6 +400,12 @@ class Search:
                 top = min(part, key=lambda e: e.penalised)
                 if top.penalised < r.best:
                     r.best, r.best_eval = top.penalised, top
+            if not self._gap_measured and self._phase_done(fraction) >= GAP_AT:
+                self._substep_gap([self.best, *(r.best_eval for r in runs if r.best_eval is not None)])
+                for r in runs:
+                    if r.best_eval is not None:
+                        r.best_eval = self.obj.rescore(r.best_eval)
+                        r.best = r.best_eval.penalised
             while cuts and self.obj.simulations >= cuts[0] and len(runs) > 1:
                 cuts.pop(0)
                 ranked = sorted(runs, key=lambda r: (r.best, r.index))
@@ -418,9 +443,13 @@ class Search:
         race's runs, best first), the local budget shared out; then the final pick among the
         polished points and the global best (`_fine_pick`)."""
         assert self.best is not None
+        if not self._gap_measured:  # (a global phase other than CMA-ES, or one too short to reach GAP_AT)
+            self._substep_gap([self.best, *[e for e in self.basins if e.feasible][:POLISH]])
         starts = [e for e in self.basins if e.feasible][:POLISH] or [self.best]
         n_sc = len(self.obj.scenarios)
         reserve = self._fine_count() * n_sc * FINE_FACTOR
+        if self.spec.substeps is None:
+            reserve += self._converged_count() * n_sc * CONVERGED_COST
         finalists = [self.best]
         for k, start in enumerate(starts):
             left = self.spec.budget.max_simulations - reserve - self.obj.simulations
@@ -432,7 +461,96 @@ class Search:
                 finalists.append(self.best_local)
             if self._out_of_budget(1.0):
                 break
+        self.finalists = finalists
         self._fine_pick(finalists + self.top)
+
+    def _phase_done(self, fraction: float) -> float:
+        """How much of a phase ending at `fraction` of the budget is done (simulations or wall time)."""
+        b = self.spec.budget
+        return max(self.obj.simulations / (b.max_simulations * fraction), self.obj.elapsed_s / (b.max_wall_s * fraction))
+
+    def _substep_gap(self, points: list[Evaluation | None]) -> None:
+        """At `GAP_AT` of CMA-ES's global phase (else before the local phase): per scenario, how far the largest angle of `points` (the best
+        so far and the polish's starts) at converged substeps (`tuner.simulate.simulate_many`)
+        exceeds the search's own; where it does, that gap plus `GAP_SLACK_DEG` is added to the
+        margin the rest of the search keeps (`Objective.angle_offsets_deg`) and every kept
+        evaluation is judged again. A gain set reports its metrics at converged substeps (and a
+        campaign judges them), while the search runs coarser: on stiff models (a 55 Hz spool
+        with encoder latency, a supply that sags with a lag) the optimum the search put at its
+        margin sat 0.01-0.015 deg past it converged. Only when the job leaves the substeps to
+        convergence (`substeps` unset); the runs count in the budget at their substeps' cost."""
+        self._gap_measured = True
+        if self.spec.substeps is not None:
+            return
+        from tuner.simulate import simulate_many
+
+        pts: list[Evaluation] = []
+        for e in points:
+            if e is not None and e.feasible and e.metrics and all(p.gains != e.gains for p in pts):
+                pts.append(e)
+        pts = pts[: min(GAP_POINTS, self._converged_count())]
+        if not pts:
+            return
+        gaps: list[float] = []
+        for k, sc in enumerate(self.obj.scenarios):
+            conv = simulate_many(sc, [p.gains for p in pts], self.obj.controller)
+            self.obj.simulations += converged_cost(conv)
+            diffs = [float(c["max_deg"]) - float(p.metrics[k]["max_deg"]) for c, p in zip(conv, pts, strict=True)
+                     if not c.get("diverged") and c.get("max_deg") is not None and p.metrics[k].get("max_deg") is not None]
+            gaps.append(max(diffs, default=0.0))
+        offsets = [g + GAP_SLACK_DEG if g > 0 else 0.0 for g in gaps]
+        self.substep_gap = {"points": len(pts), "gap_deg": [round(g, 6) for g in gaps],
+                            "offsets_deg": [round(o, 6) for o in offsets]}
+        if not any(offsets):
+            return
+        self.obj.angle_offsets_deg = offsets
+        self.basins = [self.obj.rescore(e) for e in self.basins]
+        self.top = sorted((t for t in map(self.obj.rescore, self.top) if t.feasible), key=lambda t: t.penalised)
+        assert self.best is not None
+        pool = [self.obj.rescore(self.best), *self.top, *self.basins]
+        self.best = min(pool, key=lambda e: (not e.feasible, e.penalised))
+        self._report()
+
+    def _converged_pick(self) -> None:
+        """The final pick at the substeps the gain set reports: of the best `CONVERGED_PICK`
+        distinct feasible candidates (the pick so far first, then the local phase's results and
+        the best seen, by objective), simulated at converged substeps (`simulate_many`), keep
+        the one with the best objective among those that meet every constraint there (the pick
+        so far when it does; when none does, it stays). A search at the margin at 2 substeps can
+        be past it converged (`_substep_gap` narrows that, this decides it). Only when the job
+        leaves the substeps to convergence; counted in the budget at the substeps' cost (reserved
+        by the local phase, `_converged_count`)."""
+        if self.spec.substeps is not None or self.best is None or not self.best.feasible:
+            return
+        from tuner.simulate import simulate_many
+
+        pool: list[Evaluation] = []
+        for e in [self.best, *sorted([*self.finalists, *self.top], key=lambda e: e.penalised)]:
+            if e.feasible and e.metrics and all(p.gains != e.gains for p in pool):
+                pool.append(e)
+        n_sc = len(self.obj.scenarios)
+        affordable = (self.spec.budget.max_simulations - self.obj.simulations) // (n_sc * CONVERGED_COST)
+        pool = pool[: min(self._converged_count(), affordable)]
+        if not pool:
+            return
+        per = [simulate_many(sc, [e.gains for e in pool], self.obj.controller) for sc in self.obj.scenarios]
+        self.obj.simulations += sum(converged_cost(ms) for ms in per)
+        zero = [0.0] * len(per)  # converged: judged as reported
+        judged = [self.obj.score(e.gains, [ms[j] for ms in per], zero) for j, e in enumerate(pool)]
+        ok = [j for j, c in enumerate(judged) if c.feasible]
+        self.converged_pick = {"candidates": len(pool), "feasible": [c.feasible for c in judged],
+                               "objective": [c.objective for c in judged], "kept": None}
+        if not ok:
+            return
+        pick = 0 if 0 in ok else min(ok, key=lambda j: judged[j].penalised)
+        self.converged_pick["kept"] = pick
+        self.best = pool[pick]
+        self._report()
+
+    def _converged_count(self) -> int:
+        """Finalists the converged pick compares: `CONVERGED_PICK`, at most 5 % of the budget."""
+        per = len(self.obj.scenarios) * CONVERGED_COST
+        return min(CONVERGED_PICK, int(0.05 * self.spec.budget.max_simulations / per))
 
     def _fine_count(self) -> int:
         """Finalists the fine pick compares: `FINE_PICK`, at most 2 % of the budget."""
@@ -463,6 +581,7 @@ class Search:
         base = self.spec.substeps or DEFAULT_SUBSTEPS
         fine = Objective(self.obj.controller, self.obj.scenarios, self.obj.aggregation, self.obj.constraints,
                          FINE_FACTOR * base, self.obj.executor)
+        fine.angle_offsets_deg = list(self.obj.angle_offsets_deg)  # closer to converged: conservative
         fine_evals = fine.evaluate([e.gains for e in pool])
         self.obj.simulations += FINE_FACTOR * fine.simulations
         scores = [max(e.penalised, f.penalised) for e, f in zip(pool, fine_evals, strict=True)]
@@ -488,6 +607,7 @@ class Search:
         idx = [all_names.index(n) for n in names]
         scs = self.obj.scenarios
         margin = self.spec.constraints.angle_margin_deg
+        offsets = self.obj.angle_offsets_deg  # the substep gap (`_substep_gap`), per scenario
         cache: dict[bytes, list[tuple[np.ndarray, np.ndarray]]] = {}
         agg = self.spec.aggregation
         # the epigraph's weights: t >= w_k rmse_k (worst: all 1; nominal within r: 1, then 1/r)
@@ -540,9 +660,9 @@ class Search:
         def cons(z: np.ndarray) -> np.ndarray:
             res = jac_at(z[:n])
             c = []
-            for sc, (s, _), w in zip(scs, res, weights, strict=True):
+            for sc, (s, _), w, off in zip(scs, res, weights, offsets, strict=True):
                 lim = sc.limits
-                c += [lim.max_angle_deg - margin - s[1], s[2] - lim.in_place_low_deg, lim.in_place_high_deg - s[2]]
+                c += [lim.max_angle_deg - margin - off - s[1], s[2] - lim.in_place_low_deg, lim.in_place_high_deg - s[2]]
                 if worst:
                     c.append(z[n] - w * s[0])
             return np.array(c)
