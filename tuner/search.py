@@ -470,9 +470,10 @@ class Search:
         return max(self.obj.simulations / (b.max_simulations * fraction), self.obj.elapsed_s / (b.max_wall_s * fraction))
 
     def _substep_gap(self, points: list[Evaluation | None]) -> None:
-        """At `GAP_AT` of CMA-ES's global phase (else before the local phase): per scenario, how far the largest angle of `points` (the best
-        so far and the polish's starts) at converged substeps (`tuner.simulate.simulate_many`)
-        exceeds the search's own; where it does, that gap plus `GAP_SLACK_DEG` is added to the
+        """At `GAP_AT` of CMA-ES's global phase (else before the local phase): per scenario, how
+        far the largest angle of `points` (the best so far and the runs' or the polish's starts,
+        at most `GAP_POINTS`) at converged substeps (`tuner.simulate.simulate_many`) exceeds the
+        search's own; where it does, that gap plus `GAP_SLACK_DEG` is added to the
         margin the rest of the search keeps (`Objective.angle_offsets_deg`) and every kept
         evaluation is judged again. A gain set reports its metrics at converged substeps (and a
         campaign judges them), while the search runs coarser: on stiff models (a 55 Hz spool
