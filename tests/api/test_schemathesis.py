@@ -7,8 +7,8 @@ events and cancel) of every operation, in process through schemathesis' engine o
 Any failure fails the test, not only 5xx.
 
 Two tests in two files, so that pytest-xdist runs them on two workers at once: the coverage
-phase (~3 min) is tests/api/test_schemathesis_coverage.py, the same in the default and the
-acceptance run; the examples, fuzzing and stateful phases are `test_examples_fuzzing_stateful`
+phase (~3-4 min) is tests/api/test_schemathesis_coverage.py, in the acceptance run only (CI's
+15 min); the examples, fuzzing and stateful phases are `test_examples_fuzzing_stateful`
 here, with 50 generated cases per operation and phase in the default run and 100 (the live
 run's --max-examples 100) in the acceptance run (`bash scripts/test -m acceptance`).
 
