@@ -483,8 +483,6 @@ class Search:
         self._gap_measured = True
         if self.spec.substeps is not None:
             return
-        from tuner.simulate import simulate_many
-
         pts: list[Evaluation] = []
         for e in points:
             if e is not None and e.feasible and e.metrics and all(p.gains != e.gains for p in pts):
@@ -493,9 +491,7 @@ class Search:
         if not pts:
             return
         gaps: list[float] = []
-        for k, sc in enumerate(self.obj.scenarios):
-            conv = simulate_many(sc, [p.gains for p in pts], self.obj.controller)
-            self.obj.simulations += converged_cost(conv)
+        for k, conv in enumerate(self._at_converged(pts)):
             diffs = [float(c["max_deg"]) - float(p.metrics[k]["max_deg"]) for c, p in zip(conv, pts, strict=True)
                      if not c.get("diverged") and c.get("max_deg") is not None and p.metrics[k].get("max_deg") is not None]
             gaps.append(max(diffs, default=0.0))
@@ -523,8 +519,6 @@ class Search:
         by the local phase, `_converged_count`)."""
         if self.spec.substeps is not None or self.best is None or not self.best.feasible:
             return
-        from tuner.simulate import simulate_many
-
         pool: list[Evaluation] = []
         for e in [self.best, *sorted([*self.finalists, *self.top], key=lambda e: e.penalised)]:
             if e.feasible and e.metrics and all(p.gains != e.gains for p in pool):
@@ -534,8 +528,7 @@ class Search:
         pool = pool[: min(self._converged_count(), affordable)]
         if not pool:
             return
-        per = [simulate_many(sc, [e.gains for e in pool], self.obj.controller) for sc in self.obj.scenarios]
-        self.obj.simulations += sum(converged_cost(ms) for ms in per)
+        per = self._at_converged(pool)
         zero = [0.0] * len(per)  # converged: judged as reported
         judged = [self.obj.score(e.gains, [ms[j] for ms in per], zero) for j, e in enumerate(pool)]
         ok = [j for j, c in enumerate(judged) if c.feasible]
@@ -547,6 +540,15 @@ class Search:
         self.converged_pick["kept"] = pick
         self.best = pool[pick]
         self._report()
+
+    def _at_converged(self, evals: list[Evaluation]) -> list[list[dict[str, Any]]]:
+        """The metrics of `evals`' gains at converged substeps, [scenario][candidate]
+        (`tuner.simulate.simulate_many`), counted in the budget (`converged_cost`)."""
+        from tuner.simulate import simulate_many
+
+        per = [simulate_many(sc, [e.gains for e in evals], self.obj.controller) for sc in self.obj.scenarios]
+        self.obj.simulations += sum(converged_cost(ms) for ms in per)
+        return per
 
     def _converged_count(self) -> int:
         """Finalists the converged pick compares: `CONVERGED_PICK`, at most 5 % of the budget."""
