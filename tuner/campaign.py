@@ -77,6 +77,8 @@ SCREEN_EVALUATIONS = 30  # least-squares evaluations of each candidate's fit (pe
 FINAL_EVALUATIONS = 60  # ... of the final fit (it starts from the chosen structure's fold fit) ...
 POLISH_EVALUATIONS = 15  # ... at the screening substeps, then these at the substeps its replays need
 TUNING_WALL_S = 100  # [s] the search's wall budget (validation and converged metrics come on top)
+ROUND_WALL_S = 280  # [s] a round's target wall: a further tuning (`retune_wall_s`) gets what is left of it
+MIN_RETUNE_WALL_S = 30  # [s] ... and is not started with less search wall than this
 ProgressFn = Callable[[str], None]
 
 
@@ -538,17 +540,27 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     gainset, scenarios = tune(spec)
     safe, reason, predicted = judge_prediction(gainset, scenarios, spec.constraints)
     retuned: list[str] = []
+    retune_skipped = None
     for _ in range(MAX_RETUNES):
         failed = failed_draws_only(gainset, scenarios, spec.constraints)
         if not failed:
             break
+        wall = retune_wall_s(gainset, time.monotonic() - t0, spec.budget.max_wall_s)
+        if wall is None:
+            retune_skipped = (f"no further tuning for the {len(failed)} failed validation draw(s): less than "
+                              f"{MIN_RETUNE_WALL_S} s of search wall left of the round's {ROUND_WALL_S} s")
+            say(f"round {n}: {retune_skipped}")
+            break
         say(f"round {n}: the gains fail {len(failed)} validation draw(s) and nothing else; tuning again with "
-            "those draws among the tuning scenarios, judged on fresh draws")
+            f"those draws among the tuning scenarios, judged on fresh draws (search wall {wall:.0f} s)")
         job = retune_job(job, [scenarios[name] for name in failed], gainset["gains"])
+        job["budget"] = {**job.get("budget", {}), "max_wall_s": wall}
         retuned += [d["name"] for d in job["scenarios"][-len(failed):]]
         spec = parse_job(job)
         gainset, scenarios = tune(spec)
         safe, reason, predicted = judge_prediction(gainset, scenarios, spec.constraints)
+    if retune_skipped is not None and not safe:
+        reason = f"{reason}; {retune_skipped}"
     misfit = replay_misfit_deg(cal)
     if safe and misfit is not None and misfit > max(MARGIN_DEG.values()):
         safe, reason = False, (f"the calibrated model's replays miss the runs by {misfit:.3g} deg RMS (angle), more than "
@@ -561,7 +573,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     gainset["campaign"] = {
         "round": n, "kept_from_round": kept, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
         "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
-        "margin_deg": margin, "replay_misfit_deg": misfit, "retuned_for_draws": retuned, "predicted": predicted, "safe": safe, "reason": reason,
+        "margin_deg": margin, "replay_misfit_deg": misfit, "retuned_for_draws": retuned,
+        "retune_skipped": retune_skipped, "predicted": predicted, "safe": safe, "reason": reason,
         "measured_vs_predicted": comparison, "wall_s": round(time.monotonic() - t0, 1),
     }
     record = {"round": n, "runs": list(c.runs), "gains": gainset["gains"] if safe else None,
@@ -686,6 +699,20 @@ def failed_draws_only(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenar
     if not names or not all(_VALIDATION_DRAW.fullmatch(name) for name in names):
         return []
     return sorted(names)
+
+
+def retune_wall_s(gainset: Mapping[str, Any], elapsed_s: float, job_wall_s: float) -> float | None:
+    """The search wall [s] of a further tuning started `elapsed_s` into a round: what is left of
+    `ROUND_WALL_S` once the first tuning's work beyond its search (compiling, the converged
+    metrics, validation: its `provenance.wall_s` less its `search.wall_s`) is set aside for this
+    one too, at most the job's own wall budget; None when under `MIN_RETUNE_WALL_S`.
+
+    Why: on spool55-latency-sag-drift round 0 (2026-12-22) calibration, the search, its
+    validation and a second search of the full 100 s took 303 s, over acceptance 5's 300."""
+    overhead = float((gainset.get("provenance") or {}).get("wall_s", 0.0)) - float(
+        (gainset.get("search") or {}).get("wall_s", 0.0))
+    left = min(float(job_wall_s), ROUND_WALL_S - elapsed_s - max(overhead, 0.0))
+    return None if left < MIN_RETUNE_WALL_S else round(left, 1)
 
 
 def retune_job(job: Mapping[str, Any], failed: Sequence[Scenario], gains: Mapping[str, float]) -> dict[str, Any]:

@@ -14,8 +14,10 @@ from tests.rigs import judge, log_run, paper_gains
 from tuner.campaign import (
     FINAL_EVALUATIONS,
     LINKAGE_PLAY_PARAMETERS,
+    MIN_RETUNE_WALL_S,
     POLISH_EVALUATIONS,
     RETUNE_SEED_STEP,
+    ROUND_WALL_S,
     SCREEN_SUBSTEPS,
     common_parameters,
     failed_draws_only,
@@ -30,6 +32,7 @@ from tuner.campaign import (
     model_error_corners,
     replay_misfit_deg,
     retune_job,
+    retune_wall_s,
 )
 from tuner.cli import main
 from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
@@ -289,6 +292,17 @@ def test_only_failed_validation_draws_send_the_round_to_a_second_tuning():
     again = retune_job(out, [draw], {"k1": 2.0})  # a third tuning: the same draw name from the next seed
     assert [d["name"] for d in again["scenarios"][1:]] == ["mc-0-seed3", f"mc-0-seed{3 + RETUNE_SEED_STEP}"]
     assert again["validation"]["monte_carlo"]["seed"] == 3 + 2 * RETUNE_SEED_STEP
+
+
+def test_a_further_tuning_gets_what_is_left_of_the_round_wall():
+    """`retune_wall_s`: the round's target wall less the time spent and the first tuning's work
+    beyond its search (compile, converged metrics, validation), at most the job's own wall, and
+    no further tuning when under `MIN_RETUNE_WALL_S` is left."""
+    gs = {"provenance": {"wall_s": 115.0}, "search": {"wall_s": 100.0}}  # 15 s beyond the search
+    assert retune_wall_s(gs, 100.0, 100.0) == 100.0  # plenty left: the job's own wall
+    assert retune_wall_s(gs, 200.0, 100.0) == ROUND_WALL_S - 200.0 - 15.0
+    assert retune_wall_s(gs, ROUND_WALL_S - 15.0 - MIN_RETUNE_WALL_S + 1, 100.0) is None
+    assert retune_wall_s({}, 0.0, 900.0) == ROUND_WALL_S  # no record of the first: the round's whole wall
 
 
 def test_structure_race_searches_the_integers_once_per_candidate_and_drops_the_far_behind():
