@@ -77,8 +77,11 @@ SCREEN_EVALUATIONS = 30  # least-squares evaluations of each candidate's fit (pe
 FINAL_EVALUATIONS = 60  # ... of the final fit (it starts from the chosen structure's fold fit) ...
 POLISH_EVALUATIONS = 15  # ... at the screening substeps, then these at the substeps its replays need
 TUNING_WALL_S = 100  # [s] the search's wall budget (validation and converged metrics come on top)
-ROUND_WALL_S = 280  # [s] a round's target wall: a further tuning (`retune_wall_s`) gets what is left of it
+ROUND_WALL_S = 280  # [s] a round's target wall: the searches (`first_tuning_wall_s`, `retune_wall_s`) get what is left
 MIN_RETUNE_WALL_S = 30  # [s] ... and is not started with less search wall than this
+FIRST_TUNING_OVERHEAD_S = 30  # [s] set aside for the first tuning's work after its search (compile,
+# the converged metrics, validation: 30 s measured with a cold compile cache, `first_tuning_wall_s`)
+MIN_TUNING_WALL_S = 60  # [s] the first search's wall is never cut below this
 ProgressFn = Callable[[str], None]
 
 
@@ -517,12 +520,17 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
             warm.append(previous["gains"])  # gains that ran safely: the search starts from them too
     tuning = [calibrated, *model_error_corners(calibrated, cal, structure.get("integers"))]
     job = merge_tuning(default_tuning(calibrated, tuning, cal, margin, c.spec.seed, warm), c.spec.tuning)
+    deadline = "max_wall_s" not in (c.spec.tuning.get("budget") or {})  # a wall the user set is theirs
+    if deadline:
+        job["budget"] = {**job["budget"], "max_wall_s": first_tuning_wall_s(time.monotonic() - t0,
+                                                                            float(job["budget"]["max_wall_s"]))}
     spec = parse_job(job)
     u_max = spec.constraints.u_tv_max
     if warm and all(x["measured"]["max_deg"] <= c.base.limits.max_angle_deg - margin
                     and (u_max is None or x["measured"]["u_tv"] <= u_max) for x in comparison):
         proven = warm[0]  # ... with the round's margin and the valve-wear bound: kept unless beaten
-    say(f"round {n}: model {structure['chosen']} ({verdict}); tuning over {len(tuning)} scenarios + 6 draws")
+    say(f"round {n}: model {structure['chosen']} ({verdict}); tuning over {len(tuning)} scenarios + 6 draws "
+        f"(search wall {spec.budget.max_wall_s:.0f} s)")
     last = [0.0]
 
     def tune_progress(simulations: int, best: float | None, *args: Any, **kw: Any) -> None:
@@ -545,7 +553,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
         failed = failed_draws_only(gainset, scenarios, spec.constraints)
         if not failed:
             break
-        wall = retune_wall_s(gainset, time.monotonic() - t0, spec.budget.max_wall_s)
+        wall = (retune_wall_s(gainset, time.monotonic() - t0, spec.budget.max_wall_s) if deadline
+                else spec.budget.max_wall_s)
         if wall is None:
             retune_skipped = (f"no further tuning for the {len(failed)} failed validation draw(s): less than "
                               f"{MIN_RETUNE_WALL_S} s of search wall left of the round's {ROUND_WALL_S} s")
@@ -699,6 +708,16 @@ def failed_draws_only(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenar
     if not names or not all(_VALIDATION_DRAW.fullmatch(name) for name in names):
         return []
     return sorted(names)
+
+
+def first_tuning_wall_s(elapsed_s: float, job_wall_s: float) -> float:
+    """The first search's wall [s], `elapsed_s` into a round (the calibration's time): the job's
+    wall, cut to what `ROUND_WALL_S` leaves once `FIRST_TUNING_OVERHEAD_S` is set aside for the
+    work after the search, never under `MIN_TUNING_WALL_S`.
+
+    Why: with a cold compile cache (the first round on a machine) unseen-play-latency's structure
+    choice took 172 s, the search its 100 s and the rest 30 s: 303 s (2026-12-23)."""
+    return round(min(job_wall_s, max(MIN_TUNING_WALL_S, ROUND_WALL_S - elapsed_s - FIRST_TUNING_OVERHEAD_S)), 1)
 
 
 def retune_wall_s(gainset: Mapping[str, Any], elapsed_s: float, job_wall_s: float) -> float | None:

@@ -13,8 +13,10 @@ from models.scenario import preset, scenario_from_document
 from tests.rigs import judge, log_run, paper_gains
 from tuner.campaign import (
     FINAL_EVALUATIONS,
+    FIRST_TUNING_OVERHEAD_S,
     LINKAGE_PLAY_PARAMETERS,
     MIN_RETUNE_WALL_S,
+    MIN_TUNING_WALL_S,
     POLISH_EVALUATIONS,
     RETUNE_SEED_STEP,
     ROUND_WALL_S,
@@ -22,6 +24,7 @@ from tuner.campaign import (
     common_parameters,
     failed_draws_only,
     final_spec,
+    first_tuning_wall_s,
     integer_evidence,
     job_scenarios,
     judge_prediction,
@@ -294,7 +297,7 @@ def test_only_failed_validation_draws_send_the_round_to_a_second_tuning():
     assert again["validation"]["monte_carlo"]["seed"] == 3 + 2 * RETUNE_SEED_STEP
 
 
-def test_a_further_tuning_gets_what_is_left_of_the_round_wall():
+def test_the_searches_get_what_is_left_of_the_round_wall():
     """`retune_wall_s`: the round's target wall less the time spent and the first tuning's work
     beyond its search (compile, converged metrics, validation), at most the job's own wall, and
     no further tuning when under `MIN_RETUNE_WALL_S` is left."""
@@ -303,6 +306,11 @@ def test_a_further_tuning_gets_what_is_left_of_the_round_wall():
     assert retune_wall_s(gs, 200.0, 100.0) == ROUND_WALL_S - 200.0 - 15.0
     assert retune_wall_s(gs, ROUND_WALL_S - 15.0 - MIN_RETUNE_WALL_S + 1, 100.0) is None
     assert retune_wall_s({}, 0.0, 900.0) == ROUND_WALL_S  # no record of the first: the round's whole wall
+    # the first search: what the round leaves after the calibration, less the work after a search
+    assert first_tuning_wall_s(60.0, 100.0) == 100.0
+    assert first_tuning_wall_s(172.0, 100.0) == ROUND_WALL_S - 172.0 - FIRST_TUNING_OVERHEAD_S
+    assert first_tuning_wall_s(270.0, 100.0) == MIN_TUNING_WALL_S  # never under the floor
+    assert first_tuning_wall_s(270.0, 20.0) == 20.0  # nor over the job's own
 
 
 def test_structure_race_searches_the_integers_once_per_candidate_and_drops_the_far_behind():
