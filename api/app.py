@@ -25,7 +25,8 @@ from api.routes import jobs, ops, sim
 from api.services import PlotCache, StatusCache
 from api.settings import Settings
 from api.sse import JobFeed
-from jobs.store import JobState, JobStore, open_store
+from jobs.connect import open_store
+from jobs.store import JobState, JobStore
 
 DESCRIPTION = """\
 Tunes the gains of the adaptive backstepping sliding-mode controller (and its baselines) of an

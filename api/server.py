@@ -107,7 +107,7 @@ def serve(
     log_level: str = "info",
 ) -> int:
     """Run until SIGINT/SIGTERM; returns the exit code."""
-    from jobs.store import open_store
+    from jobs.connect import open_store
 
     logging.basicConfig(
         level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"

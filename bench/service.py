@@ -55,7 +55,7 @@ def pg_database() -> Iterator[str]:
 
 
 def _claimer(url: str, out: multiprocessing.Queue) -> None:
-    from jobs.store import open_store
+    from jobs.connect import open_store
 
     store = open_store(url, migrate=False)
     n = 0
@@ -69,7 +69,7 @@ def _claimer(url: str, out: multiprocessing.Queue) -> None:
 
 
 def claim_throughput(url: str, jobs: int, procs: int) -> float:
-    from jobs.store import open_store
+    from jobs.connect import open_store
 
     store = open_store(url)
     for i in range(jobs):

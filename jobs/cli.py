@@ -127,7 +127,7 @@ def run_worker_command(args: argparse.Namespace) -> int:
             return run_worker_process(opts, handle_signals=(signal.SIGTERM,), watch_parent=True)
         if opts.heartbeat_s >= opts.lease_s:
             raise InvalidInput("--heartbeat-seconds", "must be shorter than --lease-seconds")
-        from jobs.store import open_store
+        from jobs.connect import open_store
 
         open_store(opts.database_url).close()  # fail early on a bad URL; migrate once
         try:

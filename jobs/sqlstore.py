@@ -79,7 +79,7 @@ _COLS = JOB_COLUMNS
 
 
 class SqlJobStore(CampaignStoreMixin):
-    """The SQL job store (and `jobs.store.CampaignStore`); build it with `jobs.store.open_store`."""
+    """The SQL job store (and `jobs.store.CampaignStore`); build it with `jobs.connect.open_store`."""
 
     def __init__(
         self,

@@ -14,7 +14,7 @@ expired and was rescued, the old holder's `heartbeat`/`complete`/`fail`/... retu
 nothing. `attempts` counts claims (a `requeue` gives its attempt back). `version` grows by one on
 every change of the row (use it for ETags).
 
-`open_store(url)` is the one constructor; it runs the Alembic migrations to head.
+`jobs.connect.open_store(url)` is the one constructor; it runs the Alembic migrations to head.
 """
 
 from __future__ import annotations
@@ -331,30 +331,3 @@ class CampaignStore(Protocol):
 @runtime_checkable
 class CampaignJobStore(JobStore, CampaignStore, Protocol):
     """Both halves in one database (`SqlJobStore`): what the campaign API needs."""
-
-
-Clock = Callable[[], datetime]
-
-
-def open_store(
-    url: str | None = None, *, migrate: bool = True, clock: Clock | None = None
-) -> JobStore:
-    """Open the job store at `url` (a SQLAlchemy URL; None -> `TUNER_DATABASE_URL`, else the
-    default SQLite file, see `jobs.settings`) and bring its schema to head.
-
-    Supported: ``sqlite:///path`` (WAL, busy timeout), ``sqlite://`` (in-memory, one process; for
-    tests) and ``postgresql://`` / ``postgresql+psycopg://``. `clock` (tz-aware UTC) is for tests.
-    Raises `StoreUnavailable` if the database cannot be reached.
-    """
-    from jobs.settings import load_settings, normalize_url
-    from jobs.sqlstore import SqlJobStore
-
-    resolved = normalize_url(url) if url is not None else load_settings().resolved_database_url()
-    store = SqlJobStore(resolved, clock=clock)
-    if migrate:
-        try:
-            store.migrate()
-        except BaseException:
-            store.close()
-            raise
-    return store

@@ -507,7 +507,7 @@ def run_worker_process(
 ) -> int:
     """Run one worker in this process until drained (or one job, with ``once``); exit code.
     With `watch_parent`, also drain when the parent process goes away."""
-    from jobs.store import open_store
+    from jobs.connect import open_store
 
     parent = os.getppid()
     store = open_store(opts.database_url)

@@ -111,12 +111,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def cmd_record(args: argparse.Namespace) -> int:
     from tuner.calibrate import load_any_scenario
-    from tuner.cli import _read_gains
-    from tuner.gains import DEFAULT_GAINS
+    from tuner.gains import DEFAULT_GAINS, read_gains_option
     from tuner.recordings import record_run
 
     sc = load_any_scenario(args.scenario, "--scenario")
-    gains = _read_gains(args.gains) if args.gains else DEFAULT_GAINS[args.controller]
+    gains = read_gains_option(args.gains) if args.gains else DEFAULT_GAINS[args.controller]
     text = record_run(sc, gains, args.controller)
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -11,7 +11,6 @@ import functools
 import json
 import sys
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 from models.errors import InvalidInput, NotFound, TunerError
@@ -29,27 +28,12 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def _read_gains(text: str) -> dict[str, Any]:
-    from models.scenario import read_document
-    from tuner.gains import parse_gain_string
-
-    path = Path(text)
-    if path.suffix.lower() in (".json", ".yaml", ".yml") or path.exists():
-        if not path.exists():
-            raise InvalidInput("--gains", f"file not found: {text}")
-        doc = read_document(path)
-        if not isinstance(doc, dict):
-            raise InvalidInput("--gains", "the gains file must hold an object")
-        return doc
-    return parse_gain_string(text)
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from tuner.gains import DEFAULT_GAINS
+    from tuner.gains import DEFAULT_GAINS, read_gains_option
     from tuner.plots import plot_result
     from tuner.simulate import simulate
 
-    gains = _read_gains(args.gains) if args.gains else DEFAULT_GAINS[args.controller]
+    gains = read_gains_option(args.gains) if args.gains else DEFAULT_GAINS[args.controller]
     if args.substeps is not None and not 1 <= args.substeps <= 64:
         raise InvalidInput("--substeps", "must be an integer in 1..64")
     result = simulate(args.scenario, gains, args.controller, substeps=args.substeps)

@@ -72,6 +72,11 @@ from tuner.lanes import LaneModel, lane_summaries, simd_enabled
 from tuner.rollout import BATCH_THREADS, CompiledModel, Inputs, compiled
 from tuner.steps import ModelKey
 
+# A gradient evaluation (forward loop + adjoint) counts as this many simulations in the budget
+# and in a tile's work (bench/rollout.py measures the ratio; this is its upper bound, so the
+# count is conservative).
+GRADIENT_COST = 5
+
 if TYPE_CHECKING:
     from tuner.simulate import Prepared
 
@@ -183,8 +188,6 @@ class Executor:
 
     def jacobians(self, block: ScenarioBlock, G: Array) -> list[list[tuple[Array, Array]]]:
         """J[b][s] = (signals [3], J [3 x ng]) of gain column b on scenario s."""
-        from tuner.objective import GRADIENT_COST
-
         out = self.run(JACOBIAN_KERNEL, block, G, float(GRADIENT_COST))
         return [[(r[0], r[1]) for r in row] for row in out]
 

@@ -78,3 +78,21 @@ def parse_gain_string(text: str) -> dict[str, Any]:
         except ValueError:
             raise InvalidInput(f"gains.{name.strip()}", f"not a number: {value!r}") from None
     return out
+
+
+def read_gains_option(text: str) -> dict[str, Any]:
+    """A `--gains` option: a JSON/YAML file holding an object (a gain set, or gains by name), or
+    `k1=240,k2=150,...` (`parse_gain_string`). Raises `InvalidInput` naming `--gains`."""
+    from pathlib import Path
+
+    from models.scenario import read_document
+
+    path = Path(text)
+    if path.suffix.lower() in (".json", ".yaml", ".yml") or path.exists():
+        if not path.exists():
+            raise InvalidInput("--gains", f"file not found: {text}")
+        doc = read_document(path)
+        if not isinstance(doc, dict):
+            raise InvalidInput("--gains", "the gains file must hold an object")
+        return doc
+    return parse_gain_string(text)

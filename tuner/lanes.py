@@ -52,7 +52,7 @@ import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import casadi as ca
 import numpy as np
@@ -60,12 +60,17 @@ from numpy.typing import NDArray
 
 from models.metrics import ACCUMULATORS, SUMMARY, summary_finish
 from tuner.compile import cached_library, compile_library, compiler, record_library, simd_cpu
-from tuner.steps import ModelKey
-
-if TYPE_CHECKING:
-    from tuner.rollout import Inputs
+from tuner.steps import NOISE_ROW, ModelKey, accumulating, loop_start
 
 log = logging.getLogger(__name__)
+
+
+class RolloutInputs(Protocol):
+    """What a lane reads of a scenario's inputs (`tuner.rollout.Inputs`): p, cols, lim as
+    column-major arrays."""
+
+    @property
+    def arrays(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]: ...
 
 # Rollouts per group: 4, one AVX2 vector of doubles (`TUNER_LANES=8`: two vectors per step
 # instruction stream; measured no faster, the step's spills double).
@@ -196,7 +201,6 @@ def _functions(key: ModelKey) -> tuple[ca.Function, ca.Function, ca.Function, in
     """(setup, step, finish, index of the checksum in the loop state) of a structure, all SX:
 
     setup(g, p, lim, noise0) -> (Xa0, da), step(Xa, col, da) -> Xa_next, finish(Xa) -> summary."""
-    from tuner.rollout import _accumulating, loop_start
     from tuner.steps import build_step
 
     st = build_step(key)
@@ -204,7 +208,7 @@ def _functions(key: ModelKey) -> tuple[ca.Function, ca.Function, ca.Function, in
     g, p, lim, noise0 = ca.SX.sym("g", ng), ca.SX.sym("p", np_), ca.SX.sym("lim", 2), ca.SX.sym("noise0")
     Xa0, da = loop_start(st.init(g, p, noise0), st.pre(g, p), p, lim)
     setup = ca.Function("setup", [g, p, lim, noise0], [Xa0, da])
-    acc_step = _accumulating(st.fast, key.outputs)
+    acc_step = accumulating(st.fast, key.outputs)
     Xa, col, dsym = (ca.SX.sym(n, acc_step.size1_in(j)) for j, n in enumerate(("Xa", "col", "da")))
     step = ca.Function("step", [Xa, col, dsym], [acc_step(Xa, col, dsym)[0]])
     nx = st.fast.size1_in(0)
@@ -295,8 +299,6 @@ long long lanes_summary(long long n, long long active, const double* const* g, c
 def lane_source(key: ModelKey, lanes: int = LANES) -> str:
     """The C of `lanes_summary` for a structure (raises `Unsupported` for an operation or a
     math function without a libmvec AVX2 variant)."""
-    from tuner.rollout import NOISE_ROW
-
     setup, step, finish, ichk = _functions(key)
     used: set[str] = set()
 
@@ -337,7 +339,7 @@ class LaneModel:
         self._f.argtypes = [ctypes.c_longlong, ctypes.c_longlong] + [ctypes.c_void_p] * 5
         self.n = key.n_samples + 1
 
-    def group(self, g: Sequence[NDArray[np.float64]], inputs: Sequence[Inputs], out: NDArray[np.float64]) -> int:
+    def group(self, g: Sequence[NDArray[np.float64]], inputs: Sequence[RolloutInputs], out: NDArray[np.float64]) -> int:
         """At most `LANES` rollouts: lane l is (g[l], inputs[l]); their
         summaries into the rows of `out` (len(g) x len(SUMMARY), C order). Returns the samples
         run (fewer than N+1 when every lane diverged)."""
@@ -354,7 +356,7 @@ class LaneModel:
             op[lane] = out[lane].ctypes.data if lane < m else scratch[lane].ctypes.data
         return int(self._f(self.n, m, gp, pp, cp, lp, op))
 
-    def summaries(self, G: NDArray[np.float64], inputs: Sequence[Inputs], threads: int = 2) -> NDArray[np.float64]:
+    def summaries(self, G: NDArray[np.float64], inputs: Sequence[RolloutInputs], threads: int = 2) -> NDArray[np.float64]:
         """Summaries (len(SUMMARY) x B) of the pairs (G[:, b], inputs[b]) (`lane_summaries`)."""
         return lane_summaries([(self, G[:, b], inputs[b]) for b in range(G.shape[1])], threads).T.copy()
 
@@ -362,7 +364,7 @@ class LaneModel:
 _POOL = ThreadPoolExecutor(2, thread_name_prefix="lanes")
 
 
-def lane_summaries(items: Sequence[tuple[LaneModel, NDArray[np.float64], Inputs]], threads: int = 2) -> NDArray[np.float64]:
+def lane_summaries(items: Sequence[tuple[LaneModel, NDArray[np.float64], RolloutInputs]], threads: int = 2) -> NDArray[np.float64]:
     """Summaries (len(items) x len(SUMMARY)) of rollouts `(model, g, inputs)`: consecutive items
     of one model share a vector (`LANES` at a time; order the items so that they do), the groups
     run on `threads` threads (at most 2) that take the next group as they finish one. A lane's

@@ -20,15 +20,12 @@ import numpy as np
 from models.certificate import certify
 from models.design import DesignModel
 from models.scenario import Scenario
-from tuner.executor import Executor, LocalExecutor, ScenarioBlock
+from tuner.executor import GRADIENT_COST, Executor, LocalExecutor, ScenarioBlock
 from tuner.gains import gain_vector, law, parse_gains
 from tuner.jobspec import Aggregation, Constraints
 from tuner.rollout import DEFAULT_SUBSTEPS
 from tuner.simulate import Prepared, prepare
 
-# A gradient evaluation (forward loop + adjoint) counts as this many simulations in the budget
-# (bench/rollout.py measures the ratio; this is its upper bound, so the count is conservative).
-GRADIENT_COST = 5
 INFEASIBLE = 100.0  # penalised objective offset for infeasible (simulated) candidates [deg]
 NOT_ADMISSIBLE = 1000.0  # ... and for candidates rejected by the certificate
 

@@ -18,7 +18,6 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -30,8 +29,6 @@ from models.metrics import (
     SUMMARY,
     reference_entry_s,
     summary_finish,
-    summary_start,
-    summary_update,
 )
 from models.plant import PLANT_FIELDS, PlantStructure, plant_parameters, stage_times
 from models.reference import quintic_deg
@@ -45,7 +42,15 @@ from tuner.compile import (
     record_library,
 )
 from tuner.lanes import LaneModel, lane_model
-from tuner.steps import COLUMN_ROWS, ModelKey, build_step, build_time_load, evaluate_elementwise
+from tuner.steps import (
+    NOISE_ROW,
+    ModelKey,
+    accumulating,
+    build_step,
+    build_time_load,
+    evaluate_elementwise,
+    loop_start,
+)
 
 SIGNALS = ("rmse_deg", "max_deg", "final_deg")
 DEFAULT_SUBSTEPS = 2
@@ -60,7 +65,6 @@ def block_samples(substeps: int) -> int:
     on a loaded 2-core machine, against ~13 s at 2)."""
     return max(1, BLOCK * DEFAULT_SUBSTEPS // max(substeps, 1))
 MAPACCUM_BASE = 25  # nesting base of the chains of blocks (fewer levels: fewer copies)
-NOISE_ROW = COLUMN_ROWS.index("noise_mpa")  # the row of `cols` whose sample 0 `init` reads
 
 
 def model_key(sc: Scenario, controller: str, substeps: int = DEFAULT_SUBSTEPS) -> ModelKey:
@@ -262,7 +266,7 @@ class CompiledModel:
         d = st.pre(g, p)
         rows = key.outputs
         # The simulation: the loop state carries the summary accumulators (no trajectory pass).
-        acc_step = _accumulating(st.fast, rows)
+        acc_step = accumulating(st.fast, rows)
         r = p[PLANT_FIELDS.index("r")]
         Xa0, da = loop_start(X0, d, p, lim)
         block = block_samples(key.substeps)
@@ -458,28 +462,6 @@ class _BlockPlan:
             nd = d_bar.size1()
             d_bar = d_bar + ca.reshape(ca.sum2(ca.reshape(dbs, nd * nsig, self.m)), nd, nsig)
         return lam, d_bar
-
-
-def loop_start(X0: Any, d: Any, p: Any, lim: Any) -> tuple[Any, Any]:
-    """The accumulating loop's start `Xa0 = [X0; summary_start()]` and its per-rollout constants
-    `da = [d; 180/(pi r), Qr, low, high]` (see `_accumulating`), in SX or MX; `X0 = init(g, p,
-    cols[NOISE_ROW, 0])`, `d = pre(g, p)`."""
-    r, qr = p[PLANT_FIELDS.index("r")], p[PLANT_FIELDS.index("Qr")]
-    return ca.vertcat(X0, *summary_start()), ca.vertcat(d, 180 / np.pi / r, qr, lim[0], lim[1])
-
-
-def _accumulating(fast: ca.Function, rows: tuple[str, ...]) -> ca.Function:
-    """`fast` with the summary accumulators appended to its state:
-    `([X; acc], col, [d; 180/(pi r), Qr, low, high]) -> ([X_next; acc_next], y)`."""
-    nx, nd, na = fast.size1_in(0), fast.size1_in(2), len(ACCUMULATORS)
-    Xa, col, da = ca.SX.sym("Xa", nx + na), ca.SX.sym("col", fast.size1_in(1)), ca.SX.sym("da", nd + 4)
-    X_next, y = fast(Xa[:nx], col, da[:nd])
-    to_deg, qr, low, high = ca.vertsplit(da[nd:])
-    acc = summary_update(
-        ca.vertsplit(Xa[nx:]), col[0], y[rows.index("phi_deg")], col[1] * to_deg, y[rows.index("u")], y[rows.index("xp")],
-        qr, low, high,
-    )
-    return ca.Function("acc_step", [Xa, col, da], [ca.vertcat(X_next, *acc), y], ["Xa", "col", "da"], ["Xa_next", "y"])
 
 
 def _unrolled(fast: ca.Function, k: int, outputs: bool = True) -> ca.Function:

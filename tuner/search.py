@@ -21,9 +21,10 @@ from optuna.distributions import BaseDistribution, FloatDistribution
 from scipy.optimize import minimize
 
 from models.certificate import q_minors
+from tuner.executor import GRADIENT_COST
 from tuner.gains import DEFAULT_GAINS
 from tuner.jobspec import Bound, JobSpec
-from tuner.objective import GRADIENT_COST, INFEASIBLE, Evaluation, Objective, aggregate
+from tuner.objective import INFEASIBLE, Evaluation, Objective, aggregate
 from tuner.rollout import DEFAULT_SUBSTEPS
 
 log = logging.getLogger(__name__)

@@ -27,6 +27,7 @@ import casadi as ca
 import numpy as np
 
 from models.controllers import CONTROLLERS, ControllerLaw, Measurement, Reference, Theta
+from models.metrics import ACCUMULATORS, summary_start, summary_update
 from models.plant import (
     PLANT_FIELDS,
     PlantStructure,
@@ -41,6 +42,7 @@ from models.plant import (
 from models.sensors import SensorStructure, initial_sensor_state, measure
 
 COLUMN_ROWS = ("t", "x1d", "x1d_1", "x1d_2", "x1d_3", "noise_mpa")
+NOISE_ROW = COLUMN_ROWS.index("noise_mpa")  # the row of `cols` whose sample 0 `init` reads
 THETA_FIELDS = ("th1", "th2", "th3", "th4", "th5")
 BASE_OUTPUTS = ("phi_deg", "u", "x1m", "x2m", "x3m", "xp", "vp", "PL_pa", "xv")
 
@@ -284,3 +286,27 @@ def _run(f: ca.Function, args: Sequence[Sequence[Any]]) -> list[Any] | None:
         else:
             return None
     return out
+
+
+# -- the summary accumulators appended to a step (the scalar rollout and the SIMD lanes) --------
+
+def loop_start(X0: Any, d: Any, p: Any, lim: Any) -> tuple[Any, Any]:
+    """The accumulating loop's start `Xa0 = [X0; summary_start()]` and its per-rollout constants
+    `da = [d; 180/(pi r), Qr, low, high]` (see `accumulating`), in SX or MX; `X0 = init(g, p,
+    cols[NOISE_ROW, 0])`, `d = pre(g, p)`."""
+    r, qr = p[PLANT_FIELDS.index("r")], p[PLANT_FIELDS.index("Qr")]
+    return ca.vertcat(X0, *summary_start()), ca.vertcat(d, 180 / np.pi / r, qr, lim[0], lim[1])
+
+
+def accumulating(fast: ca.Function, rows: tuple[str, ...]) -> ca.Function:
+    """`fast` with the summary accumulators appended to its state:
+    `([X; acc], col, [d; 180/(pi r), Qr, low, high]) -> ([X_next; acc_next], y)`."""
+    nx, nd, na = fast.size1_in(0), fast.size1_in(2), len(ACCUMULATORS)
+    Xa, col, da = ca.SX.sym("Xa", nx + na), ca.SX.sym("col", fast.size1_in(1)), ca.SX.sym("da", nd + 4)
+    X_next, y = fast(Xa[:nx], col, da[:nd])
+    to_deg, qr, low, high = ca.vertsplit(da[nd:])
+    acc = summary_update(
+        ca.vertsplit(Xa[nx:]), col[0], y[rows.index("phi_deg")], col[1] * to_deg, y[rows.index("u")], y[rows.index("xp")],
+        qr, low, high,
+    )
+    return ca.Function("acc_step", [Xa, col, da], [ca.vertcat(X_next, *acc), y], ["Xa", "col", "da"], ["Xa_next", "y"])

@@ -14,7 +14,8 @@ import pytest
 
 from api import create_app
 from api.settings import Settings
-from jobs.store import Job, JobStore, open_store
+from jobs.connect import open_store
+from jobs.store import Job, JobStore
 
 with warnings.catch_warnings():  # starlette's TestClient prefers httpx2; httpx works
     warnings.simplefilter("ignore")

@@ -18,7 +18,7 @@ import httpx
 import pytest
 
 from api.client import parse_sse
-from jobs.store import open_store
+from jobs.connect import open_store
 from tests.api.conftest import EXAMPLES, free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]

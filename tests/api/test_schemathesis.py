@@ -58,7 +58,8 @@ from schemathesis.engine import Status, events, from_schema
 
 from api import calibration_services as cal
 from api import create_app
-from jobs.store import JobState, JobStore, open_store
+from jobs.connect import open_store
+from jobs.store import JobState, JobStore
 from jobs.worker import Worker
 from tests.api import schemathesis_hooks
 from tests.api.conftest import gainset_doc, make_settings

@@ -14,7 +14,8 @@ from typing import Any
 import httpx
 
 from api import create_app
-from jobs.store import Job, JobStore, open_store
+from jobs.connect import open_store
+from jobs.store import Job, JobStore
 from tests.api.conftest import LiveServer, gainset_doc, make_settings
 
 POLL_S = 0.05

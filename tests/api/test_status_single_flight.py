@@ -13,7 +13,7 @@ from typing import Any
 import httpx
 
 from api import create_app
-from jobs.store import open_store
+from jobs.connect import open_store
 from tests.api.conftest import LiveServer, make_settings
 from tests.api.test_sse_fanout import CountingStore
 

@@ -21,7 +21,8 @@ from starlette.requests import Request
 from api import create_app
 from api.auth import Keyring, Principal, parse_key_entries, parse_keys_file
 from api.settings import Settings
-from jobs.store import JobStore, open_store
+from jobs.connect import open_store
+from jobs.store import JobStore
 from models.errors import InvalidInput
 from tests.api.conftest import TestClient, free_port, gainset_doc, make_settings, run_to_success
 from tests.api.test_e2e import clean_env, tuner_command

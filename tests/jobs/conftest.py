@@ -24,8 +24,9 @@ from typing import Any
 
 import pytest
 
+from jobs.connect import open_store
 from jobs.sqlstore import SqlJobStore
-from jobs.store import Job, JobState, open_store
+from jobs.store import Job, JobState
 
 ROOT = Path(__file__).resolve().parents[2]
 PG_DSN = os.environ.get("TUNER_TEST_PG_DSN", "host=127.0.0.1 port=5432 user=postgres dbname=test")

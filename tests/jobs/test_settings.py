@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 import sqlalchemy as sa
 
+from jobs.connect import open_store
 from jobs.schema import VERSION_TABLE
 from jobs.settings import JobSettings, default_sqlite_path, load_settings, normalize_url
 from jobs.sqlstore import SqlJobStore
-from jobs.store import open_store
 from models.errors import InvalidInput
 from tests.jobs.conftest import ROOT, new_pg_database
 
@@ -124,7 +124,7 @@ def test_schema_matches_the_migrations(db_url: str) -> None:
 
 
 def _open_concurrently(url: str, n: int) -> None:
-    code = "import sys; from jobs.store import open_store; open_store(sys.argv[1]).close()"
+    code = "import sys; from jobs.connect import open_store; open_store(sys.argv[1]).close()"
     procs = [
         subprocess.Popen([sys.executable, "-c", code, url], cwd=ROOT, stderr=subprocess.PIPE)
         for _ in range(n)

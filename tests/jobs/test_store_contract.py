@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from jobs.connect import open_store
 from jobs.errors import (
     IdempotencyConflict,
     InvalidCursor,
@@ -19,7 +20,7 @@ from jobs.errors import (
     StoreUnavailable,
 )
 from jobs.sqlstore import SqlJobStore
-from jobs.store import TERMINAL_STATES, Heartbeat, Job, JobState, JobStore, open_store
+from jobs.store import TERMINAL_STATES, Heartbeat, Job, JobState, JobStore
 from models.errors import Conflict, InvalidInput, NotFound
 from tests.jobs.conftest import FakeClock, backend_url, sqlite_at_revision
 

@@ -9,9 +9,10 @@ from pathlib import Path
 
 import pytest
 
+from jobs.connect import open_store
 from jobs.errors import IdempotencyConflict, JobNotFound, QuotaExceeded
 from jobs.sqlstore import SqlJobStore
-from jobs.store import CALIBRATION_KIND, DEFAULT_KIND, JobState, open_store
+from jobs.store import CALIBRATION_KIND, DEFAULT_KIND, JobState
 from models.errors import InvalidInput
 from tests.jobs.conftest import FakeClock, backend_url, sqlite_at_revision
 

@@ -10,9 +10,10 @@ from typing import Any
 
 import pytest
 
+from jobs.connect import open_store
 from jobs.errors import StoreUnavailable
 from jobs.sqlstore import SqlJobStore
-from jobs.store import JobState, open_store
+from jobs.store import JobState
 from jobs.worker import Worker, jsonable, load_runner
 from models.errors import InvalidInput
 from tests.jobs.conftest import FakeClock, wait_for, wait_state
