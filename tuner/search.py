@@ -539,8 +539,16 @@ class Search:
             return
         pick = 0 if 0 in ok else min(ok, key=lambda j: judged[j].penalised)
         self.converged_pick["kept"] = pick
-        self.best = pool[pick]
+        self._settle(pool[pick])
         self._report()
+
+    def _settle(self, e: Evaluation) -> None:
+        """A final pick (`_fine_pick`, `_converged_pick`) makes `e` the result; the history ends
+        at its objective (a pick can keep a candidate that was not the best at the search's
+        substeps: the history then rises at its last entry)."""
+        self.best = e
+        if e.feasible and self.history and self.history[-1][1] != float(e.objective):  # type: ignore[arg-type]
+            self.history.append((self.obj.simulations, float(e.objective)))  # type: ignore[arg-type]
 
     def _at_converged(self, evals: list[Evaluation]) -> list[list[dict[str, Any]]]:
         """The metrics of `evals`' gains at converged substeps, [scenario][candidate]
@@ -592,7 +600,8 @@ class Search:
         self.fine_pick = {"candidates": len(pool), "coarse": [e.objective for e in pool],
                           "fine": [f.objective for f in fine_evals]}
         pick = int(np.argmin(scores))
-        self.best = self.fine_best = pool[pick]
+        self._settle(pool[pick])
+        self.fine_best = self.best
         self.fine_metrics = fine_evals[pick].metrics
         self._report()
 

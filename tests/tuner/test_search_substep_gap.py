@@ -74,9 +74,11 @@ def test_the_final_pick_is_made_at_the_substeps_the_gain_set_reports():
     a, b = obj.evaluate([sharp, PAPER])
     assert a.feasible and b.feasible  # both within the limit at 2 substeps
     search.best, search.top = a, [a, b]  # the search's pick: `a`
+    search.history = [(10, float(a.objective))]
     search._converged_pick()
     assert search.converged_pick["feasible"] == [False, True] and search.converged_pick["kept"] == 1
     assert search.best.gains == b.gains
+    assert search.history[-1][1] == b.objective  # the history ends at what the gain set reports
     # when the pick so far holds the limit converged too, it stays
     search.best, search.top = b, [a, b]
     search._converged_pick()
