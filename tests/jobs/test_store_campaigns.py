@@ -12,6 +12,7 @@ from typing import Any
 
 import pytest
 
+from jobs.connect import open_store
 from jobs.errors import (
     CampaignNotFound,
     IdempotencyConflict,
@@ -29,7 +30,6 @@ from jobs.store import (
     CampaignStore,
     JobState,
     Round,
-    open_store,
 )
 from models.errors import InvalidInput
 from tests.jobs.conftest import FakeClock, backend_url
