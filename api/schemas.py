@@ -274,7 +274,7 @@ class CampaignStatus(BaseModel):
     id: str
     owner: str | None = Field(default=None, description="the tenant that created it (null: auth was off)")
     base: str | None = Field(default=None, description="the base preset's name (null: a scenario document)")
-    spec: dict[str, Any] = Field(description="the campaign.yaml fields: base, reference, holdout, tuning, seed")
+    spec: dict[str, Any] = Field(description="the campaign.yaml fields: base, reference, holdout, tuning, known, seed")
     runs: int = Field(description="runs uploaded so far")
     rounds: int = Field(description="rounds started so far")
     created_at: datetime

@@ -46,14 +46,16 @@ RATIO_MAX = {0: 3.0, 1: 1.5}  # issue 17, acceptance 4: round 0 within 3x the ri
 WALL_MAX_S = 300.0  # acceptance 5: a round, calibration and tuning together, in 5 minutes
 
 
-def campaign_rows(rig: str, work: Path, rounds: int) -> list[dict[str, Any]]:
+def campaign_rows(rig: str, work: Path, rounds: int, known: dict[str, int] | None = None) -> list[dict[str, Any]]:
+    """Rounds of one rig's campaign; `known` goes into campaign.yaml (what its datasheet would say:
+    not the acceptance setting, where the campaign knows nothing of the rig)."""
     d = work / rig
     if d.exists():
         import shutil
 
         shutil.rmtree(d)
     (d / "runs").mkdir(parents=True)
-    (d / "campaign.yaml").write_text("base: rig-30m\n")
+    (d / "campaign.yaml").write_text("base: rig-30m\n" + (f"known: {json.dumps(known)}\n" if known else ""))
     for i, (ref, seed) in enumerate(REFS):
         (d / "runs" / f"run-{i}.csv").write_text(log_run(rig, paper_gains(), reference=ref, seed=seed))
     best = rig_optimum(rig)["metrics"]["rmse_deg"]
@@ -127,14 +129,18 @@ def main(argv: list[str] | None = None) -> int:
     group.add_argument("--all", action="store_true", help="in-family, the outside and the unseen rigs")
     ap.add_argument("--work", default="out/bench-campaign", help="folder of the campaigns (one per rig, replaced)")
     ap.add_argument("--out", default="out/bench-campaign.json", help="the JSON summary")
+    ap.add_argument("--known", action="append", default=[], metavar="PATH=N",
+                    help="campaign.yaml's `known` (e.g. sensors.encoder_latency_samples=1): the rig's datasheet "
+                         "values, for a trial; the acceptance rows state nothing")
     args = ap.parse_args(argv)
+    known = {k: int(v) for k, _, v in (x.partition("=") for x in args.known)}
     rigs = args.rig or (UNSEEN if args.unseen else IN_FAMILY + OUTSIDE + UNSEEN if args.all else IN_FAMILY + OUTSIDE)
     started = datetime.now(UTC).isoformat(timespec="seconds")
     rows: list[dict[str, Any]] = []
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     for rig in rigs:
-        rows += campaign_rows(rig, Path(args.work), args.rounds)
+        rows += campaign_rows(rig, Path(args.work), args.rounds, known)
         out.write_text(json.dumps({"partial": True, "started": started, "rows": rows}, indent=2) + "\n")
     print(HEADER)
     print("|" + "---|" * HEADER.count(" | ") + "---|")

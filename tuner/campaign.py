@@ -38,7 +38,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -46,6 +46,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from models.errors import InvalidInput
 from models.reference import quintic_deg
 from models.scenario import (
+    MAX_DELAY_SAMPLES,
     PRESET_NAMES,
     QuinticReference,
     Scenario,
@@ -85,6 +86,9 @@ MIN_TUNING_WALL_S = 60  # [s] the first search's wall is never cut below this
 ProgressFn = Callable[[str], None]
 
 
+KnownPath = Literal["control_delay_samples", "sensors.encoder_latency_samples"]  # `CampaignSpec.known`
+
+
 class CampaignSpec(BaseModel):
     """`DIR/campaign.yaml`."""
 
@@ -97,6 +101,10 @@ class CampaignSpec(BaseModel):
     holdout: list[str] = Field(default_factory=list, description="run file names scored, never fitted")
     tuning: dict[str, Any] = Field(default_factory=dict, description="a job-spec fragment merged over the "
                                                                      "campaign's defaults")
+    known: dict[KnownPath, Annotated[int, Field(strict=True, ge=0, le=MAX_DELAY_SAMPLES)]] = Field(
+        default_factory=dict, description="the rig's control delay and encoder latency [samples] where its "
+                                          "datasheet or a timing test says: held, not searched, and no corner "
+                                          "adds a sample of them")
     seed: Annotated[int, Field(ge=0)] = 0
 
 
@@ -127,6 +135,11 @@ def load_campaign(directory: str | Path) -> Campaign:
         err = first_error(exc)
         raise InvalidInput(f"{spec_path}: {err.field}", err.message) from None
     base = _resolve_base(spec.base, d, spec_path)
+    if spec.known:
+        doc_known = base.model_dump(mode="json")
+        for path, value in spec.known.items():
+            doc_known = set_path(doc_known, path, value)
+        base = scenario_from_document(doc_known, prefix="known")
     if spec.reference is not None:
         base = base.model_copy(update={"reference": spec.reference})
     run_dir = d / "runs"
@@ -275,7 +288,10 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
     # The delay and latency each candidate found in round 0 are held: properties of the rig, and
     # searching them costs each candidate 12 (delay, latency) screening fits.
     held = (c.rounds[0].get("integers") or {}) if c.rounds else {}
-    chosen, report = choose_structure(spec, c.base, runs, scored, c.texts, common, calibrate, progress, fits, held)
+    chosen, report = choose_structure(spec, c.base, runs, scored, c.texts, common, calibrate, progress, fits, held,
+                                      known=c.spec.known)
+    if c.spec.known:
+        report["integers_known"] = dict(c.spec.known)
     if held:
         report["integers_held_from_round"] = 0
     if forward:
@@ -380,7 +396,8 @@ def one_more_sample_ruled_out(evidence: Mapping[str, Any] | None, which: str) ->
 
 
 def model_error_corners(sc: Scenario, calibration: Mapping[str, Any] | None = None,
-                        integers: Mapping[str, Any] | None = None) -> list[Scenario]:
+                        integers: Mapping[str, Any] | None = None,
+                        known: Mapping[KnownPath, int] | None = None) -> list[Scenario]:
     """What the runs cannot pin down, as corners tuned on beside the calibrated scenario, sized by
     what the calibration says of itself (`calibration`: its `calibration/v1` result; None: no
     evidence, the wide corners; `integers`: the structure report's `integers`, whose `evidence`
@@ -398,7 +415,8 @@ def model_error_corners(sc: Scenario, calibration: Mapping[str, Any] | None = No
       the fit with that sample cost 10x; the evidence from `integers`, else from `calibration`
       if it searched them); without evidence they stay. The two are one question (a sample
       more of loop delay, before the valve or after the encoder) and get one rule; the pressure
-      lag in `sensors-late` is continuous and stays."""
+      lag in `sensors-late` is continuous and stays. A delay or latency the campaign states
+      (`known`: the datasheet's, a timing test's) gets no extra sample either."""
     doc = sc.document()
     params = dict((calibration or {}).get("parameters") or {})
     verdict = ((calibration or {}).get("adequacy") or {}).get("verdict", "inadequate") if calibration else "inadequate"
@@ -431,13 +449,14 @@ def model_error_corners(sc: Scenario, calibration: Mapping[str, Any] | None = No
         else:
             slow["valve"]["time_constant_s"] = end("valve.time_constant_s", True, 1.5 * tv)
         out.append(("slow-spool", slow))
-        if not one_more_sample_ruled_out(evidence, "delay"):
+        known = known or {}
+        if DELAY_PATH not in known and not one_more_sample_ruled_out(evidence, "delay"):
             late = json.loads(json.dumps(doc))
             late["control_delay_samples"] = min(sc.control_delay_samples + 1, 5)
             out.append(("delay+1", late))
         lag = json.loads(json.dumps(doc))
         lag["sensors"]["pressure_lag_s"] = end("sensors.pressure_lag_s", True, 2 * tp + 0.0005)
-        if not one_more_sample_ruled_out(evidence, "latency"):
+        if LATENCY_PATH not in known and not one_more_sample_ruled_out(evidence, "latency"):
             lag["sensors"]["encoder_latency_samples"] = min(sc.sensors.encoder_latency_samples + 1, 5)
         out.append(("sensors-late", lag))
     return [scenario_from_document({**d, "name": f"{sc.name}-{n}"}) for n, d in out]
@@ -518,7 +537,7 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
                                "predicted": previous.get("predicted")})
         if comparison and all(x["measured"]["hard_constraints_met"] for x in comparison):
             warm.append(previous["gains"])  # gains that ran safely: the search starts from them too
-    tuning = [calibrated, *model_error_corners(calibrated, cal, structure.get("integers"))]
+    tuning = [calibrated, *model_error_corners(calibrated, cal, structure.get("integers"), c.spec.known)]
     job = merge_tuning(default_tuning(calibrated, tuning, cal, margin, c.spec.seed, warm), c.spec.tuning)
     deadline = "max_wall_s" not in (c.spec.tuning.get("budget") or {})  # a wall the user set is theirs
     if deadline:

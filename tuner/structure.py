@@ -105,14 +105,15 @@ def choose_structure(
     spec: Mapping[str, Any], base: Scenario, runs: Sequence[str], holdout: Sequence[str], texts: Mapping[str, str],
     common: Mapping[str, dict[str, Any]], calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]],
     progress: ProgressFn | None = None, fits: dict[str, dict[str, Any]] | None = None,
-    held: Mapping[str, Mapping[str, int]] | None = None,
+    held: Mapping[str, Mapping[str, int]] | None = None, known: Mapping[Any, int] | None = None,
 ) -> tuple[Candidate, dict[str, Any]]:
     """The structure chosen and the report (`candidates`: name, parameters, per-fold scores,
     score; `chosen`, `reason`, `scored_on`, `integers`: the delay and latency every fit held).
     `calibrate(spec_doc, texts)` runs one calibration; `fits` (if given) receives every
     candidate's first-fold result by name (a start for the final fit); `held` (candidate name ->
     delay and latency) holds those integers instead of searching them (a campaign's earlier
-    round searched them on the same rig)."""
+    round searched them on the same rig); `known` (path -> value) holds those for every candidate
+    (a campaign's `known`: the datasheet's), over `held`."""
     af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa,
                     float(spec.get("noise", {}).get("angle_deg", 0.0027)), 0.01)
     plan = folds(runs, holdout)
@@ -125,8 +126,8 @@ def choose_structure(
     # sample of delay: the integers belong to the structure) and holds them on its other folds.
     held = held or {}
     fits = fits if fits is not None else {}
-    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, dict(held.get(cand.name) or {}) or None,
-                   fits=fits) for cand in cands]
+    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress,
+                   {**(held.get(cand.name) or {}), **(known or {})} or None, fits=fits) for cand in cands]
     lead = min(score for score, _ in first)
     by_name = {cand.name: score for cand, (score, _) in zip(cands, first, strict=True)}
     entries: list[dict[str, Any]] = []

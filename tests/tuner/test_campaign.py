@@ -29,6 +29,7 @@ from tuner.campaign import (
     job_scenarios,
     judge_prediction,
     keep_proven,
+    load_campaign,
     measured_tracking,
     merge,
     merge_tuning,
@@ -178,6 +179,44 @@ def _searched(verdict: str, delay: int, latency: int, cost: float, delays: dict,
         "sensors.encoder_latency_samples": {"estimate": latency, "ci95": [latency, latency], "bounds": [0, 2],
                                             "searched": {str(k): v for k, v in latencies.items()}}}
     return cal | {"statistics": {"cost": cost}}
+
+
+def test_a_known_delay_or_latency_is_held_and_gets_no_corner(tmp_path, capsys, logged):
+    """`known` in campaign.yaml (the datasheet's delay or encoder latency): set in the base, held
+    by every structure candidate's fits (not searched), and no corner adds a sample of it; a path
+    other than the two, or a value out of range, is refused naming it (exit 2)."""
+    d = folder(tmp_path, logged, "base: rig-30m\nknown: {sensors.encoder_latency_samples: 1}\n")
+    c = load_campaign(d)
+    assert c.base.sensors.encoder_latency_samples == 1 and c.spec.known == {"sensors.encoder_latency_samples": 1}
+    sc = preset("rig-30m")
+    unknown = {x.name.removeprefix("rig-30m-"): x for x in model_error_corners(sc, None)}
+    known = {x.name.removeprefix("rig-30m-"): x for x in model_error_corners(sc, None, None, c.spec.known)}
+    assert unknown["sensors-late"].sensors.encoder_latency_samples == sc.sensors.encoder_latency_samples + 1
+    assert known["sensors-late"].sensors.encoder_latency_samples == sc.sensors.encoder_latency_samples
+    assert "delay+1" in known  # the delay is not known: its corner stays
+    assert "delay+1" not in model_error_corners(sc, None, None, {"control_delay_samples": 1}) and all(
+        "delay+1" not in x.name for x in model_error_corners(sc, None, None, {"control_delay_samples": 1}))
+    # the structure search: the known path is set in each fit's base and never fitted
+    common = {"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0},
+              "control_delay_samples": {"low": 0, "high": 3}, "sensors.encoder_latency_samples": {"low": 0, "high": 2}}
+    seen = []
+
+    def calibrate(doc, texts):
+        seen.append((set(doc["parameters"]), doc["base"].get("sensors", {}).get("encoder_latency_samples")))
+        return {"fit": {}, "holdout": {h: {"angle_rmse_deg": 0.001} for h in doc["holdout"]},
+                "parameters": {"control_delay_samples": {"estimate": 1}} if "control_delay_samples" in doc["parameters"]
+                else {}}
+
+    spec = {"base": sc.model_dump(mode="json"), "noise": {"angle_deg": 0.0027}}
+    _, report = choose_structure(spec, sc, ["a", "b"], [], {}, common, calibrate, known=c.spec.known)
+    assert seen and all("sensors.encoder_latency_samples" not in params and n == 1 for params, n in seen)
+    assert report["integers"]["values"] == {"sensors.encoder_latency_samples": 1, "control_delay_samples": 1}
+    shutil.rmtree(tmp_path / "campaign")
+    bad(tmp_path, capsys, folder(tmp_path, logged, "base: rig-30m\nknown: {valve.time_constant_s: 0.005}\n"),
+        "known.valve.time_constant_s")
+    shutil.rmtree(tmp_path / "campaign")
+    bad(tmp_path, capsys, folder(tmp_path, logged, "base: rig-30m\nknown: {control_delay_samples: 9}\n"),
+        "known.control_delay_samples")
 
 
 def test_the_delay_and_latency_corners_follow_the_search_of_the_integers():
