@@ -196,14 +196,17 @@ class Search:
     # -- phases ------------------------------------------------------------------------------
     def run(self) -> SearchResult:
         local_frac = self.spec.strategy.local_fraction if self.spec.strategy.local != "none" else 0.0
-        if local_frac > 0:  # compile the gradient code while the global phase runs
+        local = local_frac > 0 and self._local_reachable(local_frac)
+        if local:  # compile the gradient code while the global phase runs
             for prep in self.obj.preps:
                 prep.model.prefetch_derivatives()
         self._open_record()
         try:
             study = self._global(1.0 - local_frac)
-            if self.spec.strategy.local == "slsqp" and not self._out_of_budget(1.0):
+            if local and not self._out_of_budget(1.0):
                 self._polish()
+            elif self.spec.strategy.local == "slsqp" and not self._out_of_budget(1.0):
+                self._final_picks_only()
             self._converged_pick()
         finally:  # also when stopped (cancel, drain): the checkpoint lets a retry continue
             self._mirror([], [], final=True)
@@ -439,6 +442,32 @@ class Search:
         means = [np.clip(pts[i], 0.1, 0.9) for i in chosen]
         return means + [np.full(dim, 0.5)] * (n_runs - len(means))
 
+    def _final_reserve(self) -> int:
+        """Simulations kept for the final picks (`_fine_pick`, and `_converged_pick` when the job
+        leaves the substeps to convergence), out of the local phase's share."""
+        n_sc = len(self.obj.scenarios)
+        reserve = self._fine_count() * n_sc * FINE_FACTOR
+        if self.spec.substeps is None:
+            reserve += self._converged_count() * n_sc * CONVERGED_COST
+        return reserve
+
+    def _local_reachable(self, local_frac: float) -> bool:
+        """Whether the local phase's share of the simulations leaves, after the final picks'
+        reserve, room for one gradient step (and its re-check) on every scenario. When it does
+        not (a campaign round's job: 5 % local, the reserve 6.7 %), no gradient step could run:
+        its code is neither compiled nor waited for (on spool55-latency-sag-drift, three 3.4 MB
+        gradient libraries compiled beside the search, 14 s each on the two cores it used)."""
+        left = local_frac * self.spec.budget.max_simulations - self._final_reserve()
+        return left >= (GRADIENT_COST + 2) * len(self.obj.scenarios)
+
+    def _final_picks_only(self) -> None:
+        """The end of a search whose local phase has no room (`_local_reachable`): the substep
+        gap if not measured yet, then the fine pick among the best seen."""
+        assert self.best is not None
+        if not self._gap_measured:
+            self._substep_gap([self.best, *[e for e in self.basins if e.feasible][:POLISH]])
+        self._fine_pick([self.best, *self.top])
+
     def _polish(self) -> None:
         """The local phase: SLSQP from the best point of each of the best `POLISH` basins (the
         race's runs, best first), the local budget shared out; then the final pick among the
@@ -447,10 +476,7 @@ class Search:
         if not self._gap_measured:  # (a global phase other than CMA-ES, or one too short to reach GAP_AT)
             self._substep_gap([self.best, *[e for e in self.basins if e.feasible][:POLISH]])
         starts = [e for e in self.basins if e.feasible][:POLISH] or [self.best]
-        n_sc = len(self.obj.scenarios)
-        reserve = self._fine_count() * n_sc * FINE_FACTOR
-        if self.spec.substeps is None:
-            reserve += self._converged_count() * n_sc * CONVERGED_COST
+        reserve = self._final_reserve()
         finalists = [self.best]
         for k, start in enumerate(starts):
             left = self.spec.budget.max_simulations - reserve - self.obj.simulations
