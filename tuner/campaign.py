@@ -421,6 +421,7 @@ def model_error_corners(sc: Scenario, calibration: Mapping[str, Any] | None = No
     params = dict((calibration or {}).get("parameters") or {})
     verdict = ((calibration or {}).get("adequacy") or {}).get("verdict", "inadequate") if calibration else "inadequate"
     evidence = (integers or {}).get("evidence") or integer_evidence(calibration)
+    known = known or {}
 
     def end(path: str, slow_high: bool, value: float) -> float:
         """The interval's slow end of a fitted path (its value if it was not fitted)."""
@@ -449,7 +450,6 @@ def model_error_corners(sc: Scenario, calibration: Mapping[str, Any] | None = No
         else:
             slow["valve"]["time_constant_s"] = end("valve.time_constant_s", True, 1.5 * tv)
         out.append(("slow-spool", slow))
-        known = known or {}
         if DELAY_PATH not in known and not one_more_sample_ruled_out(evidence, "delay"):
             late = json.loads(json.dumps(doc))
             late["control_delay_samples"] = min(sc.control_delay_samples + 1, 5)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -83,8 +84,6 @@ def parse_gain_string(text: str) -> dict[str, Any]:
 def read_gains_option(text: str) -> dict[str, Any]:
     """A `--gains` option: a JSON/YAML file holding an object (a gain set, or gains by name), or
     `k1=240,k2=150,...` (`parse_gain_string`). Raises `InvalidInput` naming `--gains`."""
-    from pathlib import Path
-
     from models.scenario import read_document
 
     path = Path(text)
