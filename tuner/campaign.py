@@ -68,7 +68,7 @@ from tuner.gains import PAPER_EXPERIMENT_GAINS
 from tuner.jobspec import Constraints, JobSpec, parse_job
 from tuner.objective import aggregate
 from tuner.recordings import Recording, parse_recording
-from tuner.structure import Candidate, choose_structure, drop_unseen_effects
+from tuner.structure import Candidate, choose_structure, reduce_structure
 
 SPEC_FILE = "campaign.yaml"
 U_TV_MAX = 0.3  # [m^3/s] valve-wear bound of every campaign's tuning
@@ -302,10 +302,9 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
     if progress:
         progress(f"calibrating {chosen.name} on every run")
     result = _final(spec, base_doc, chosen, fitted, c, integers, fits.get(chosen.name), should_stop)
-    reduced = drop_unseen_effects(chosen, result, report, spec, c.base, runs, scored, c.texts, calibrate,
-                                  progress, fits)
-    if reduced is not chosen:
-        result = _final(spec, base_doc, reduced, fitted, c, integers, fits.get(reduced.name), should_stop)
+    _, result = reduce_structure(
+        chosen, result, lambda cand: _final(spec, base_doc, cand, fitted, c, integers, fits.get(cand.name), should_stop),
+        report, spec, c.base, runs, scored, c.texts, calibrate, progress, fits)
     return result, report
 
 

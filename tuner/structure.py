@@ -216,7 +216,7 @@ def drop_unseen_effects(
     chosen: Candidate, result: Mapping[str, Any], report: dict[str, Any], spec: Mapping[str, Any], base: Scenario,
     runs: Sequence[str], holdout: Sequence[str], texts: Mapping[str, str],
     calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]], progress: ProgressFn | None = None,
-    fits: dict[str, dict[str, Any]] | None = None,
+    fits: dict[str, dict[str, Any]] | None = None, tried: set[str] | None = None,
 ) -> Candidate:
     """Friction, the dead band and the linkage play off (`UNSEEN_EFFECTS`: friction forces and
     dead band 0, the play's fields out of the document) when the chosen fit's interval of each
@@ -225,15 +225,18 @@ def drop_unseen_effects(
     moves the modelled cover by up to half its gap whatever the gains (spool55-latency-sag-drift,
     a rig without play, fitted 0.09 deg, interval [-0.06, 0.24], and no gains kept the limit's
     margin on that model). The fits hold the integers of `report["integers"]` (else those of
-    `result`); `fits` as in `choose_structure`."""
+    `result`); `fits` as in `choose_structure`; `tried` (if given): effects not to test again,
+    and the effects this call scores are added to it."""
     af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa, 0.0027, 0.01)
     plan = folds(runs, holdout)
     for effect, (tested, removed) in UNSEEN_EFFECTS.items():
         present = [p for p in tested if p in chosen.parameters]
-        if not present:
+        if not present or (tried is not None and effect in tried):
             continue
         if not all(result["parameters"][p]["ci95"][0] <= 0.0 for p in present):
             continue
+        if tried is not None:
+            tried.add(effect)
         reduced = Candidate(f"{chosen.name} without {effect}",
                             {k: v for k, v in chosen.parameters.items() if k not in removed}, (*chosen.dropped, effect))
         fixed = dict((report.get("integers") or {}).get("values") or {}) or {
@@ -250,6 +253,27 @@ def drop_unseen_effects(
             report["chosen"] = reduced.name
             chosen = reduced
     return chosen
+
+
+def reduce_structure(
+    chosen: Candidate, result: dict[str, Any], refit: Callable[[Candidate], dict[str, Any]],
+    report: dict[str, Any], spec: Mapping[str, Any], base: Scenario, runs: Sequence[str], holdout: Sequence[str],
+    texts: Mapping[str, str], calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]],
+    progress: ProgressFn | None = None, fits: dict[str, dict[str, Any]] | None = None,
+) -> tuple[Candidate, dict[str, Any]]:
+    """(structure, its fit on every run): `drop_unseen_effects` until nothing more drops. After
+    a drop the reduced structure is fitted again (`refit`), and the effects not yet scored are
+    tested on that fit's intervals: one effect's interval can hold 0 only once another is gone
+    (unseen-sagdyn-fricasym, 2026-12-24: the friction forces pinned beside a linkage play, and
+    their intervals holding 0 once the play was dropped). At most one pass per effect."""
+    tried: set[str] = set()
+    for _ in range(len(UNSEEN_EFFECTS)):
+        reduced = drop_unseen_effects(chosen, result, report, spec, base, runs, holdout, texts, calibrate, progress,
+                                      fits, tried)
+        if reduced is chosen:
+            break
+        chosen, result = reduced, refit(reduced)
+    return chosen, result
 
 
 def _without(base: dict[str, Any], effect: str) -> dict[str, Any]:

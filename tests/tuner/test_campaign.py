@@ -42,7 +42,7 @@ from tuner.cli import main
 from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
 from tuner.jobspec import Constraints, parse_job
 from tuner.recordings import parse_recording
-from tuner.structure import RACE_DROP, choose_structure, drop_unseen_effects, spool_candidates
+from tuner.structure import RACE_DROP, choose_structure, drop_unseen_effects, reduce_structure, spool_candidates
 from tuner.tune import gainset_for
 
 REFS = [({"target_deg": 95, "move_time_s": 6}, 1), ({"target_deg": 70, "move_time_s": 4}, 2),
@@ -463,6 +463,55 @@ def test_a_linkage_play_the_runs_cannot_tell_from_zero_is_dropped():
     assert run([0.02, 0.16])[0] is cand and not seen  # pinned: not tried
     misfit[False] = 1.2
     assert run([-0.06, 0.24])[0] is cand and len(seen) == 3  # worse without: kept
+
+
+def test_effects_are_tested_again_on_the_fit_without_the_one_dropped():
+    """`reduce_structure`: the friction's interval is pinned beside the play and holds 0 once the
+    play is dropped and the structure fitted again: the second pass drops it too (scored no
+    worse); friction pinned in the refit too: one refit, friction never tried."""
+    base = preset("rig-30m")
+    common = ({"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0}, "friction.coulomb_n": {"low": 0.0, "high": 2000.0},
+               "friction.static_n": {"low": 0.0, "high": 3000.0}} | LINKAGE_PLAY_PARAMETERS)
+    (cand,) = [c for c in spool_candidates(base, common) if c.name == "first-order spool"]
+    spec = {"base": base.model_dump(mode="json"), "noise": {"angle_deg": 0.0027}}
+    folds_fitted: list[tuple[str, ...]] = []
+
+    def calibrate(d, texts):
+        folds_fitted.append(tuple(sorted(d["parameters"])))
+        return {"fit": {}, "holdout": {h: {"angle_rmse_deg": 0.00078} for h in d["holdout"]}, "parameters": {}}
+
+    def fit_result(friction_ci):
+        return {"parameters": {"kinematics.linkage_play_deg": {"estimate": 0.01, "ci95": [-0.06, 0.24]},
+                               "friction.coulomb_n": {"estimate": 300.0, "ci95": friction_ci},
+                               "friction.static_n": {"estimate": 500.0, "ci95": [c + 200 for c in friction_ci]}}}
+
+    def run(refit_friction_ci):
+        folds_fitted.clear()
+        refits: list[str] = []
+
+        def refit(c):
+            refits.append(c.name)
+            res = fit_result(refit_friction_ci)
+            if "kinematics.linkage_play_deg" not in c.parameters:
+                del res["parameters"]["kinematics.linkage_play_deg"]
+            if "friction.coulomb_n" not in c.parameters:
+                del res["parameters"]["friction.coulomb_n"], res["parameters"]["friction.static_n"]
+            return res
+
+        report = {"candidates": [{"name": cand.name, "score": 1.0}], "reason": "lowest score", "chosen": cand.name,
+                  "integers": {"values": {"control_delay_samples": 2}}}
+        chosen, _ = reduce_structure(cand, fit_result([100.0, 500.0]), refit, report, spec, base, ["a", "b", "c"], [],
+                                     {}, calibrate)
+        return chosen, refits, report
+
+    chosen, refits, report = run([-300.0, 600.0])
+    assert chosen.name == "first-order spool without linkage play without friction" == report["chosen"]
+    assert refits == ["first-order spool without linkage play", chosen.name]
+    assert not {"friction.coulomb_n", "kinematics.linkage_play_deg"} & set(chosen.parameters)
+    assert len(folds_fitted) == 6  # three folds per effect tried
+    chosen, refits, _ = run([100.0, 500.0])
+    assert chosen.name == "first-order spool without linkage play" and refits == [chosen.name]
+    assert len(folds_fitted) == 3
 
 
 def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
