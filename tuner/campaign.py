@@ -68,6 +68,7 @@ from tuner.gains import PAPER_EXPERIMENT_GAINS
 from tuner.jobspec import Constraints, JobSpec, parse_job
 from tuner.objective import aggregate
 from tuner.recordings import Recording, parse_recording
+from tuner.refutation import refute_corners
 from tuner.structure import Candidate, choose_structure, reduce_structure
 
 SPEC_FILE = "campaign.yaml"
@@ -536,7 +537,16 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
                                "predicted": previous.get("predicted")})
         if comparison and all(x["measured"]["hard_constraints_met"] for x in comparison):
             warm.append(previous["gains"])  # gains that ran safely: the search starts from them too
-    tuning = [calibrated, *model_error_corners(calibrated, cal, structure.get("integers"), c.spec.known)]
+    corners = model_error_corners(calibrated, cal, structure.get("integers"), c.spec.known)
+    refutation: dict[str, Any] = {}
+    if comparison and previous is not None and previous.get("gains"):  # the last gains ran on the rig
+        corners, refutation = refute_corners(calibrated, corners, previous["gains"],
+                                             [x["measured"]["max_deg"] for x in comparison], margin,
+                                             str(c.spec.tuning.get("controller", "absmc")))
+        if refutation.get("refuted"):
+            say(f"round {n}: corners refuted by the runs logged with round {previous['round']}'s gains: "
+                f"{', '.join(refutation['refuted'])}")
+    tuning = [calibrated, *corners]
     job = merge_tuning(default_tuning(calibrated, tuning, cal, margin, c.spec.seed, warm), c.spec.tuning)
     deadline = "max_wall_s" not in (c.spec.tuning.get("budget") or {})  # a wall the user set is theirs
     if deadline:
@@ -600,7 +610,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     gainset["campaign"] = {
         "round": n, "kept_from_round": kept, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
         "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
-        "margin_deg": margin, "replay_misfit_deg": misfit, "retuned_for_draws": retuned,
+        "margin_deg": margin, "replay_misfit_deg": misfit, "corners_refuted": refutation or None,
+        "retuned_for_draws": retuned,
         "retune_skipped": retune_skipped, "predicted": predicted, "safe": safe, "reason": reason,
         "measured_vs_predicted": comparison, "wall_s": round(time.monotonic() - t0, 1),
     }
@@ -895,6 +906,16 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
             m, pr = x["measured"], x.get("predicted") or {}
             lines.append(f"| {x['run']} | {x['logged_with_round']} | {_f(m['rmse_deg'])} | {_f(pr.get('rmse_deg'))} | "
                          f"{_f(m['max_deg'])} | {_f(pr.get('max_deg'))} |")
+        lines.append("")
+    if ref := camp.get("corners_refuted"):
+        pm = ref["predicted_max_deg"]
+        lines += ["## Corners refuted by the rig", "",
+                  f"Round {comparison[0]['logged_with_round'] if comparison else '-'}'s gains ran on the rig to "
+                  f"{', '.join(_f(m) for m in ref['measured_max_deg'])} deg; the calibrated model predicted "
+                  f"{_f(next(iter(pm.values())))} deg ({'within' if ref['model_agrees'] else 'not within'} half the "
+                  "margin). Corners predicting them more than the margin above the rig are left out of the tuning "
+                  "(tuner/refutation.py):", "", "| corner | predicted max [deg] | refuted |", "|---|---|---|"]
+        lines += [f"| {name} | {_f(v)} | {'yes' if name in ref['refuted'] else 'no'} |" for name, v in list(pm.items())[1:]]
         lines.append("")
     lines += ["![fit](fit.png)", ""]
     return "\n".join(lines)
