@@ -42,7 +42,13 @@ from tuner.cli import main
 from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
 from tuner.jobspec import Constraints, parse_job
 from tuner.recordings import parse_recording
-from tuner.structure import RACE_DROP, choose_structure, drop_unseen_effects, reduce_structure, spool_candidates
+from tuner.structure import (
+    RACE_DROP,
+    choose_structure,
+    drop_unseen_effects,
+    reduce_structure,
+    spool_candidates,
+)
 from tuner.tune import gainset_for
 
 REFS = [({"target_deg": 95, "move_time_s": 6}, 1), ({"target_deg": 70, "move_time_s": 4}, 2),
