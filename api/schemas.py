@@ -355,6 +355,11 @@ class RoundStatus(BaseModel):
         default_factory=list,
         description="runs logged with the previous round's gains: measured tracking beside its prediction",
     )
+    corners_refuted: dict[str, Any] | None = Field(
+        default=None,
+        description="from round 1: the previous gains' largest angle measured and predicted per model-error "
+        "corner, and the corners refuted (left out of the tuning)",
+    )
     created_at: datetime
     started_at: datetime | None = None
     finished_at: datetime | None = None

@@ -151,6 +151,7 @@ class RoundRow:
     reason: str | None
     error: str | None
     runs: int
+    refuted: list[str]  # the model-error corners the rig refuted (left out of this round's tuning)
 
 
 def round_rows(rounds: list[Round]) -> list[RoundRow]:
@@ -174,6 +175,7 @@ def round_rows(rounds: list[Round]) -> list[RoundRow]:
                 rmse_range=p.get("rmse_deg_range"), max_deg=p.get("max_deg"), max_worst=p.get("max_deg_worst"),
                 margin_deg=s.margin_deg, measured=measured.get(s.round, []), safe=s.safe, reason=s.reason,
                 error=s.error, runs=len(s.runs),
+                refuted=[str(x) for x in (s.corners_refuted or {}).get("refuted") or []],
             )  # fmt: skip
         )
     return rows

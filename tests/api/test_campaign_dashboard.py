@@ -44,7 +44,8 @@ def upload(client: TestClient, cid: str, runs: dict[str, str], **kw: Any) -> Any
     return client.post(f"/campaigns/{cid}/runs", data={"csrf_token": csrf(client)}, files=files, **kw)
 
 
-def round_result(n: int, runs: list[str], measured: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+def round_result(n: int, runs: list[str], measured: list[dict[str, Any]] | None = None,
+                 refuted: dict[str, Any] | None = None) -> dict[str, Any]:
     """A round job's result as `jobs.campaign.round_result` returns it."""
     gainset = gainset_doc()
     reason = "every hard constraint holds on 6 scenarios with a 0.03 deg margin and u_tv <= 0.3"
@@ -54,7 +55,7 @@ def round_result(n: int, runs: list[str], measured: list[dict[str, Any]] | None 
         "adequacy": {"verdict": "marginal", "runs": {r: "marginal" for r in runs}},
         "predicted": {"rmse_deg": 0.00405, "rmse_deg_range": [0.00405, 0.00427], "max_deg": 95.0082,
                       "max_deg_worst": 95.0084, "scenarios": 6},
-        "measured_vs_predicted": measured or [],
+        "measured_vs_predicted": measured or [], "corners_refuted": refuted,
     }  # fmt: skip
     return {"round": n, "safe": True, "reason": reason, "gainset": gainset,
             "record": {"round": n, "runs": runs, "gains": gainset["gains"], "predicted": gainset["campaign"]["predicted"]},
@@ -153,8 +154,15 @@ def test_a_campaign_page_from_runs_to_round_1(client: TestClient, store: JobStor
     measured = [{"run": "run-3.csv", "logged_with_round": 0, "predicted": {"rmse_deg": 0.00405},
                  "measured": {"rmse_deg": 0.0123, "max_deg": 95.0311, "final_err_deg": 0.002,
                               "hard_constraints_met": True}}]  # fmt: skip
-    finish_round(store, round_result(1, ["run-0.csv", "run-1.csv", "run-2.csv", "run-3.csv"], measured))
+    refuted = {"measured_max_deg": [95.0311], "predicted_max_deg": {"cal": 95.03, "cal-delay+1": 95.2, "cal-slow": 95.04},
+               "model_agrees": True, "threshold_deg": 95.0611, "refuted": ["cal-delay+1"]}  # fmt: skip
+    finish_round(store, round_result(1, ["run-0.csv", "run-1.csv", "run-2.csv", "run-3.csv"], measured, refuted))
+    assert client.get(f"/v1/campaigns/{cid}/rounds/1").json()["corners_refuted"]["refuted"] == ["cal-delay+1"]
+    assert client.get(f"/v1/campaigns/{cid}/rounds/0").json()["corners_refuted"] is None
     html = client.get(f"/campaigns/{cid}").text
+    row1 = re.search(r'<tr class="round-row" data-round="1".*?</tr>', html, re.S)
+    assert row1 and "corners refuted: cal-delay+1" in row1.group(0)
+    assert "corners refuted" not in re.search(r'<tr class="round-row" data-round="0".*?</tr>', html, re.S).group(0)
     row0 = re.search(r'<tr class="round-row" data-round="0".*?</tr>', html, re.S)
     assert row0 and "0.0123" in row0.group(0) and "95.0311" in row0.group(0) and "run-3.csv" in row0.group(0)
     assert 'data-round="1" data-state="succeeded"' in html and "Start next round (2)" in html
