@@ -6,9 +6,9 @@ hard constraint on it. Once the last round's gains have run on the rig, the rig 
 question the corners ask: how far those very gains carry the cover past the target. A corner that
 predicts them far past what the rig measured is not this rig, near these gains, and tuning on it
 only buys conservatism the rig does not need (spool55-latency-sag-drift round 1, 2026-12-24: the
-`delay+1` corner predicted round 0's gains at 95.34 deg, the rig measured 95.064, the calibrated
-model 95.07; no new gain set kept that corner, so round 0's gains stayed at 2.04x the rig's
-optimum).
+`delay+1` corner predicted round 0's gains at 95.34 deg, the rig measured 95.064 and the
+calibrated model predicted 95.04; no new gain set kept that corner, so round 0's gains stayed at
+2.04x the rig's optimum).
 
 The rule (`refute_corners`): only when the calibrated scenario itself predicts the measured
 largest angle of every run logged with those gains within half the round's margin (else the model

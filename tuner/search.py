@@ -463,18 +463,23 @@ class Search:
     def _final_picks_only(self) -> None:
         """The end of a search whose local phase has no room (`_local_reachable`): the substep
         gap if not measured yet, then the fine pick among the best seen."""
+        self._gap_before_the_end()
+        assert self.best is not None
+        self._fine_pick([self.best, *self.top])
+
+    def _gap_before_the_end(self) -> None:
+        """The substep gap (`_substep_gap`) at the best and the best basins, if the global phase did
+        not measure it (a phase other than CMA-ES, or one too short to reach `GAP_AT`)."""
         assert self.best is not None
         if not self._gap_measured:
             self._substep_gap([self.best, *[e for e in self.basins if e.feasible][:POLISH]])
-        self._fine_pick([self.best, *self.top])
 
     def _polish(self) -> None:
         """The local phase: SLSQP from the best point of each of the best `POLISH` basins (the
         race's runs, best first), the local budget shared out; then the final pick among the
         polished points and the global best (`_fine_pick`)."""
+        self._gap_before_the_end()
         assert self.best is not None
-        if not self._gap_measured:  # (a global phase other than CMA-ES, or one too short to reach GAP_AT)
-            self._substep_gap([self.best, *[e for e in self.basins if e.feasible][:POLISH]])
         starts = [e for e in self.basins if e.feasible][:POLISH] or [self.best]
         reserve = self._final_reserve()
         finalists = [self.best]

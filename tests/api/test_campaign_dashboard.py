@@ -162,9 +162,9 @@ def test_a_campaign_page_from_runs_to_round_1(client: TestClient, store: JobStor
     html = client.get(f"/campaigns/{cid}").text
     row1 = re.search(r'<tr class="round-row" data-round="1".*?</tr>', html, re.S)
     assert row1 and "corners refuted: cal-delay+1" in row1.group(0)
-    assert "corners refuted" not in re.search(r'<tr class="round-row" data-round="0".*?</tr>', html, re.S).group(0)
     row0 = re.search(r'<tr class="round-row" data-round="0".*?</tr>', html, re.S)
     assert row0 and "0.0123" in row0.group(0) and "95.0311" in row0.group(0) and "run-3.csv" in row0.group(0)
+    assert "corners refuted" not in row0.group(0)
     assert 'data-round="1" data-state="succeeded"' in html and "Start next round (2)" in html
     assert "Round 1 <span" in html  # the latest finished round's gains, plot and report
 
