@@ -70,6 +70,7 @@ from tuner.objective import aggregate
 from tuner.recordings import Recording, parse_recording
 from tuner.refutation import refute_corners
 from tuner.structure import Candidate, choose_structure, reduce_structure
+from tuner.trust_step import Judged, step_toward
 
 SPEC_FILE = "campaign.yaml"
 U_TV_MAX = 0.3  # [m^3/s] valve-wear bound of every campaign's tuning
@@ -603,14 +604,15 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
         safe, reason = False, (f"the calibrated model's replays miss the runs by {misfit:.3g} deg RMS (angle), more than "
                                f"the widest margin a round keeps ({max(MARGIN_DEG.values())} deg): its predictions "
                                "cannot vouch for the limit on this rig (the tuned gains are in gains.json, not deployed)")
-    kept = None
+    kept, steps = None, None
     if proven is not None and previous is not None:
-        gainset, safe, reason, predicted, kept = keep_proven(gainset, safe, reason, predicted, proven, spec, scenarios,
-                                                             previous, comparison, say)
+        gainset, safe, reason, predicted, kept, steps = keep_proven(gainset, safe, reason, predicted, proven, spec,
+                                                                    scenarios, previous, comparison, say)
     gainset["campaign"] = {
         "round": n, "kept_from_round": kept, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
         "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
         "margin_deg": margin, "replay_misfit_deg": misfit, "corners_refuted": refutation or None,
+        "steps_toward_tuned": steps,
         "retuned_for_draws": retuned,
         "retune_skipped": retune_skipped, "predicted": predicted, "safe": safe, "reason": reason,
         "measured_vs_predicted": comparison, "wall_s": round(time.monotonic() - t0, 1),
@@ -625,14 +627,17 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
 def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dict[str, Any],
                 proven: Mapping[str, float], spec: JobSpec, scenarios: Mapping[str, Scenario],
                 previous: Mapping[str, Any], comparison: list[dict[str, Any]],
-                say: ProgressFn) -> tuple[dict[str, Any], bool, str, dict[str, Any], int | None]:
+                say: ProgressFn) -> tuple[dict[str, Any], bool, str, dict[str, Any], int | None, dict[str, Any] | None]:
     """The newly tuned gains, or the last round's if they are not beaten: gains whose logged runs
     kept every hard constraint on the rig with the round's margin (`proven`) are evidence no model
     is; the new gains replace them only when judged safe and predicted to track better by the
     round's objective (the job's `aggregation` over the tuning scenarios' metrics at converged
     substeps: the campaign's is the calibrated scenario's rmse, or another scenario's over
-    `WORST_WITHIN` x it). `scenarios`: the job's (`job_scenarios`). Returns (gain set, safe,
-    why, predicted, round kept or None)."""
+    `WORST_WITHIN` x it). When the new gains are not safe, steps part of the way toward them
+    from the proven ones are judged the same way (`tuner.trust_step.step_toward`) and the first
+    safe one predicted to beat the proven gains is deployed. `scenarios`: the job's
+    (`job_scenarios`). Returns (gain set, safe, why, predicted, round kept or None, the steps
+    tried or None)."""
     from tuner.tune import gainset_for
 
     say(f"round {previous['round'] + 1}: the gains of round {previous['round']} ran safely on the rig; comparing")
@@ -649,16 +654,39 @@ def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dic
     new_rmse, old_rmse = objective(gainset), objective(old)
     if safe and new_rmse < old_rmse:
         return gainset, safe, reason + (f"; predicted {new_rmse:.4g} deg by the round's objective against "
-                                        f"{old_rmse:.4g} for round {previous['round']}'s gains"), predicted, None
+                                        f"{old_rmse:.4g} for round {previous['round']}'s gains"), predicted, None, None
     runs = ", ".join(f"{x['run']}: rmse {x['measured']['rmse_deg']:.4g}, max {x['measured']['max_deg']:.4f} deg"
                      for x in comparison)
+    steps: dict[str, Any] | None = None
+    if not safe and dict(gainset["gains"]) != dict(proven):
+        def judge(g: dict[str, float]) -> Judged:
+            doc = gainset_for(spec, g)
+            s_safe, s_reason, s_pred = judge_prediction(doc, scenarios, spec.constraints)
+            return doc, s_safe, s_reason, s_pred, objective(doc)
+
+        say(f"round {previous['round'] + 1}: the tuned gains are not safe; judging steps toward them from "
+            f"round {previous['round']}'s")
+        found, fraction, tried = step_toward(proven, gainset["gains"], judge, old_rmse,
+                                             say=lambda m: say(f"round {previous['round'] + 1}: {m}"))
+        steps = {"from_round": int(previous["round"]), "tuned_gains": dict(gainset["gains"]),
+                 "tuned_reason": reason, "tried": tried, "deployed_fraction": fraction}
+        if found is not None and fraction is not None:
+            doc, s_safe, s_reason, s_pred, s_obj = found
+            return doc, s_safe, (f"a step {fraction:g} of the way from round {previous['round']}'s gains, which ran "
+                                 f"on the rig within every hard constraint and the margin ({runs}), toward the "
+                                 f"newly tuned ones, which are not safe ({reason}): {s_reason}; predicted "
+                                 f"{s_obj:.4g} deg by the round's objective against {old_rmse:.4g}"), s_pred, None, steps
     why = (f"round {previous['round']}'s gains kept: they ran on the rig within every hard constraint and the "
            f"margin ({runs}), and the newly tuned gains " + (f"are predicted {new_rmse:.4g} deg by the round's "
                                                               f"objective against their {old_rmse:.4g}" if safe else
                                                               f"are not safe ({reason})"))
     if not o_safe:
         why += f"; the model alone would not vouch for them ({o_reason})"
-    return old, True, why, o_pred, int(previous["round"])
+    if steps is not None:
+        why += "; no step toward them was safe and better (" + ", ".join(
+            f"{t['fraction']:g}: {'predicted ' + format(t['objective_deg'], '.4g') + ' deg' if t['safe'] else 'not safe'}"
+            for t in steps["tried"]) + ")"
+    return old, True, why, o_pred, int(previous["round"]), steps
 
 
 def replay_misfit_deg(cal: Mapping[str, Any]) -> float | None:

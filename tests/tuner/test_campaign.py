@@ -49,6 +49,7 @@ from tuner.structure import (
     reduce_structure,
     spool_candidates,
 )
+from tuner.trust_step import blend
 from tuner.tune import gainset_for
 
 REFS = [({"target_deg": 95, "move_time_s": 6}, 1), ({"target_deg": 70, "move_time_s": 4}, 2),
@@ -600,12 +601,21 @@ def test_gains_that_ran_safely_are_kept_unless_new_ones_are_safe_and_predicted_b
         return keep_proven(gs[new], safe, "new ok", {}, gains[proven], spec, job_scenarios(spec), previous,
                            comparison, lambda _m: None)
 
-    g, safe, why, _, kept = keep(better, worse)
-    assert kept is None and safe and g["gains"] == gs[better]["gains"] and "against" in why
-    g, safe, why, _, kept = keep(worse, better)
-    assert kept == 0 and safe and g["gains"] == gs[better]["gains"] and "run-3.csv" in why
-    g, safe, why, _, kept = keep(better, worse, safe=False)
-    assert kept == 0 and safe and g["gains"] == gs[worse]["gains"] and "not safe (new ok)" in why
+    g, safe, why, _, kept, steps = keep(better, worse)
+    assert kept is None and steps is None and safe and g["gains"] == gs[better]["gains"] and "against" in why
+    g, safe, why, _, kept, steps = keep(worse, better)
+    assert kept == 0 and steps is None and safe and g["gains"] == gs[better]["gains"] and "run-3.csv" in why
+    # new gains not safe: steps toward them from the proven ones are judged, the first safe one
+    # predicted better deployed, else the proven gains stay
+    g, safe, why, _, kept, steps = keep(better, worse, safe=False)
+    assert steps is not None and steps["tuned_gains"] == gs[better]["gains"] and steps["tried"]
+    assert safe and "not safe (new ok)" in why
+    if steps["deployed_fraction"] is None:
+        assert kept == 0 and g["gains"] == gs[worse]["gains"] and "no step toward them" in why
+    else:
+        f = steps["deployed_fraction"]
+        assert kept is None and g["gains"] == blend(gains[worse], gains[better], f) and f"a step {f:g}" in why
+        assert steps["tried"][-1]["safe"] and steps["tried"][-1]["objective_deg"] < rmse[worse]
 
 
 def test_measured_tracking_holds_the_valve_wear():
