@@ -5,10 +5,18 @@ When a round's newly tuned gains cannot be called safe on the model, the round n
 to the last round's gains whole: part of the way toward the new gains, the model's error is
 closer to what the run logged with the proven gains measured, and its spread over the
 calibration's draws is closer to theirs. `blend` gives the gains a fraction `alpha` of the way
-(geometric where both are positive: the gains span decades; arithmetic where one is 0, e.g. a
-switching term or an adaptation rate that is off), and `step_toward` judges each fraction of
-`STEP_FRACTIONS` in turn, largest first, with the same judgement as any gain set, keeping the
-first that is safe and predicted to track better than the proven gains.
+on the straight line between them, and `step_toward` judges each fraction of `STEP_FRACTIONS`
+in turn, largest first, with the same judgement as any gain set, keeping the first that is safe
+and predicted to track better than the proven gains.
+
+Why a straight line in the gains, not in their logarithms: on spool55-latency-sag-drift round 1
+(2026-12-24; proven gains at 0.287 deg on the rig, the tuned ones not safe on the model) the
+adaptation rate `tau3` fell from 9.4e5 to 6.9 and `tau2` from 160 to 19. A tenth of the way in
+the logarithms already broke the rig (95.27 deg; the model refused it too), while a quarter of
+the way on the straight line, which keeps the adaptation fast, was safe on the model and held on
+the rig at 0.201 deg (1.09x the rig's stored optimum). Of the fractions judged there (0.05 to
+0.75 on both lines) the model's verdict matched the rig's in all but one (the straight line's
+0.5: refused on the model, held on the rig).
 """
 
 from __future__ import annotations
@@ -17,21 +25,14 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
-STEP_FRACTIONS = (0.5, 0.25)  # of the way from the proven gains to the new ones, tried in turn
+STEP_FRACTIONS = (0.5, 0.25, 0.1, 0.05)  # of the way from the proven gains to the new ones, tried in turn
 
 
 def blend(old: Mapping[str, float], new: Mapping[str, float], alpha: float) -> dict[str, float]:
-    """The gains `alpha` (0: `old`, 1: `new`) of the way from `old` to `new`, per gain: geometric
-    when both are positive, arithmetic otherwise. A gain in only one of them keeps its value."""
-    out: dict[str, float] = {}
-    for name in {**old, **new}:
-        if name not in new or name not in old:
-            out[name] = float(old.get(name, new.get(name, 0.0)))
-            continue
-        a, b = float(old[name]), float(new[name])
-        out[name] = (math.exp((1 - alpha) * math.log(a) + alpha * math.log(b)) if a > 0 and b > 0
-                     else (1 - alpha) * a + alpha * b)
-    return out
+    """The gains `alpha` (0: `old`, 1: `new`) of the way from `old` to `new` on the straight line
+    between them, per gain. A gain in only one of them keeps its value."""
+    return {name: ((1 - alpha) * float(old[name]) + alpha * float(new[name])) if name in old and name in new
+            else float(old.get(name, new.get(name, 0.0))) for name in {**old, **new}}
 
 
 Judged = tuple[dict[str, Any], bool, str, dict[str, Any], float]  # gain set, safe, why, predicted, objective

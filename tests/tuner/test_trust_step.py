@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
-import math
-
 import pytest
 
 from tuner.trust_step import STEP_FRACTIONS, blend, step_toward
 
 
-def test_blend_is_geometric_for_positive_gains_and_arithmetic_where_one_is_off():
-    old = {"k1": 100.0, "eta": 0.0, "tau2": 4.0}
-    new = {"k1": 400.0, "eta": 50.0, "tau2": 1.0}
+def test_blend_is_the_straight_line_between_the_gains():
+    old = {"k1": 100.0, "eta": 0.0, "tau3": 9e5}
+    new = {"k1": 400.0, "eta": 50.0, "tau3": 7.0}
     assert blend(old, new, 0.0) == pytest.approx(old) and blend(old, new, 1.0) == pytest.approx(new)
-    half = blend(old, new, 0.5)
-    assert half["k1"] == pytest.approx(200.0) and half["tau2"] == pytest.approx(2.0)
-    assert half["eta"] == pytest.approx(25.0)
-    assert blend({"k1": 1.0, "phi_b": 0.1}, {"k1": 4.0}, 0.5) == pytest.approx({"k1": 2.0, "phi_b": 0.1})
+    quarter = blend(old, new, 0.25)
+    assert quarter == pytest.approx({"k1": 175.0, "eta": 12.5, "tau3": 0.75 * 9e5 + 0.25 * 7.0})
+    assert blend({"k1": 1.0, "phi_b": 0.1}, {"k1": 4.0}, 0.5) == pytest.approx({"k1": 2.5, "phi_b": 0.1})
 
 
 def _judge(safe_below: float, objective: float):
@@ -32,13 +29,13 @@ def _judge(safe_below: float, objective: float):
 
 
 def test_the_largest_safe_step_that_beats_the_proven_gains_is_taken():
-    judge, calls = _judge(safe_below=300.0, objective=100.0)
+    judge, calls = _judge(safe_below=300.0, objective=100.0)  # half way (250) is safe
     found, fraction, tried = step_toward({"k": 100.0}, {"k": 400.0}, judge, beat=1.0)
-    assert fraction == STEP_FRACTIONS[0] == 0.5 and found is not None and found[0]["gains"]["k"] == pytest.approx(200.0)
-    assert len(tried) == 1 and calls == [pytest.approx(200.0)]
-    judge, calls = _judge(safe_below=150.0, objective=100.0)  # half way is too far: a quarter
+    assert fraction == STEP_FRACTIONS[0] == 0.5 and found is not None and found[0]["gains"]["k"] == pytest.approx(250.0)
+    assert len(tried) == 1 and calls == [pytest.approx(250.0)]
+    judge, calls = _judge(safe_below=190.0, objective=100.0)  # half way is too far: a quarter
     found, fraction, tried = step_toward({"k": 100.0}, {"k": 400.0}, judge, beat=1.0)
-    assert fraction == 0.25 and found is not None and found[0]["gains"]["k"] == pytest.approx(math.sqrt(2) * 100)
+    assert fraction == 0.25 and found is not None and found[0]["gains"]["k"] == pytest.approx(175.0)
     assert [t["safe"] for t in tried] == [False, True] and "too large" in tried[0]["reason"]
 
 
