@@ -360,6 +360,12 @@ class RoundStatus(BaseModel):
         description="from round 1: the previous gains' largest angle measured and predicted per model-error "
         "corner, and the corners refuted (left out of the tuning)",
     )
+    steps_toward_tuned: dict[str, Any] | None = Field(
+        default=None,
+        description="from round 1, when the newly tuned gains were not safe: the steps judged part of the way "
+        "toward them from the gains that ran safely (fraction, gains, safe, why, predicted objective) and "
+        "`deployed_fraction`, the one deployed (null: none was safe and better)",
+    )
     created_at: datetime
     started_at: datetime | None = None
     finished_at: datetime | None = None

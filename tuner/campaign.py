@@ -947,6 +947,17 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
                   "(tuner/refutation.py):", "", "| corner | predicted max [deg] | refuted |", "|---|---|---|"]
         lines += [f"| {name} | {_f(v)} | {'yes' if name in ref['refuted'] else 'no'} |" for name, v in list(pm.items())[1:]]
         lines.append("")
+    if steps := camp.get("steps_toward_tuned"):
+        f = steps["deployed_fraction"]
+        lines += ["## Steps toward the tuned gains", "",
+                  f"The newly tuned gains were not safe ({steps['tuned_reason']}). Steps part of the way toward them "
+                  f"from round {steps['from_round']}'s gains, which ran safely on the rig, were judged like any gain "
+                  "set (tuner/trust_step.py); " + (f"the step {f:g} is deployed." if f is not None else
+                                                   "none was safe and predicted better, so those gains stay."),
+                  "", "| fraction | safe | predicted objective [deg] | why |", "|---|---|---|---|"]
+        lines += [f"| {t['fraction']:g} | {'yes' if t['safe'] else 'no'} | {_f(t['objective_deg'])} | "
+                  f"{str(t['reason']).replace('|', '/')} |" for t in steps["tried"]]
+        lines.append("")
     lines += ["![fit](fit.png)", ""]
     return "\n".join(lines)
 

@@ -152,6 +152,8 @@ class RoundRow:
     error: str | None
     runs: int
     refuted: list[str]  # the model-error corners the rig refuted (left out of this round's tuning)
+    step: float | None  # deployed: this fraction of the way from the proven gains toward the tuned ones
+    step_from: int | None  # ... from this round's gains
 
 
 def round_rows(rounds: list[Round]) -> list[RoundRow]:
@@ -176,6 +178,8 @@ def round_rows(rounds: list[Round]) -> list[RoundRow]:
                 margin_deg=s.margin_deg, measured=measured.get(s.round, []), safe=s.safe, reason=s.reason,
                 error=s.error, runs=len(s.runs),
                 refuted=[str(x) for x in (s.corners_refuted or {}).get("refuted") or []],
+                step=(s.steps_toward_tuned or {}).get("deployed_fraction"),
+                step_from=(s.steps_toward_tuned or {}).get("from_round"),
             )  # fmt: skip
         )
     return rows

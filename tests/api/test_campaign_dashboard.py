@@ -45,7 +45,7 @@ def upload(client: TestClient, cid: str, runs: dict[str, str], **kw: Any) -> Any
 
 
 def round_result(n: int, runs: list[str], measured: list[dict[str, Any]] | None = None,
-                 refuted: dict[str, Any] | None = None) -> dict[str, Any]:
+                 refuted: dict[str, Any] | None = None, steps: dict[str, Any] | None = None) -> dict[str, Any]:
     """A round job's result as `jobs.campaign.round_result` returns it."""
     gainset = gainset_doc()
     reason = "every hard constraint holds on 6 scenarios with a 0.03 deg margin and u_tv <= 0.3"
@@ -55,7 +55,7 @@ def round_result(n: int, runs: list[str], measured: list[dict[str, Any]] | None 
         "adequacy": {"verdict": "marginal", "runs": {r: "marginal" for r in runs}},
         "predicted": {"rmse_deg": 0.00405, "rmse_deg_range": [0.00405, 0.00427], "max_deg": 95.0082,
                       "max_deg_worst": 95.0084, "scenarios": 6},
-        "measured_vs_predicted": measured or [], "corners_refuted": refuted,
+        "measured_vs_predicted": measured or [], "corners_refuted": refuted, "steps_toward_tuned": steps,
     }  # fmt: skip
     return {"round": n, "safe": True, "reason": reason, "gainset": gainset,
             "record": {"round": n, "runs": runs, "gains": gainset["gains"], "predicted": gainset["campaign"]["predicted"]},
@@ -156,15 +156,22 @@ def test_a_campaign_page_from_runs_to_round_1(client: TestClient, store: JobStor
                               "hard_constraints_met": True}}]  # fmt: skip
     refuted = {"measured_max_deg": [95.0311], "predicted_max_deg": {"cal": 95.03, "cal-delay+1": 95.2, "cal-slow": 95.04},
                "model_agrees": True, "threshold_deg": 95.0611, "refuted": ["cal-delay+1"]}  # fmt: skip
-    finish_round(store, round_result(1, ["run-0.csv", "run-1.csv", "run-2.csv", "run-3.csv"], measured, refuted))
-    assert client.get(f"/v1/campaigns/{cid}/rounds/1").json()["corners_refuted"]["refuted"] == ["cal-delay+1"]
-    assert client.get(f"/v1/campaigns/{cid}/rounds/0").json()["corners_refuted"] is None
+    steps = {"from_round": 0, "tuned_gains": {"k1": 300.0}, "tuned_reason": "mc-1: max 95.24 deg above 95.15",
+             "tried": [{"fraction": 0.5, "gains": {"k1": 270.0}, "safe": False, "reason": "mc-1", "objective_deg": 0.1},
+                       {"fraction": 0.25, "gains": {"k1": 255.0}, "safe": True, "reason": "ok", "objective_deg": 0.2}],
+             "deployed_fraction": 0.25}  # fmt: skip
+    finish_round(store, round_result(1, ["run-0.csv", "run-1.csv", "run-2.csv", "run-3.csv"], measured, refuted, steps))
+    one = client.get(f"/v1/campaigns/{cid}/rounds/1").json()
+    assert one["corners_refuted"]["refuted"] == ["cal-delay+1"] and one["steps_toward_tuned"]["deployed_fraction"] == 0.25
+    zero = client.get(f"/v1/campaigns/{cid}/rounds/0").json()
+    assert zero["corners_refuted"] is None and zero["steps_toward_tuned"] is None
     html = client.get(f"/campaigns/{cid}").text
     row1 = re.search(r'<tr class="round-row" data-round="1".*?</tr>', html, re.S)
     assert row1 and "corners refuted: cal-delay+1" in row1.group(0)
+    assert "a step 0.25 of the way from round 0's gains toward the tuned ones" in row1.group(0)
     row0 = re.search(r'<tr class="round-row" data-round="0".*?</tr>', html, re.S)
     assert row0 and "0.0123" in row0.group(0) and "95.0311" in row0.group(0) and "run-3.csv" in row0.group(0)
-    assert "corners refuted" not in row0.group(0)
+    assert "corners refuted" not in row0.group(0) and "a step" not in row0.group(0)
     assert 'data-round="1" data-state="succeeded"' in html and "Start next round (2)" in html
     assert "Round 1 <span" in html  # the latest finished round's gains, plot and report
 

@@ -35,6 +35,7 @@ from tuner.campaign import (
     merge_tuning,
     model_error_corners,
     replay_misfit_deg,
+    report_md,
     retune_job,
     retune_wall_s,
 )
@@ -667,3 +668,25 @@ def test_a_small_round_keeps_the_hard_constraints_on_the_rig(tmp_path, capsys):
     on_rig = judge("in-family", doc["gains"])
     assert on_rig["ok"], on_rig
     assert on_rig["rmse_deg"] < judge("in-family", paper_gains())["rmse_deg"]
+
+
+def test_the_report_lists_the_steps_toward_the_tuned_gains():
+    """report.md's table of the steps judged from the proven gains, and which one is deployed."""
+    steps = {"from_round": 0, "tuned_gains": {"k1": 300.0}, "tuned_reason": "mc-1: max 95.24 deg above 95.15",
+             "tried": [{"fraction": 0.5, "gains": {"k1": 270.0}, "safe": False, "reason": "delay+1: max 95.4 | u_tv",
+                        "objective_deg": 0.1},
+                       {"fraction": 0.25, "gains": {"k1": 255.0}, "safe": True, "reason": "ok", "objective_deg": 0.2}],
+             "deployed_fraction": 0.25}
+    cal = {"adequacy": {"verdict": "inadequate", "runs": {}, "interval_inflation": 1.0}, "parameters": {}}
+    structure = {"chosen": "second-order spool", "reason": "lowest score", "scored_on": "run-3.csv", "candidates": []}
+
+    def report(s):
+        gs = {"gains": {"k1": 255.0}, "campaign": {"safe": True, "reason": "a step", "predicted": {}, "margin_deg": 0.1,
+                                                   "steps_toward_tuned": s}}
+        return report_md(1, cal, gs, structure, [])
+
+    text = report(steps)
+    assert "## Steps toward the tuned gains" in text and "the step 0.25 is deployed" in text
+    assert "| 0.5 | no | 0.1 | delay+1: max 95.4 / u_tv |" in text and "| 0.25 | yes | 0.2 | ok |" in text
+    assert "none was safe" in report({**steps, "deployed_fraction": None})
+    assert "Steps toward" not in report(None)
