@@ -609,7 +609,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     kept, steps = None, None
     if proven is not None and previous is not None:
         gainset, safe, reason, predicted, kept, steps = keep_proven(gainset, safe, reason, predicted, proven, spec,
-                                                                    scenarios, previous, comparison, say)
+                                                                    scenarios, previous, comparison, say,
+                                                                    refutation.get("refuted") or ())
     gainset["campaign"] = {
         "round": n, "kept_from_round": kept, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
         "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
@@ -629,16 +630,17 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
 def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dict[str, Any],
                 proven: Mapping[str, float], spec: JobSpec, scenarios: Mapping[str, Scenario],
                 previous: Mapping[str, Any], comparison: list[dict[str, Any]],
-                say: ProgressFn) -> tuple[dict[str, Any], bool, str, dict[str, Any], int | None, dict[str, Any] | None]:
+                say: ProgressFn, corners_refuted: Sequence[str] = ()) -> tuple[dict[str, Any], bool, str, dict[str, Any], int | None, dict[str, Any] | None]:
     """The newly tuned gains, or the last round's if they are not beaten: gains whose logged runs
     kept every hard constraint on the rig with the round's margin (`proven`) are evidence no model
     is; the new gains replace them only when judged safe and predicted to track better by the
     round's objective (the job's `aggregation` over the tuning scenarios' metrics at converged
     substeps: the campaign's is the calibrated scenario's rmse, or another scenario's over
-    `WORST_WITHIN` x it). When the new gains are not safe, steps part of the way toward them
-    from the proven ones are judged the same way (`tuner.trust_step.step_toward`) and the first
-    safe one predicted to beat the proven gains is deployed. `scenarios`: the job's
-    (`job_scenarios`). Returns (gain set, safe, why, predicted, round kept or None, the steps
+    `WORST_WITHIN` x it). When the new gains are not safe, the model vouches for the proven ones
+    (they keep every constraint on every scenario) and the rig refuted none of the model-error
+    corners (`corners_refuted`), steps part of the way toward the new gains from the proven ones
+    are judged the same way (`tuner.trust_step.step_toward`) and the first safe one predicted to
+    beat the proven gains is deployed. `scenarios`: the job's (`job_scenarios`). Returns (gain set, safe, why, predicted, round kept or None, the steps
     tried or None)."""
     from tuner.tune import gainset_for
 
@@ -660,7 +662,7 @@ def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dic
     runs = ", ".join(f"{x['run']}: rmse {x['measured']['rmse_deg']:.4g}, max {x['measured']['max_deg']:.4f} deg"
                      for x in comparison)
     steps: dict[str, Any] | None = None
-    if not safe and dict(gainset["gains"]) != dict(proven):
+    if not safe and o_safe and not corners_refuted and dict(gainset["gains"]) != dict(proven):
         def judge(g: dict[str, float]) -> Judged:
             doc = gainset_for(spec, g)
             s_safe, s_reason, s_pred = judge_prediction(doc, scenarios, spec.constraints)
@@ -684,6 +686,9 @@ def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dic
                                                               f"are not safe ({reason})"))
     if not o_safe:
         why += f"; the model alone would not vouch for them ({o_reason})"
+    if not safe and corners_refuted:
+        why += (f"; no step toward them: the rig refuted model-error corners ({', '.join(corners_refuted)}), so the "
+                "model's judgement of gains near these is not trusted")
     if steps is not None:
         why += "; no step toward them was safe and better (" + ", ".join(
             f"{t['fraction']:g}: {'predicted ' + format(t['objective_deg'], '.4g') + ' deg' if t['safe'] else 'not safe'}"

@@ -16,7 +16,9 @@ the logarithms already broke the rig (95.27 deg; the model refused it too), whil
 the way on the straight line, which keeps the adaptation fast, was safe on the model and held on
 the rig at 0.201 deg (1.09x the rig's stored optimum). Of the fractions judged there (0.05 to
 0.75 on both lines) the model's verdict matched the rig's in all but one (the straight line's
-0.5: refused on the model, held on the rig).
+0.5: refused on the model, held on the rig). `tuner.campaign.keep_proven` takes no step after
+the rig refuted a model-error corner: on another round 1 of that rig, which refuted two, a step
+0.05 passed every scenario left and broke the limit on the rig (95.224 deg; docs/campaign.md).
 """
 
 from __future__ import annotations

@@ -580,8 +580,9 @@ def test_later_rounds_hold_the_integers_round_0_found():
 def tiny_job() -> dict:
     sc = preset("paper-30m").document() | {"duration_s": 2.0, "name": "tiny"}
     sc["reference"] = {**sc["reference"], "target_deg": 40.0, "move_time_s": 1.5}
+    sc["limits"] = {"max_angle_deg": 40.3, "in_place_low_deg": 39.8, "in_place_high_deg": 40.2}  # both gain sets safe
     return {"name": "t", "controller": "absmc", "scenarios": [sc], "seed": 0,
-            "constraints": {"u_tv_max": 0.3, "angle_margin_deg": 0.1}}
+            "constraints": {"u_tv_max": 0.6, "angle_margin_deg": 0.1}}
 
 
 def test_gains_that_ran_safely_are_kept_unless_new_ones_are_safe_and_predicted_better():
@@ -598,9 +599,9 @@ def test_gains_that_ran_safely_are_kept_unless_new_ones_are_safe_and_predicted_b
     comparison = [{"run": "run-3.csv", "measured": {"rmse_deg": 0.01, "max_deg": 95.0}}]
     previous = {"round": 0}
 
-    def keep(new: str, proven: str, safe: bool = True):
+    def keep(new: str, proven: str, safe: bool = True, refuted: tuple[str, ...] = ()):
         return keep_proven(gs[new], safe, "new ok", {}, gains[proven], spec, job_scenarios(spec), previous,
-                           comparison, lambda _m: None)
+                           comparison, lambda _m: None, refuted)
 
     g, safe, why, _, kept, steps = keep(better, worse)
     assert kept is None and steps is None and safe and g["gains"] == gs[better]["gains"] and "against" in why
@@ -610,13 +611,13 @@ def test_gains_that_ran_safely_are_kept_unless_new_ones_are_safe_and_predicted_b
     # predicted better deployed, else the proven gains stay
     g, safe, why, _, kept, steps = keep(better, worse, safe=False)
     assert steps is not None and steps["tuned_gains"] == gs[better]["gains"] and steps["tried"]
-    assert safe and "not safe (new ok)" in why
-    if steps["deployed_fraction"] is None:
-        assert kept == 0 and g["gains"] == gs[worse]["gains"] and "no step toward them" in why
-    else:
-        f = steps["deployed_fraction"]
-        assert kept is None and g["gains"] == blend(gains[worse], gains[better], f) and f"a step {f:g}" in why
-        assert steps["tried"][-1]["safe"] and steps["tried"][-1]["objective_deg"] < rmse[worse]
+    assert safe and "not safe (new ok)" in why and steps["deployed_fraction"] == 0.5  # half way is safe and better
+    half = blend(gains[worse], gains[better], 0.5)
+    assert kept is None and {k: g["gains"][k] for k in half} == pytest.approx(half) and "a step 0.5" in why
+    assert steps["tried"][-1]["safe"] and steps["tried"][-1]["objective_deg"] < rmse[worse]
+    # ... but not when the rig refuted a model-error corner: the proven gains stay
+    g, safe, why, _, kept, steps = keep(better, worse, safe=False, refuted=("cal-delay+1",))
+    assert steps is None and kept == 0 and g["gains"] == gs[worse]["gains"] and "refuted model-error corners (cal-delay+1)" in why
 
 
 def test_measured_tracking_holds_the_valve_wear():
