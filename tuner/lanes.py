@@ -420,7 +420,12 @@ def lane_model(key: ModelKey) -> LaneModel | None:
     if not simd_enabled():
         return None
     with _LOCK:
+        lock = _KEY_LOCKS.setdefault(key, threading.Lock())
+    with lock:  # one build per structure; other structures build beside it (`tuner.rollout.build_models`)
         return _built(key)
+
+
+_KEY_LOCKS: dict[ModelKey, threading.Lock] = {}
 
 
 # Argument ranges of the ULP probe (`vector_math_ulps`): each function over what the models feed

@@ -23,7 +23,7 @@ from models.scenario import Scenario
 from tuner.executor import GRADIENT_COST, Executor, LocalExecutor, ScenarioBlock
 from tuner.gains import gain_vector, law, parse_gains
 from tuner.jobspec import Aggregation, Constraints
-from tuner.rollout import DEFAULT_SUBSTEPS
+from tuner.rollout import DEFAULT_SUBSTEPS, build_models, model_key
 from tuner.simulate import Prepared, prepare
 
 INFEASIBLE = 100.0  # penalised objective offset for infeasible (simulated) candidates [deg]
@@ -106,7 +106,9 @@ class Objective:
         self.scenarios = list(scenarios)
         self.aggregation = aggregation or Aggregation()
         self.constraints = constraints or Constraints()
-        self.preps: list[Prepared] = [prepare(sc, controller, substeps or DEFAULT_SUBSTEPS) for sc in scenarios]
+        n = substeps or DEFAULT_SUBSTEPS
+        build_models(model_key(sc, controller, n) for sc in self.scenarios)  # structures side by side
+        self.preps: list[Prepared] = [prepare(sc, controller, n) for sc in scenarios]
         self.th1 = [DesignModel.from_nominal(sc.nominal).th1 for sc in scenarios]
         self.block = ScenarioBlock(self.preps)
         self.executor: Executor = executor or LocalExecutor()

@@ -14,7 +14,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -509,10 +509,47 @@ def _block_adjoint(fast: ca.Function, k: int, nsig: int, row: int, d_rows: list[
     )
 
 
-@functools.lru_cache(maxsize=32)
 def compiled(key: ModelKey) -> CompiledModel:
-    """The compiled model of a structure (built once per process, compiled once per machine)."""
+    """The compiled model of a structure (built once per process, compiled once per machine;
+    threads asking for one structure wait for one build)."""
+    with _KEYS_LOCK:
+        lock = _KEY_LOCKS.setdefault(key, threading.Lock())
+    with lock:
+        return _compiled(key)
+
+
+_KEYS_LOCK = threading.Lock()
+_KEY_LOCKS: dict[ModelKey, threading.Lock] = {}
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled(key: ModelKey) -> CompiledModel:
     return CompiledModel(key)
+
+
+def build_models(keys: Iterable[ModelKey], threads: int = BATCH_THREADS) -> None:
+    """Build (compile, or load from the cache) the models of `keys` and their SIMD lanes,
+    `threads` structures at a time: the C compiler runs outside the GIL, so with a cold cache
+    the structures of a robust job (a calibrated rig, its corners with another delay or
+    latency) compile side by side instead of one after another."""
+    todo = list(dict.fromkeys(keys))
+    if len(todo) > 1 and threads > 1:
+        with ThreadPoolExecutor(min(threads, len(todo)), thread_name_prefix="build") as pool:
+            list(pool.map(lambda k: compiled(k).lanes(), todo))
+
+
+def prefetch_models(keys: Iterable[ModelKey]) -> Future[None]:
+    """`build_models` on one background thread: models needed later (e.g. a search's fine pick
+    at more substeps) compile while the caller works. A no-op, but for loading, when cached."""
+    todo = list(dict.fromkeys(keys))
+    pool = ThreadPoolExecutor(1, thread_name_prefix="prefetch")
+    def build() -> None:
+        for k in todo:
+            compiled(k).lanes()
+
+    future = pool.submit(build)
+    pool.shutdown(wait=False)
+    return future
 
 
 def for_runs(key: ModelKey, runs: int) -> CompiledModel:

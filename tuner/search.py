@@ -25,7 +25,7 @@ from tuner.executor import GRADIENT_COST
 from tuner.gains import DEFAULT_GAINS
 from tuner.jobspec import Bound, JobSpec
 from tuner.objective import INFEASIBLE, Evaluation, Objective, aggregate
-from tuner.rollout import DEFAULT_SUBSTEPS
+from tuner.rollout import DEFAULT_SUBSTEPS, model_key, prefetch_models
 
 log = logging.getLogger(__name__)
 optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -197,6 +197,9 @@ class Search:
     def run(self) -> SearchResult:
         local_frac = self.spec.strategy.local_fraction if self.spec.strategy.local != "none" else 0.0
         local = local_frac > 0 and self._local_reachable(local_frac)
+        if self.spec.strategy.local == "slsqp":  # the fine pick's models compile while the global phase runs
+            base = self.spec.substeps or DEFAULT_SUBSTEPS
+            prefetch_models(model_key(sc, self.obj.controller, FINE_FACTOR * base) for sc in self.obj.scenarios)
         if local:  # compile the gradient code while the global phase runs
             for prep in self.obj.preps:
                 prep.model.prefetch_derivatives()

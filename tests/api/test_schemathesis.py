@@ -148,7 +148,7 @@ def virtual_machine() -> Iterator[None]:
             os.environ.pop("TUNER_NO_COMPILE", None)
         else:
             os.environ["TUNER_NO_COMPILE"] = old
-        rollout.compiled.cache_clear()
+        rollout._compiled.cache_clear()
         rollout._time_load_native.cache_clear()
         simulate_mod._PREPARED.clear()
 
