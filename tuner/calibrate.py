@@ -56,7 +56,14 @@ from models.scenario import (
     scenario_from_document,
 )
 from tuner.recordings import Recording, parse_recording
-from tuner.replay import ReplayKey, ReplayTask, evaluate_many, replay_parameters, replay_structure
+from tuner.replay import (
+    ReplayKey,
+    ReplayTask,
+    evaluate_many,
+    prefetch_replayer,
+    replay_parameters,
+    replay_structure,
+)
 
 SCHEMA = "calibration/v1"
 DELAY_PATH = "control_delay_samples"
@@ -830,6 +837,9 @@ def run_calibration(
     spec = parse_spec(spec_doc)
     prob = prepare_problem(spec, runs, base_dir)
     if spec.substeps is None and spec.fit_substeps is not None and spec.fit_substeps < prob.key.substeps:
+        # the polish's replay, at the substeps the start point needs (usually the end's too), compiles
+        # while the fit runs: with a cold cache 20-26 s of gcc on one core (spool55's final fits)
+        prefetch_replayer(prob.key)
         prob = dataclasses.replace(prob, key=dataclasses.replace(prob.key, substeps=spec.fit_substeps))
     fr = fit(prob, progress=progress, should_stop=should_stop)
     if spec.substeps is None:  # the substeps chosen at the fit's start point, checked at its end

@@ -28,7 +28,7 @@ import dataclasses
 import functools
 import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import casadi as ca
@@ -198,9 +198,24 @@ def _compiled(key: ReplayKey) -> Replayer:
 
 
 def replayer(key: ReplayKey) -> Replayer:
-    """The compiled replay of a structure (built once per process, compiled once per machine)."""
+    """The compiled replay of a structure (built once per process, compiled once per machine;
+    threads asking for one key wait for one build, other keys build beside it)."""
     with _LOCK:
+        lock = _KEY_LOCKS.setdefault(key, threading.Lock())
+    with lock:
         return _compiled(key)
+
+
+_KEY_LOCKS: dict[ReplayKey, threading.Lock] = {}
+
+
+def prefetch_replayer(key: ReplayKey) -> Future[Replayer]:
+    """`replayer(key)` on a background thread: a replay needed later (a calibration's polish at
+    more substeps) compiles while the caller works; only a load when it is cached."""
+    pool = ThreadPoolExecutor(1, thread_name_prefix="replay-prefetch")
+    future = pool.submit(replayer, key)
+    pool.shutdown(wait=False)
+    return future
 
 
 def delayed(cmd: NDArray[np.float64], delay_samples: int) -> NDArray[np.float64]:

@@ -85,3 +85,30 @@ def test_cli_replay_prints_the_fit_and_plots(tmp_path: Path, capsys: pytest.Capt
     out = capsys.readouterr().out
     rmse = float(out.split("angle RMSE")[1].split()[0])
     assert rmse > 1.0  # the uncalibrated model drifts by degrees
+
+
+def test_a_prefetched_replay_is_the_one_asked_for_later(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`prefetch_replayer` builds on a background thread; `replayer` of the same key waits for
+    that build instead of starting its own (one build per key)."""
+    import threading
+
+    from tuner import replay as R
+    from tuner.calibrate import replay_key
+
+    key = replay_key(load_scenario("paper-30m"), substeps=3)  # 3 substeps: a key no other test asks for
+    R._compiled.cache_clear()
+    built: list[object] = []
+    lock = threading.Lock()
+    real = R.Replayer
+
+    class Counting(real):  # type: ignore[misc, valid-type]
+        def __init__(self, k: R.ReplayKey) -> None:
+            with lock:
+                built.append(k)
+            super().__init__(k)
+
+    monkeypatch.setattr(R, "Replayer", Counting)
+    future = R.prefetch_replayer(key)
+    r = R.replayer(key)
+    assert future.result(timeout=600) is r and built == [key]
+    R._compiled.cache_clear()
