@@ -630,7 +630,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
 def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dict[str, Any],
                 proven: Mapping[str, float], spec: JobSpec, scenarios: Mapping[str, Scenario],
                 previous: Mapping[str, Any], comparison: list[dict[str, Any]],
-                say: ProgressFn, corners_refuted: Sequence[str] = ()) -> tuple[dict[str, Any], bool, str, dict[str, Any], int | None, dict[str, Any] | None]:
+                say: ProgressFn, corners_refuted: Sequence[str] = (),
+                ) -> tuple[dict[str, Any], bool, str, dict[str, Any], int | None, dict[str, Any] | None]:
     """The newly tuned gains, or the last round's if they are not beaten: gains whose logged runs
     kept every hard constraint on the rig with the round's margin (`proven`) are evidence no model
     is; the new gains replace them only when judged safe and predicted to track better by the
@@ -640,8 +641,8 @@ def keep_proven(gainset: dict[str, Any], safe: bool, reason: str, predicted: dic
     (they keep every constraint on every scenario) and the rig refuted none of the model-error
     corners (`corners_refuted`), steps part of the way toward the new gains from the proven ones
     are judged the same way (`tuner.trust_step.step_toward`) and the first safe one predicted to
-    beat the proven gains is deployed. `scenarios`: the job's (`job_scenarios`). Returns (gain set, safe, why, predicted, round kept or None, the steps
-    tried or None)."""
+    beat the proven gains is deployed. `scenarios`: the job's (`job_scenarios`). Returns (gain
+    set, safe, why, predicted, round kept or None, the steps tried or None)."""
     from tuner.tune import gainset_for
 
     say(f"round {previous['round'] + 1}: the gains of round {previous['round']} ran safely on the rig; comparing")
