@@ -82,8 +82,8 @@ POLISH_EVALUATIONS = 15  # ... at the screening substeps, then these at the subs
 TUNING_WALL_S = 100  # [s] the search's wall budget (validation and converged metrics come on top)
 ROUND_WALL_S = 280  # [s] a round's target wall: the searches (`first_tuning_wall_s`, `retune_wall_s`) get what is left
 MIN_RETUNE_WALL_S = 15  # [s] ... and is not started with less search wall than this (30 left
-# spool55-latency-sag-drift round 0 without one on a slower machine, 2026-12-24: 21 s were left, and a
-# 20 s search from the failed gains found gains the model calls safe, which held on the rig)
+# spool55-latency-sag-drift round 0 without one on a slower machine, 2026-12-24: 21 s were left; of two
+# 20 s searches from the failed gains, one found gains the model calls safe, which held on the rig)
 FIRST_TUNING_OVERHEAD_S = 30  # [s] set aside for the first tuning's work after its search (compile,
 # the converged metrics, validation: 30 s measured with a cold compile cache, `first_tuning_wall_s`)
 MIN_TUNING_WALL_S = 60  # [s] the first search's wall is never cut below this
