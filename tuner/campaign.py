@@ -936,13 +936,10 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
               f"max {_f(pred.get('max_deg'))} deg (worst {_f(pred.get('max_deg_worst'))}) over "
               f"{pred.get('scenarios')} scenarios; margin kept to 95.2 deg: {camp['margin_deg']} deg.", ""]
     if comparison:
-        lines += ["## Measured against predicted", "", "| run | logged with round | measured rmse | predicted rmse |"
-                  " measured max | predicted max |", "|---|---|---|---|---|---|"]
-        for x in comparison:
-            m, pr = x["measured"], x.get("predicted") or {}
-            lines.append(f"| {x['run']} | {x['logged_with_round']} | {_f(m['rmse_deg'])} | {_f(pr.get('rmse_deg'))} | "
-                         f"{_f(m['max_deg'])} | {_f(pr.get('max_deg'))} |")
-        lines.append("")
+        lines += ["## Measured against predicted", "", *_table(
+            ["run", "logged with round", "measured rmse", "predicted rmse", "measured max", "predicted max"],
+            [[x["run"], x["logged_with_round"], _f(x["measured"]["rmse_deg"]), _f((x.get("predicted") or {}).get("rmse_deg")),
+              _f(x["measured"]["max_deg"]), _f((x.get("predicted") or {}).get("max_deg"))] for x in comparison]), ""]
     if ref := camp.get("corners_refuted"):
         pm = ref["predicted_max_deg"]
         lines += ["## Corners refuted by the rig", "",
@@ -950,9 +947,9 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
                   f"{', '.join(_f(m) for m in ref['measured_max_deg'])} deg; the calibrated model predicted "
                   f"{_f(next(iter(pm.values())))} deg ({'within' if ref['model_agrees'] else 'not within'} half the "
                   "margin). Corners predicting them more than the margin above the rig are left out of the tuning "
-                  "(tuner/refutation.py):", "", "| corner | predicted max [deg] | refuted |", "|---|---|---|"]
-        lines += [f"| {name} | {_f(v)} | {'yes' if name in ref['refuted'] else 'no'} |" for name, v in list(pm.items())[1:]]
-        lines.append("")
+                  "(tuner/refutation.py):", "", *_table(
+                      ["corner", "predicted max [deg]", "refuted"],
+                      [[name, _f(v), "yes" if name in ref["refuted"] else "no"] for name, v in list(pm.items())[1:]]), ""]
     if steps := camp.get("steps_toward_tuned"):
         f = steps["deployed_fraction"]
         lines += ["## Steps toward the tuned gains", "",
@@ -960,12 +957,17 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
                   f"from round {steps['from_round']}'s gains, which ran safely on the rig, were judged like any gain "
                   "set (tuner/trust_step.py); " + (f"the step {f:g} is deployed." if f is not None else
                                                    "none was safe and predicted better, so those gains stay."),
-                  "", "| fraction | safe | predicted objective [deg] | why |", "|---|---|---|---|"]
-        lines += [f"| {t['fraction']:g} | {'yes' if t['safe'] else 'no'} | {_f(t['objective_deg'])} | "
-                  f"{str(t['reason']).replace('|', '/')} |" for t in steps["tried"]]
-        lines.append("")
+                  "", *_table(["fraction", "safe", "predicted objective [deg]", "why"],
+                              [[f"{t['fraction']:g}", "yes" if t["safe"] else "no", _f(t["objective_deg"]),
+                                str(t["reason"]).replace("|", "/")] for t in steps["tried"]]), ""]
     lines += ["![fit](fit.png)", ""]
     return "\n".join(lines)
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
+    """A Markdown table's lines: the header, its rule, one line per row."""
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+            *["| " + " | ".join(str(c) for c in row) + " |" for row in rows]]
 
 
 def _f(v: Any) -> str:

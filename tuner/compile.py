@@ -98,6 +98,21 @@ def code_flavour() -> str:
     return " ".join((Path(cc).name, CFLAGS[0], *arch_flags(), *CFLAGS[1:3])) + f" (derivatives {DERIVATIVE_OPT})"
 
 
+class KeyLocks:
+    """One lock per key, made on first use: a cache of built things (a compiled model, a replay)
+    that threads share takes the key's lock around its build, so one key is built once while
+    other keys build beside it (`tuner.rollout.compiled`, `tuner.lanes.lane_model`,
+    `tuner.replay.replayer`)."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._locks: dict[Any, threading.Lock] = {}
+
+    def __call__(self, key: Any) -> threading.Lock:
+        with self._guard:
+            return self._locks.setdefault(key, threading.Lock())
+
+
 def compile_library(
     name: str, functions: list[ca.Function], extra_flags: tuple[str, ...] = (), extra_source: str = "",
     libs: tuple[str, ...] = (), opt: str = CFLAGS[0],

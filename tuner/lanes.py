@@ -48,7 +48,6 @@ import functools
 import logging
 import math
 import os
-import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -59,7 +58,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.metrics import ACCUMULATORS, SUMMARY, summary_finish
-from tuner.compile import cached_library, compile_library, compiler, record_library, simd_cpu
+from tuner.compile import (
+    KeyLocks,
+    cached_library,
+    compile_library,
+    compiler,
+    record_library,
+    simd_cpu,
+)
 from tuner.steps import NOISE_ROW, ModelKey, accumulating, loop_start
 
 log = logging.getLogger(__name__)
@@ -394,9 +400,6 @@ def lane_summaries(items: Sequence[tuple[LaneModel, NDArray[np.float64], Rollout
     return out
 
 
-_LOCK = threading.Lock()
-
-
 @functools.lru_cache(maxsize=32)
 def _built(key: ModelKey) -> LaneModel | None:
     name, structure = f"lanes_{key.controller}", f"{key!r} L={LANES}"
@@ -419,13 +422,11 @@ def lane_model(key: ModelKey) -> LaneModel | None:
     when lanes are off here (`simd_enabled`) or the step cannot run in lanes."""
     if not simd_enabled():
         return None
-    with _LOCK:
-        lock = _KEY_LOCKS.setdefault(key, threading.Lock())
-    with lock:  # one build per structure; other structures build beside it (`tuner.rollout.build_models`)
+    with _BUILDING(key):  # one build per structure; other structures build beside it (`tuner.rollout.build_models`)
         return _built(key)
 
 
-_KEY_LOCKS: dict[ModelKey, threading.Lock] = {}
+_BUILDING = KeyLocks()
 
 
 # Argument ranges of the ULP probe (`vector_math_ulps`): each function over what the models feed

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -48,7 +47,7 @@ from models.plant import (
 )
 from models.scenario import Scenario
 from models.sensors import pressure_lag
-from tuner.compile import CFLAGS, DERIVATIVE_OPT, NativeFunction, compile_library
+from tuner.compile import CFLAGS, DERIVATIVE_OPT, KeyLocks, NativeFunction, compile_library
 
 CHUNK = 500  # samples per compiled call
 THREADS = 2  # runs replayed in parallel (the compiled code runs without the GIL)
@@ -189,9 +188,6 @@ def _vm_call(f: ca.Function, *args: NDArray[np.float64]) -> list[NDArray[np.floa
     return [np.array(v) for v in f.call([ca.DM(a) for a in args])]
 
 
-_LOCK = threading.Lock()
-
-
 @functools.lru_cache(maxsize=16)
 def _compiled(key: ReplayKey) -> Replayer:
     return Replayer(key)
@@ -200,13 +196,11 @@ def _compiled(key: ReplayKey) -> Replayer:
 def replayer(key: ReplayKey) -> Replayer:
     """The compiled replay of a structure (built once per process, compiled once per machine;
     threads asking for one key wait for one build, other keys build beside it)."""
-    with _LOCK:
-        lock = _KEY_LOCKS.setdefault(key, threading.Lock())
-    with lock:
+    with _BUILDING(key):
         return _compiled(key)
 
 
-_KEY_LOCKS: dict[ReplayKey, threading.Lock] = {}
+_BUILDING = KeyLocks()
 
 
 def prefetch_replayer(key: ReplayKey) -> Future[Replayer]:

@@ -36,6 +36,7 @@ from models.scenario import Scenario
 from models.sensors import SensorStructure, pressure_noise_mpa, sensor_parameters
 from tuner.compile import (
     DERIVATIVE_OPT,
+    KeyLocks,
     NativeFunction,
     cached_library,
     compile_library,
@@ -512,14 +513,11 @@ def _block_adjoint(fast: ca.Function, k: int, nsig: int, row: int, d_rows: list[
 def compiled(key: ModelKey) -> CompiledModel:
     """The compiled model of a structure (built once per process, compiled once per machine;
     threads asking for one structure wait for one build)."""
-    with _KEYS_LOCK:
-        lock = _KEY_LOCKS.setdefault(key, threading.Lock())
-    with lock:
+    with _BUILDING(key):
         return _compiled(key)
 
 
-_KEYS_LOCK = threading.Lock()
-_KEY_LOCKS: dict[ModelKey, threading.Lock] = {}
+_BUILDING = KeyLocks()
 
 
 @functools.lru_cache(maxsize=32)
@@ -533,21 +531,16 @@ def build_models(keys: Iterable[ModelKey], threads: int = BATCH_THREADS) -> None
     the structures of a robust job (a calibrated rig, its corners with another delay or
     latency) compile side by side instead of one after another."""
     todo = list(dict.fromkeys(keys))
-    if len(todo) > 1 and threads > 1:
-        with ThreadPoolExecutor(min(threads, len(todo)), thread_name_prefix="build") as pool:
-            list(pool.map(lambda k: compiled(k).lanes(), todo))
+    with ThreadPoolExecutor(max(1, min(threads, len(todo))), thread_name_prefix="build") as pool:
+        list(pool.map(lambda k: compiled(k).lanes(), todo))
 
 
 def prefetch_models(keys: Iterable[ModelKey]) -> Future[None]:
-    """`build_models` on one background thread: models needed later (e.g. a search's fine pick
-    at more substeps) compile while the caller works. A no-op, but for loading, when cached."""
-    todo = list(dict.fromkeys(keys))
+    """`build_models` on one background thread, one structure after another: models needed later
+    (e.g. a search's fine pick at more substeps) compile while the caller works. Only loads when
+    cached."""
     pool = ThreadPoolExecutor(1, thread_name_prefix="prefetch")
-    def build() -> None:
-        for k in todo:
-            compiled(k).lanes()
-
-    future = pool.submit(build)
+    future = pool.submit(build_models, list(keys), 1)
     pool.shutdown(wait=False)
     return future
 
