@@ -21,7 +21,8 @@ CROSS_FIELD_RULES: tuple[tuple[str, str], ...] = (
     # schemathesis runs accept for schema-valid bodies (tests/api/schemathesis_hooks.py).
     ("must be below high", "a gain's search bound: low < high"),
     ("must not exceed high", "a variation range: low <= high"),
-    ("only with kind nominal", "aggregation: worst_within only with kind nominal"),
+    ("only with kind nominal", "aggregation: worst_within and nominal_scenarios only with kind nominal"),
+    ("not more than the job's scenarios", "aggregation.nominal_scenarios <= the number of scenarios"),
     ("must lie in [0, 0.2]", "deadband_fraction: 0 <= low <= high <= 0.2"),
     ("integers with 0 <= low <= high", "control_delay_samples as {low, high}: low <= high"),
     ("no friction to scale", "friction_scale needs a base scenario with friction"),

@@ -61,6 +61,7 @@ from tuner.replay import (
     ReplayTask,
     evaluate_many,
     prefetch_replayer,
+    prefetch_replayers,
     replay_parameters,
     replay_structure,
 )
@@ -836,11 +837,11 @@ def run_calibration(
     t0 = time.monotonic()
     spec = parse_spec(spec_doc)
     prob = prepare_problem(spec, runs, base_dir)
-    if spec.substeps is None and spec.fit_substeps is not None and spec.fit_substeps < prob.key.substeps:
+    if (coarse := _coarser_fit(spec, prob)) is not None:
         # the polish's replay, at the substeps the start point needs (usually the end's too), compiles
         # while the fit runs: with a cold cache 20-26 s of gcc on one core (spool55's final fits)
         prefetch_replayer(prob.key)
-        prob = dataclasses.replace(prob, key=dataclasses.replace(prob.key, substeps=spec.fit_substeps))
+        prob = dataclasses.replace(prob, key=dataclasses.replace(prob.key, substeps=coarse))
     fr = fit(prob, progress=progress, should_stop=should_stop)
     if spec.substeps is None:  # the substeps chosen at the fit's start point, checked at its end
         n = replay_substeps(prob.key, prob.p_of(fr.theta), [*prob.runs, *prob.holdout], fr.delay, fr.latency,
@@ -849,6 +850,42 @@ def run_calibration(
             prob = dataclasses.replace(prob, key=dataclasses.replace(prob.key, substeps=n))
             fr = polish(prob, fr, should_stop, spec.polish_evaluations)
     return build_result(prob, fr, time.monotonic() - t0)
+
+
+def _coarser_fit(spec: CalibrationSpec, prob: Problem) -> int | None:
+    """The substeps the fit runs at when fewer than its replays need (`fit_substeps`, then
+    polished at the replays' own); None when it fits at those."""
+    if spec.substeps is None and spec.fit_substeps is not None and spec.fit_substeps < prob.key.substeps:
+        return spec.fit_substeps
+    return None
+
+
+def fit_replay_key(spec_doc: dict[str, Any], runs: Mapping[str, str], base_dir: Path | None = None) -> ReplayKey:
+    """The compiled replay that `run_calibration(spec_doc, runs)` fits with first (its
+    `fit_substeps` when it fits coarser); raises `InvalidInput` as `run_calibration` does."""
+    spec = parse_spec(spec_doc)
+    prob = prepare_problem(spec, runs, base_dir)
+    coarse = _coarser_fit(spec, prob)
+    return prob.key if coarse is None else dataclasses.replace(prob.key, substeps=coarse)
+
+
+def prefetch_fits(spec_docs: Sequence[dict[str, Any]], runs: Mapping[str, str]) -> None:
+    """The replays that calibrations of `spec_docs` (on `runs`) will fit with compile in the
+    background, two at a time (`tuner.replay.prefetch_replayers`): a structure choice runs its
+    candidates' fits one after another, and with a cold compile cache each compiled its own
+    replay first (9-18 s of gcc each on this 2-core machine). A spec that is invalid is left
+    for its own calibration to refuse."""
+
+    def keys() -> list[ReplayKey]:
+        out = []
+        for doc in spec_docs:
+            try:
+                out.append(fit_replay_key(doc, runs))
+            except InvalidInput:
+                continue
+        return out
+
+    prefetch_replayers(keys)
 
 
 def polish(prob: Problem, fr: FitResult, should_stop: StopFn | None = None,

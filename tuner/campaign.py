@@ -61,6 +61,7 @@ from tuner.calibrate import (
     POLISH_RATIO,
     StopFn,
     Stopped,
+    prefetch_fits,
     run_calibration,
     set_path,
 )
@@ -69,7 +70,7 @@ from tuner.jobspec import Constraints, JobSpec, parse_job
 from tuner.objective import aggregate
 from tuner.recordings import Recording, parse_recording
 from tuner.refutation import refute_corners
-from tuner.structure import Candidate, choose_structure, reduce_structure
+from tuner.structure import SIMPLER_WITHIN, Candidate, choose_structure, reduce_structure
 from tuner.trust_step import Judged, step_toward
 
 SPEC_FILE = "campaign.yaml"
@@ -293,7 +294,7 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
     # searching them costs each candidate 12 (delay, latency) screening fits.
     held = (c.rounds[0].get("integers") or {}) if c.rounds else {}
     chosen, report = choose_structure(spec, c.base, runs, scored, c.texts, common, calibrate, progress, fits, held,
-                                      known=c.spec.known)
+                                      known=c.spec.known, prefetch=lambda docs: prefetch_fits(docs, c.texts))
     if c.spec.known:
         report["integers_known"] = dict(c.spec.known)
     if held:
@@ -301,8 +302,16 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
     if forward:
         report["scored_on"] = "the runs new in this round, fitted on the earlier rounds' runs"
     integers = dict(report.get("integers", {}).get("values") or {})
-    if report.get("integers") is not None:  # what the search of the integers found (`model_error_corners`)
-        report["integers"]["evidence"] = integer_evidence(fits.get(chosen.name))
+    # What each candidate's search of the integers found (`model_error_corners`, `unpinned_integers`):
+    # in round 0 its first-fold fit; later rounds hold round 0's integers, and its evidence with them.
+    carried = (c.rounds[0].get("integer_evidence") or {}) if c.rounds else {}
+    by_candidate = {name: ev for name, r in fits.items() if (ev := integer_evidence(r)) is not None} or dict(carried)
+    report["evidence_by_candidate"] = by_candidate
+    if report.get("integers") is not None:
+        searched_by = report["integers"].get("searched_by", chosen.name)
+        report["integers"]["evidence"] = by_candidate.get(searched_by)
+        if report["integers"]["evidence"] is not None and not integer_evidence(fits.get(searched_by)):
+            report["integers"]["evidence_from_round"] = 0
     if progress:
         progress(f"calibrating {chosen.name} on every run")
     result = _final(spec, base_doc, chosen, fitted, c, integers, fits.get(chosen.name), should_stop)
@@ -359,6 +368,45 @@ def integer_evidence(result: Mapping[str, Any] | None) -> dict[str, Any] | None:
                            "latency_costs": {str(k): float(v) for k, v in (n.get("searched") or {}).items()}}
     if d.get("screened"):
         out["screened"] = {str(k): float(v) for k, v in d["screened"].items()}
+    return out
+
+
+def unpinned_integers(evidence: Mapping[str, Any] | None,
+                      known: Mapping[KnownPath, int] | None = None) -> list[dict[str, Any]]:
+    """The (delay, latency) pairs other than the fitted one that the runs do not tell from it:
+    screened (`evidence["screened"]`, every pair on the same run prefixes and evaluations)
+    within the structure choice's tie (`SIMPLER_WITHIN`: an RMS within 5 %, a cost within
+    1.05^2) of the fitted pair's screen, or below it. A pair against a value the campaign
+    states (`known`) is not one. Each: `{"control_delay_samples", "sensors.encoder_latency_samples",
+    "screen_ratio"}` (its screen over the fitted pair's, a cost ratio), the closest first. None
+    without a per-pair screen."""
+    ev = evidence or {}
+    screened = ev.get("screened") or {}
+    d, lat = ev.get("delay"), ev.get("latency")
+    if not screened or d is None or lat is None or not float(screened.get(f"{d},{lat}", 0.0)) > 0:
+        return []
+    mine = float(screened[f"{d},{lat}"])
+    stated: dict[str, int] = {str(k): int(v) for k, v in (known or {}).items()}
+    out = []
+    for pair, cost in screened.items():
+        a, b = (int(v) for v in pair.split(","))
+        if (a, b) == (d, lat) or stated.get(DELAY_PATH, a) != a or stated.get(LATENCY_PATH, b) != b:
+            continue
+        if cost <= (1 + SIMPLER_WITHIN) ** 2 * mine:
+            out.append({DELAY_PATH: a, LATENCY_PATH: b, "screen_ratio": float(cost / mine)})
+    return sorted(out, key=lambda x: x["screen_ratio"])
+
+
+def integer_alternatives(calibrated: Scenario, unpinned: Sequence[Mapping[str, Any]]) -> list[Scenario]:
+    """The calibrated scenario with each pair of `unpinned_integers` instead of the fitted one:
+    as nominal as it, tuned on alike (the job's `aggregation.nominal_scenarios`)."""
+    out = []
+    for u in unpinned:
+        doc = json.loads(json.dumps(calibrated.document()))
+        doc["control_delay_samples"] = int(u[DELAY_PATH])
+        doc["sensors"] = {**doc.get("sensors", {}), "encoder_latency_samples": int(u[LATENCY_PATH])}
+        name = f"{calibrated.name}-delay{u[DELAY_PATH]}-latency{u[LATENCY_PATH]}"
+        out.append(scenario_from_document({**doc, "name": name}))
     return out
 
 
@@ -469,13 +517,16 @@ WORST_WITHIN = 3.0  # the objective: the calibrated scenario's rmse, or any othe
 
 
 def default_tuning(calibrated: Scenario, tuning: list[Scenario], calibration: dict[str, Any] | None,
-                   margin_deg: float, seed: int, warm: list[dict[str, float]] | None = None) -> dict[str, Any]:
-    """The campaign's job spec before the user's `tuning` fragment is merged over it."""
+                   margin_deg: float, seed: int, warm: list[dict[str, float]] | None = None,
+                   nominal: int = 1) -> dict[str, Any]:
+    """The campaign's job spec before the user's `tuning` fragment is merged over it; the first
+    `nominal` scenarios of `tuning` are the nominal ones (the calibrated one, then the integer
+    pairs the runs cannot tell from its own, `unpinned_integers`)."""
     rig = calibrated.friction.active or calibrated.valve.deadband_fraction > 0
     job: dict[str, Any] = {
         "name": f"campaign-{calibrated.name}", "controller": "absmc",
         "scenarios": [s.document() for s in tuning],
-        "aggregation": {"kind": "nominal", "worst_within": WORST_WITHIN},
+        "aggregation": {"kind": "nominal", "worst_within": WORST_WITHIN, "nominal_scenarios": nominal},
         "constraints": {"u_tv_max": U_TV_MAX, "angle_margin_deg": margin_deg},
         "budget": {"max_simulations": 40000, "max_wall_s": TUNING_WALL_S},
         "strategy": {"global": "cmaes", "local": "slsqp", "local_fraction": 0.05, "batch_size": 16},
@@ -527,6 +578,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     new_runs = [r for r in c.runs if previous is None or r not in previous["runs"]]
     say(f"round {n}: {len(c.runs)} runs ({len(new_runs)} new), choosing the model structure")
     cal, structure = calibrate_campaign(c, say, should_stop)
+    # what each candidate's search of the integers found (round 0's, carried: later rounds hold its integers)
+    evidence_by_candidate = structure.pop("evidence_by_candidate", None)
     verdict = cal["adequacy"]["verdict"]
     calibrated = scenario_from_document(cal["scenario"], prefix="scenario")
     margin = MARGIN_DEG[verdict]
@@ -549,8 +602,14 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
         if refutation.get("refuted"):
             say(f"round {n}: corners refuted by the runs logged with round {previous['round']}'s gains: "
                 f"{', '.join(refutation['refuted'])}")
-    tuning = [calibrated, *corners]
-    job = merge_tuning(default_tuning(calibrated, tuning, cal, margin, c.spec.seed, warm), c.spec.tuning)
+    unpinned = unpinned_integers((structure.get("integers") or {}).get("evidence"), c.spec.known)
+    alternatives = integer_alternatives(calibrated, unpinned)
+    if unpinned:
+        say(f"round {n}: the runs cannot tell the fitted delay and latency from "
+            + ", ".join(f"({u[DELAY_PATH]}, {u[LATENCY_PATH]})" for u in unpinned) + ": tuned on alike")
+    tuning = [calibrated, *alternatives, *corners]
+    job = merge_tuning(default_tuning(calibrated, tuning, cal, margin, c.spec.seed, warm, 1 + len(alternatives)),
+                       c.spec.tuning)
     deadline = "max_wall_s" not in (c.spec.tuning.get("budget") or {})  # a wall the user set is theirs
     if deadline:
         job["budget"] = {**job["budget"], "max_wall_s": first_tuning_wall_s(time.monotonic() - t0,
@@ -614,7 +673,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     gainset["campaign"] = {
         "round": n, "kept_from_round": kept, "runs": list(c.runs), "new_runs": new_runs, "structure": structure,
         "adequacy": {"verdict": verdict, "runs": {k: v["verdict"] for k, v in cal["adequacy"]["runs"].items()}},
-        "margin_deg": margin, "replay_misfit_deg": misfit, "corners_refuted": refutation or None,
+        "margin_deg": margin, "replay_misfit_deg": misfit, "integers_unpinned": unpinned,
+        "corners_refuted": refutation or None,
         "steps_toward_tuned": steps,
         "retuned_for_draws": retuned,
         "retune_skipped": retune_skipped, "predicted": predicted, "safe": safe, "reason": reason,
@@ -622,7 +682,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     }
     record = {"round": n, "runs": list(c.runs), "gains": gainset["gains"] if safe else None,
               "predicted": predicted, "safe": safe, "structure": structure["chosen"], "verdict": verdict,
-              "integers": {e["name"]: e["integers"] for e in structure.get("candidates", []) if e.get("integers")}}
+              "integers": {e["name"]: e["integers"] for e in structure.get("candidates", []) if e.get("integers")},
+              "integer_evidence": evidence_by_candidate}
     out = _write_round(c, n, cal, gainset, record, structure, comparison)
     return RoundResult(n, safe, reason, gainset, out)
 
@@ -917,6 +978,12 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
     for cand in structure["candidates"]:
         lines.append(f"| {cand['name']} | {', '.join(f'{s:.3g}' for s in cand['fold_scores'])}"
                      f"{' (dropped: ' + cand['dropped'] + ')' if cand.get('dropped') else ''} | {cand['score']:.3g} |")
+    if unpinned := gainset["campaign"].get("integers_unpinned"):
+        lines += ["", "The runs cannot tell the fitted delay and latency from "
+                  + ", ".join(f"delay {u[DELAY_PATH]} with latency {u[LATENCY_PATH]} (screened at {u['screen_ratio']:.3g}x)"
+                              for u in unpinned)
+                  + " (their screens within 5 % RMS of its own): each is a nominal scenario of "
+                  "the tuning, the objective the worst of their rmse (docs/campaign.md, step 4)."]
     ad = cal["adequacy"]
     lines += ["", f"## Adequacy: {ad['verdict']}", "",
               "| run | angle RMS / floor | lag-1 autocorrelation | pressure RMS / floor | verdict |",

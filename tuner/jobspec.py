@@ -76,16 +76,22 @@ class Aggregation(Strict):
     """How per-scenario rmse_deg values become one objective: mean, worst (max), CVaR_alpha
     (mean of the worst ceil(alpha*n) scenarios), or nominal (the first scenario's rmse: the
     other scenarios constrain, through the hard constraints they must all keep, and, with
-    `worst_within` = r, count once their rmse exceeds r x it: max(rmse_0, max_i rmse_i / r))."""
+    `worst_within` = r, count once their rmse exceeds r x it: max(rmse_0, max_i rmse_i / r)).
+    `nominal_scenarios` = k: the first k scenarios are nominal alike (what the data cannot tell
+    apart, e.g. a sample of loop delay before the valve or after the encoder), the objective the
+    largest of their rmse: max(max_{i<k} rmse_i, max_{i>=k} rmse_i / r)."""
 
     kind: Literal["mean", "worst", "cvar", "nominal"] = "mean"
     alpha: Fraction = 0.25
     worst_within: Annotated[float, Field(ge=1), NO_BOOL] | None = None
+    nominal_scenarios: Annotated[int, Field(ge=1, le=64), NO_BOOL] = 1
 
     @model_validator(mode="after")
     def _worst_within_nominal(self) -> Aggregation:
         if self.worst_within is not None and self.kind != "nominal":
             raise ValueError("worst_within: only with kind nominal")
+        if self.nominal_scenarios != 1 and self.kind != "nominal":
+            raise ValueError("nominal_scenarios: only with kind nominal")
         return self
 
 
@@ -225,6 +231,12 @@ class JobSpec(Strict):
     warm_start: list[dict[str, GainValue]] = Field(default_factory=list)
     constraints: Constraints = Constraints()
     substeps: Annotated[int, Field(ge=1, le=16), NO_BOOL] | None = None
+
+    @model_validator(mode="after")
+    def _nominal_scenarios_exist(self) -> JobSpec:
+        if self.aggregation.nominal_scenarios > len(self.scenarios):
+            raise ValueError(f"aggregation.nominal_scenarios: not more than the job's scenarios ({len(self.scenarios)})")
+        return self
 
     def search_bounds(self) -> dict[str, Bound]:
         """Default bounds of the controller, overridden by `bounds`, minus the `fixed` gains."""

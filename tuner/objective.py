@@ -58,8 +58,9 @@ class Evaluation:
 
 def aggregate(values: Sequence[float], agg: Aggregation) -> float:
     if agg.kind == "nominal":
-        rest = max(values[1:], default=0.0) / agg.worst_within if agg.worst_within else 0.0
-        return float(max(values[0], rest))
+        k = agg.nominal_scenarios
+        rest = max(values[k:], default=0.0) / agg.worst_within if agg.worst_within else 0.0
+        return float(max(*values[:k], rest))
     v = np.sort(np.asarray(values, dtype=float))[::-1]
     if agg.kind == "mean":
         return float(v.mean())

@@ -212,6 +212,24 @@ def prefetch_replayer(key: ReplayKey) -> Future[Replayer]:
     return future
 
 
+def prefetch_replayers(keys: Callable[[], Sequence[ReplayKey]], threads: int = THREADS) -> Future[None]:
+    """The replays of `keys()` built on background threads, `threads` at a time (the C compiler
+    runs outside the GIL): fits that come one after another (a structure choice's candidates)
+    find their code compiled, or wait for the build already under way (`replayer`'s per-key
+    lock) instead of compiling one after another. `keys` is called on the background thread too
+    (working them out parses runs). Only loads what is cached."""
+
+    def build() -> None:
+        todo = list(dict.fromkeys(keys()))
+        with ThreadPoolExecutor(max(1, min(threads, len(todo))), thread_name_prefix="replay-build") as inner:
+            list(inner.map(replayer, todo))
+
+    pool = ThreadPoolExecutor(1, thread_name_prefix="replay-prefetch")
+    future = pool.submit(build)
+    pool.shutdown(wait=False)
+    return future
+
+
 def delayed(cmd: NDArray[np.float64], delay_samples: int) -> NDArray[np.float64]:
     """The valve command per interval under a control delay of n samples (spec section 12): the
     command of row k drives the interval starting at sample k + n; 0 over the first n."""

@@ -657,11 +657,13 @@ class Search:
         offsets = self.obj.angle_offsets_deg  # the substep gap (`_substep_gap`), per scenario
         cache: dict[bytes, list[tuple[np.ndarray, np.ndarray]]] = {}
         agg = self.spec.aggregation
-        # the epigraph's weights: t >= w_k rmse_k (worst: all 1; nominal within r: 1, then 1/r)
+        # the epigraph's weights: t >= w_k rmse_k (worst: all 1; nominal within r: 1 for the
+        # nominal scenarios, then 1/r; several nominal without r: 1, then 0)
         weights = np.ones(len(scs))
-        if agg.kind == "nominal" and agg.worst_within:
-            weights[1:] = 1.0 / agg.worst_within
-        worst = agg.kind in ("worst", "cvar") or (agg.kind == "nominal" and bool(agg.worst_within))
+        k_nom = agg.nominal_scenarios if agg.kind == "nominal" else 1
+        if agg.kind == "nominal" and (agg.worst_within or k_nom > 1):
+            weights[k_nom:] = 1.0 / agg.worst_within if agg.worst_within else 0.0
+        worst = agg.kind in ("worst", "cvar") or (agg.kind == "nominal" and (bool(agg.worst_within) or k_nom > 1))
         nominal = agg.kind == "nominal" and not worst
 
         def gains_of(x: np.ndarray) -> dict[str, float]:

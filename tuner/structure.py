@@ -106,6 +106,7 @@ def choose_structure(
     common: Mapping[str, dict[str, Any]], calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]],
     progress: ProgressFn | None = None, fits: dict[str, dict[str, Any]] | None = None,
     held: Mapping[str, Mapping[str, int]] | None = None, known: Mapping[Any, int] | None = None,
+    prefetch: Callable[[list[dict[str, Any]]], None] | None = None,
 ) -> tuple[Candidate, dict[str, Any]]:
     """The structure chosen and the report (`candidates`: name, parameters, per-fold scores,
     score; `chosen`, `reason`, `scored_on`, `integers`: the delay and latency every fit held).
@@ -113,7 +114,9 @@ def choose_structure(
     candidate's first-fold result by name (a start for the final fit); `held` (candidate name ->
     delay and latency) holds those integers instead of searching them (a campaign's earlier
     round searched them on the same rig); `known` (path -> value) holds those for every candidate
-    (a campaign's `known`: the datasheet's), over `held`."""
+    (a campaign's `known`: the datasheet's), over `held`. `prefetch(spec_docs)` (if given) is
+    handed every candidate's first-fold spec before the first fit (to compile their replays
+    side by side, `tuner.calibrate.prefetch_fits`)."""
     af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa,
                     float(spec.get("noise", {}).get("angle_deg", 0.0027)), 0.01)
     plan = folds(runs, holdout)
@@ -126,8 +129,11 @@ def choose_structure(
     # sample of delay: the integers belong to the structure) and holds them on its other folds.
     held = held or {}
     fits = fits if fits is not None else {}
-    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress,
-                   {**(held.get(cand.name) or {}), **(known or {})} or None, fits=fits) for cand in cands]
+    hold = [{**(held.get(cand.name) or {}), **(known or {})} or None for cand in cands]
+    if prefetch is not None:
+        prefetch([_fold_doc(cand, plan[0], spec, h) for cand, h in zip(cands, hold, strict=True)])
+    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, h, fits=fits)
+             for cand, h in zip(cands, hold, strict=True)]
     lead = min(score for score, _ in first)
     by_name = {cand.name: score for cand, (score, _) in zip(cands, first, strict=True)}
     entries: list[dict[str, Any]] = []
@@ -187,21 +193,26 @@ def _fold(cand: Candidate, k: int, plan: Sequence[tuple[list[str], list[str]]], 
     """(held-out score, the integers the fit found) of one candidate on fold `k`. `fixed`: the
     delay and latency to hold (not searched), set in the base document. `fits`: the first fold's
     calibration result is kept there under the candidate's name."""
-    fitted, scored = plan[k]
     if progress:
         progress(f"structure: {cand.name}, fold {k + 1}/{len(plan)}")
+    result = calibrate(_fold_doc(cand, plan[k], spec, fixed, base_doc), texts)
+    if fits is not None and k == 0:
+        fits[cand.name] = result
+    found = {path: int(result["parameters"][path]["estimate"]) for path in INTEGER_PATHS if path in result["parameters"]}
+    return score_of(result, plan[k][1], af, pf), {**(fixed or {}), **found}
+
+
+def _fold_doc(cand: Candidate, fold: tuple[list[str], list[str]], spec: Mapping[str, Any],
+              fixed: Mapping[str, int] | None = None, base_doc: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The calibration spec of one candidate on one (fitted, scored) fold, `fixed` integers held."""
+    fitted, scored = fold
     params = dict(cand.parameters)
     base = dict(base_doc if base_doc is not None else spec["base"])
     for path, value in (fixed or {}).items():
         params.pop(path, None)
         base = _set(base, path, value)
-    doc = {**spec, "runs": fitted, "holdout": [s for s in scored if s not in fitted], "parameters": params,
-           "base": base}
-    result = calibrate(doc, texts)
-    if fits is not None and k == 0:
-        fits[cand.name] = result
-    found = {path: int(result["parameters"][path]["estimate"]) for path in INTEGER_PATHS if path in result["parameters"]}
-    return score_of(result, scored, af, pf), {**(fixed or {}), **found}
+    return {**spec, "runs": fitted, "holdout": [s for s in scored if s not in fitted], "parameters": params,
+            "base": base}
 
 
 def _set(doc: Mapping[str, Any], path: str, value: Any) -> dict[str, Any]:

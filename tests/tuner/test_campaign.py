@@ -25,6 +25,7 @@ from tuner.campaign import (
     failed_draws_only,
     final_spec,
     first_tuning_wall_s,
+    integer_alternatives,
     integer_evidence,
     job_scenarios,
     judge_prediction,
@@ -38,6 +39,7 @@ from tuner.campaign import (
     report_md,
     retune_job,
     retune_wall_s,
+    unpinned_integers,
 )
 from tuner.cli import main
 from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
@@ -387,7 +389,18 @@ def test_structure_race_searches_the_integers_once_per_candidate_and_drops_the_f
 
     spec = {"base": base.model_dump(mode="json"), "noise": {"angle_deg": 0.0027}}
     fits: dict = {}
-    chosen, report = choose_structure(spec, base, ["a", "b", "c"], [], {}, common, calibrate, fits=fits)
+    docs: list = []
+    seen: list = []
+    traced = calibrate
+
+    def calibrate(doc, texts):  # noqa: F811  (the fake above, and the docs it is handed)
+        seen.append(doc)
+        return traced(doc, texts)
+
+    chosen, report = choose_structure(spec, base, ["a", "b", "c"], [], {}, common, calibrate, fits=fits,
+                                      prefetch=lambda d: docs.extend(d) or None)
+    # every candidate's first-fold spec was handed over before the first fit, each as it then ran
+    assert docs == seen[: len(cands)]
     assert sorted(n for n, searched, _ in calls if searched) == sorted(c.name for c in cands)  # once each
     assert all(d == delay[n] for n, searched, d in calls if not searched)  # its own integers, held
     lagged = next(c for c in report["candidates"] if c["name"] == "first-order spool + pressure lag")
@@ -544,6 +557,35 @@ def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
     assert doc["starts"] == 2 and doc["holdout"] == ["b.csv"] and doc["base"]["control_delay_samples"] == 2
 
 
+def test_integer_pairs_the_screen_cannot_tell_apart_are_tuned_on_alike():
+    """A (delay, latency) pair screened within the structure choice's tie of the fitted pair's
+    screen (an RMS within SIMPLER_WITHIN, a cost within 1.05^2), or below it, is one the runs do
+    not tell from it; a pair against a stated value is not one; without a per-pair screen there
+    are none. Each becomes the calibrated scenario with that pair, a nominal scenario of the
+    round's job."""
+    sc = preset("rig-30m")
+    # unseen-play-latency's round 0 (2026-12-24): the rig has (1, 1), the fit chose (1, 0)
+    screened = {"0,0": 5345.0, "0,1": 4891.8, "0,2": 5246.4, "1,0": 2140.1, "1,1": 1950.4, "1,2": 2297.1,
+                "2,0": 5117.6, "2,1": 4963.7, "2,2": 5003.5, "3,0": 11735.9}
+    fold = _searched("inadequate", 1, 0, 58896.6, {1: 2297.0}, {0: 5117.6}, screened=screened)
+    ev = integer_evidence(fold)
+    got = unpinned_integers(ev)
+    assert [(u["control_delay_samples"], u["sensors.encoder_latency_samples"]) for u in got] == [(1, 1), (1, 2)]
+    assert got[1]["screen_ratio"] == pytest.approx(2297.1 / 2140.1)
+    # 1.1 x the fitted pair's cost is past the tie (1.05^2 = 1.1025 is not)
+    assert unpinned_integers({**ev, "screened": {"1,0": 1.0, "1,1": 1.11, "2,0": 1.1025}}) == [
+        {"control_delay_samples": 2, "sensors.encoder_latency_samples": 0, "screen_ratio": 1.1025}]
+    assert [u["sensors.encoder_latency_samples"] for u in unpinned_integers(ev, {"control_delay_samples": 1})] == [1, 2]
+    assert unpinned_integers(ev, {"sensors.encoder_latency_samples": 0}) == []  # (1, 0) is the only one
+    no_screen = {k: v for k, v in ev.items() if k != "screened"}
+    assert unpinned_integers(no_screen) == [] and unpinned_integers(None) == []
+    alts = integer_alternatives(sc, got)
+    assert [a.name for a in alts] == ["rig-30m-delay1-latency1", "rig-30m-delay1-latency2"]
+    assert [(a.control_delay_samples, a.sensors.encoder_latency_samples) for a in alts] == [(1, 1), (1, 2)]
+    assert alts[0].document() | {"name": "x", "control_delay_samples": 0, "sensors": {}} == \
+        sc.document() | {"name": "x", "control_delay_samples": 0, "sensors": {}}  # nothing else moved
+
+
 def test_later_rounds_hold_the_integers_round_0_found():
     """`held`: a candidate with integers from an earlier round fits with them set in its base
     and never searches them; one without searches as in round 0."""
@@ -691,3 +733,9 @@ def test_the_report_lists_the_steps_toward_the_tuned_gains():
     assert "| 0.5 | no | 0.1 | delay+1: max 95.4 / u_tv |" in text and "| 0.25 | yes | 0.2 | ok |" in text
     assert "none was safe" in report({**steps, "deployed_fraction": None})
     assert "Steps toward" not in report(None)
+    unpinned = [{"control_delay_samples": 1, "sensors.encoder_latency_samples": 1, "screen_ratio": 0.911}]
+    gs = {"gains": {"k1": 255.0}, "campaign": {"safe": True, "reason": "ok", "predicted": {}, "margin_deg": 0.1,
+                                               "integers_unpinned": unpinned}}
+    assert "cannot tell the fitted delay and latency from delay 1 with latency 1 (screened at 0.911x)" in \
+        report_md(1, cal, gs, structure, [])
+    assert "cannot tell" not in text

@@ -112,3 +112,41 @@ def test_a_prefetched_replay_is_the_one_asked_for_later(monkeypatch: pytest.Monk
     r = R.replayer(key)
     assert future.result(timeout=600) is r and built == [key]
     R._compiled.cache_clear()
+
+
+def test_prefetched_fits_build_the_replays_their_calibrations_fit_with(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`prefetch_fits` builds, in the background, the replay each spec's calibration fits with
+    first (`fit_replay_key`: its `fit_substeps` when it fits coarser); the calibration then finds
+    it built (one build per key). An invalid spec is skipped, left for its own calibration."""
+    from tuner import replay as R
+    from tuner.calibrate import fit_replay_key, prefetch_fits, run_calibration
+
+    texts = {p.name: p.read_text() for p in sorted(RECORDINGS.glob("*.csv"))}
+    names = sorted(texts)
+    base = {"name": "prefetch", "base": "rig-30m", "runs": names[:1], "seed": 1, "starts": 1, "max_evaluations": 10}
+    specs = [base | {"substeps": 1, "parameters": {"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0}}},
+             base | {"fit_substeps": 1, "polish_evaluations": 1,
+                     "parameters": {"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0},
+                                    "valve.time_constant_s": {"low": 0.0005, "high": 0.03}}},
+             base | {"parameters": {"no.such_path": {"low": 0, "high": 1}}}]
+    keys = [fit_replay_key(s, texts) for s in specs[:2]]
+    assert keys[1].substeps == 1 and keys[0].n_dir == 1 and keys[1].n_dir == 2
+    R._compiled.cache_clear()
+    built: list[object] = []
+    real = R.Replayer
+
+    class Counting(real):  # type: ignore[misc, valid-type]
+        def __init__(self, k: R.ReplayKey) -> None:
+            built.append(k)
+            super().__init__(k)
+
+    monkeypatch.setattr(R, "Replayer", Counting)
+    future = R.prefetch_replayers(lambda: [fit_replay_key(s, texts) for s in specs[:2]])
+    future.result(timeout=600)
+    # (working out the second key replays at several substeps, to choose the polish's: built too)
+    assert all(k in built for k in keys)
+    n = len(built)
+    prefetch_fits(specs, texts)  # the invalid spec is skipped, the others are loaded: nothing new
+    run_calibration(specs[0], texts)
+    assert len(built) == n
+    R._compiled.cache_clear()

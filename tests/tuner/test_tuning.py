@@ -83,6 +83,8 @@ def test_wall_budget_is_enforced():
         ({"aggregation": {"kind": "cvar", "alpha": 2}}, "aggregation.alpha"),
         ({"aggregation": {"kind": "mean", "worst_within": 2}}, "aggregation.worst_within"),
         ({"aggregation": {"kind": "nominal", "worst_within": 0.5}}, "aggregation.worst_within"),
+        ({"aggregation": {"kind": "mean", "nominal_scenarios": 2}}, "aggregation.nominal_scenarios"),
+        ({"aggregation": {"kind": "nominal", "nominal_scenarios": 2}}, "aggregation.nominal_scenarios"),
         ({"warm_start": [{"k1": float("nan")}]}, "warm_start.0.k1"),
         ({"strategy": {"global": "grid"}}, "strategy.global"),
         ({"bogus": 1}, "bogus"),
@@ -171,6 +173,9 @@ def test_nominal_aggregation_ranks_on_the_first_scenario_and_constrains_on_all()
     assert rmse[0] != rmse[1] and e.objective == rmse[0]
     agg = parse_job({"name": "w", "aggregation": {"kind": "nominal", "worst_within": 3}}).aggregation
     assert aggregate([1.0, 2.0, 2.5], agg) == 1.0 and aggregate([1.0, 6.0, 2.5], agg) == 2.0  # max(v0, max/3)
+    two = parse_job({"name": "w", "scenarios": ["paper-30m", "rig-30m"],
+                     "aggregation": {"kind": "nominal", "worst_within": 3, "nominal_scenarios": 2}}).aggregation
+    assert aggregate([1.0, 2.0, 2.5], two) == 2.0 and aggregate([1.0, 0.5, 9.0], two) == 3.0  # max(v0, v1, rest/3)
     tight = Objective("absmc", tuning_scenarios(spec), spec.aggregation,
                       parse_job({"name": "c", "constraints": {"u_tv_max": 1e-6}}).constraints)
     (t,) = tight.evaluate([g])
@@ -180,5 +185,11 @@ def test_nominal_aggregation_ranks_on_the_first_scenario_and_constrains_on_all()
                                    budget={"max_simulations": 300, "max_wall_s": 600}))
         rm = [doc["metrics"][k]["rmse_deg"] for k in ("paper-ideal", "heavy")]
         assert doc["search"]["gradient_evaluations"] > 0
-        expect = aggregate(rm, parse_job({"name": "a", "aggregation": a}).aggregation)
+        expect = aggregate(rm, parse_job({"name": "a", "scenarios": ["paper-ideal", heavy], "aggregation": a}).aggregation)
         assert doc["objective"]["value_rmse_deg"] == pytest.approx(expect, rel=0.02)
+    # Every scenario nominal: the worst of them, searched (global and polish) as kind worst is.
+    both, worst = (run_tuning(small_job(scenarios=["paper-ideal", heavy], aggregation=a,
+                                        budget={"max_simulations": 300, "max_wall_s": 600}))
+                   for a in ({"kind": "nominal", "nominal_scenarios": 2}, {"kind": "worst"}))
+    assert both["search"]["gradient_evaluations"] > 0 and both["gains"] == worst["gains"]
+    assert both["objective"]["value_rmse_deg"] == worst["objective"]["value_rmse_deg"]
