@@ -290,6 +290,7 @@ def round_status(r: Round) -> RoundStatus:
         predicted=json_safe(camp.get("predicted")) if isinstance(camp.get("predicted"), dict) else None,
         measured_vs_predicted=json_safe(camp.get("measured_vs_predicted") or []),
         corners_refuted=json_safe(camp.get("corners_refuted")) if isinstance(camp.get("corners_refuted"), dict) else None,
+        integers_unpinned=[json_safe(u) for u in camp.get("integers_unpinned") or [] if isinstance(u, dict)],
         steps_toward_tuned=(json_safe(camp.get("steps_toward_tuned"))
                             if isinstance(camp.get("steps_toward_tuned"), dict) else None),
         created_at=timestamp(job.created_at) or datetime.now(UTC), started_at=timestamp(job.started_at),

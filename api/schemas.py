@@ -360,6 +360,11 @@ class RoundStatus(BaseModel):
         description="from round 1: the previous gains' largest angle measured and predicted per model-error "
         "corner, and the corners refuted (left out of the tuning)",
     )
+    integers_unpinned: list[dict[str, Any]] = Field(
+        default_factory=list,
+        description="the (control_delay_samples, sensors.encoder_latency_samples) pairs the runs' screens do not "
+        "tell from the fitted one (screen_ratio: a cost ratio within 1.05^2), each tuned on as a nominal scenario",
+    )
     steps_toward_tuned: dict[str, Any] | None = Field(
         default=None,
         description="from round 1, when the newly tuned gains were not safe: the steps judged part of the way "

@@ -20,11 +20,15 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import casadi as ca
 import numpy as np
+
+T = TypeVar("T")
 
 log = logging.getLogger(__name__)
 # -fno-semantic-interposition lets gcc inline the CasADi helpers (casadi_sign, casadi_fabs...) of a
@@ -111,6 +115,16 @@ class KeyLocks:
     def __call__(self, key: Any) -> threading.Lock:
         with self._guard:
             return self._locks.setdefault(key, threading.Lock())
+
+
+def in_background(name: str, fn: Callable[..., T], *args: Any) -> Future[T]:
+    """`fn(*args)` on a thread of its own (named `name`), its future returned; the thread ends
+    with the call (builds that compile while the caller works: `prefetch_models`,
+    `prefetch_replayer`, `prefetch_replayers`)."""
+    pool = ThreadPoolExecutor(1, thread_name_prefix=name)
+    future = pool.submit(fn, *args)
+    pool.shutdown(wait=False)
+    return future
 
 
 def compile_library(

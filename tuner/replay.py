@@ -47,7 +47,14 @@ from models.plant import (
 )
 from models.scenario import Scenario
 from models.sensors import pressure_lag
-from tuner.compile import CFLAGS, DERIVATIVE_OPT, KeyLocks, NativeFunction, compile_library
+from tuner.compile import (
+    CFLAGS,
+    DERIVATIVE_OPT,
+    KeyLocks,
+    NativeFunction,
+    compile_library,
+    in_background,
+)
 
 CHUNK = 500  # samples per compiled call
 THREADS = 2  # runs replayed in parallel (the compiled code runs without the GIL)
@@ -206,10 +213,7 @@ _BUILDING = KeyLocks()
 def prefetch_replayer(key: ReplayKey) -> Future[Replayer]:
     """`replayer(key)` on a background thread: a replay needed later (a calibration's polish at
     more substeps) compiles while the caller works; only a load when it is cached."""
-    pool = ThreadPoolExecutor(1, thread_name_prefix="replay-prefetch")
-    future = pool.submit(replayer, key)
-    pool.shutdown(wait=False)
-    return future
+    return in_background("replay-prefetch", replayer, key)
 
 
 def prefetch_replayers(keys: Callable[[], Sequence[ReplayKey]], threads: int = THREADS) -> Future[None]:
@@ -224,10 +228,7 @@ def prefetch_replayers(keys: Callable[[], Sequence[ReplayKey]], threads: int = T
         with ThreadPoolExecutor(max(1, min(threads, len(todo))), thread_name_prefix="replay-build") as inner:
             list(inner.map(replayer, todo))
 
-    pool = ThreadPoolExecutor(1, thread_name_prefix="replay-prefetch")
-    future = pool.submit(build)
-    pool.shutdown(wait=False)
-    return future
+    return in_background("replay-prefetch", build)
 
 
 def delayed(cmd: NDArray[np.float64], delay_samples: int) -> NDArray[np.float64]:

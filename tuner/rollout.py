@@ -40,6 +40,7 @@ from tuner.compile import (
     NativeFunction,
     cached_library,
     compile_library,
+    in_background,
     record_library,
 )
 from tuner.lanes import LaneModel, lane_model
@@ -539,10 +540,7 @@ def prefetch_models(keys: Iterable[ModelKey]) -> Future[None]:
     """`build_models` on one background thread, one structure after another: models needed later
     (e.g. a search's fine pick at more substeps) compile while the caller works. Only loads when
     cached."""
-    pool = ThreadPoolExecutor(1, thread_name_prefix="prefetch")
-    future = pool.submit(build_models, list(keys), 1)
-    pool.shutdown(wait=False)
-    return future
+    return in_background("prefetch", build_models, list(keys), 1)
 
 
 def for_runs(key: ModelKey, runs: int) -> CompiledModel:

@@ -154,6 +154,7 @@ class RoundRow:
     refuted: list[str]  # the model-error corners the rig refuted (left out of this round's tuning)
     step: float | None  # deployed: this fraction of the way from the proven gains toward the tuned ones
     step_from: int | None  # ... from this round's gains
+    unpinned: list[str]  # "(delay, latency)" pairs the runs do not tell from the fitted one, tuned on alike
 
 
 def round_rows(rounds: list[Round]) -> list[RoundRow]:
@@ -180,6 +181,8 @@ def round_rows(rounds: list[Round]) -> list[RoundRow]:
                 refuted=[str(x) for x in (s.corners_refuted or {}).get("refuted") or []],
                 step=(s.steps_toward_tuned or {}).get("deployed_fraction"),
                 step_from=(s.steps_toward_tuned or {}).get("from_round"),
+                unpinned=[f"({u.get('control_delay_samples')}, {u.get('sensors.encoder_latency_samples')})"
+                          for u in s.integers_unpinned],
             )  # fmt: skip
         )
     return rows

@@ -45,7 +45,8 @@ def upload(client: TestClient, cid: str, runs: dict[str, str], **kw: Any) -> Any
 
 
 def round_result(n: int, runs: list[str], measured: list[dict[str, Any]] | None = None,
-                 refuted: dict[str, Any] | None = None, steps: dict[str, Any] | None = None) -> dict[str, Any]:
+                 refuted: dict[str, Any] | None = None, steps: dict[str, Any] | None = None,
+                 unpinned: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """A round job's result as `jobs.campaign.round_result` returns it."""
     gainset = gainset_doc()
     reason = "every hard constraint holds on 6 scenarios with a 0.03 deg margin and u_tv <= 0.3"
@@ -56,6 +57,7 @@ def round_result(n: int, runs: list[str], measured: list[dict[str, Any]] | None 
         "predicted": {"rmse_deg": 0.00405, "rmse_deg_range": [0.00405, 0.00427], "max_deg": 95.0082,
                       "max_deg_worst": 95.0084, "scenarios": 6},
         "measured_vs_predicted": measured or [], "corners_refuted": refuted, "steps_toward_tuned": steps,
+        "integers_unpinned": unpinned or [],
     }  # fmt: skip
     return {"round": n, "safe": True, "reason": reason, "gainset": gainset,
             "record": {"round": n, "runs": runs, "gains": gainset["gains"], "predicted": gainset["campaign"]["predicted"]},
@@ -160,18 +162,23 @@ def test_a_campaign_page_from_runs_to_round_1(client: TestClient, store: JobStor
              "tried": [{"fraction": 0.5, "gains": {"k1": 270.0}, "safe": False, "reason": "mc-1", "objective_deg": 0.1},
                        {"fraction": 0.25, "gains": {"k1": 255.0}, "safe": True, "reason": "ok", "objective_deg": 0.2}],
              "deployed_fraction": 0.25}  # fmt: skip
-    finish_round(store, round_result(1, ["run-0.csv", "run-1.csv", "run-2.csv", "run-3.csv"], measured, refuted, steps))
+    unpinned = [{"control_delay_samples": 1, "sensors.encoder_latency_samples": 1, "screen_ratio": 0.911},
+                {"control_delay_samples": 1, "sensors.encoder_latency_samples": 2, "screen_ratio": 1.07}]
+    finish_round(store, round_result(1, ["run-0.csv", "run-1.csv", "run-2.csv", "run-3.csv"], measured, refuted, steps,
+                                     unpinned))
     one = client.get(f"/v1/campaigns/{cid}/rounds/1").json()
     assert one["corners_refuted"]["refuted"] == ["cal-delay+1"] and one["steps_toward_tuned"]["deployed_fraction"] == 0.25
+    assert one["integers_unpinned"] == unpinned
     zero = client.get(f"/v1/campaigns/{cid}/rounds/0").json()
-    assert zero["corners_refuted"] is None and zero["steps_toward_tuned"] is None
+    assert zero["corners_refuted"] is None and zero["steps_toward_tuned"] is None and zero["integers_unpinned"] == []
     html = client.get(f"/campaigns/{cid}").text
     row1 = re.search(r'<tr class="round-row" data-round="1".*?</tr>', html, re.S)
     assert row1 and "corners refuted: cal-delay+1" in row1.group(0)
     assert "a step 0.25 of the way from round 0's gains toward the tuned ones" in row1.group(0)
+    assert "also tuned on (delay, latency) (1, 1), (1, 2)" in row1.group(0)
     row0 = re.search(r'<tr class="round-row" data-round="0".*?</tr>', html, re.S)
     assert row0 and "0.0123" in row0.group(0) and "95.0311" in row0.group(0) and "run-3.csv" in row0.group(0)
-    assert "corners refuted" not in row0.group(0) and "a step" not in row0.group(0)
+    assert "corners refuted" not in row0.group(0) and "a step" not in row0.group(0) and "also tuned" not in row0.group(0)
     assert 'data-round="1" data-state="succeeded"' in html and "Start next round (2)" in html
     assert "Round 1 <span" in html  # the latest finished round's gains, plot and report
 
