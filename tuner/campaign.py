@@ -302,16 +302,7 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
     if forward:
         report["scored_on"] = "the runs new in this round, fitted on the earlier rounds' runs"
     integers = dict(report.get("integers", {}).get("values") or {})
-    # What each candidate's search of the integers found (`model_error_corners`, `unpinned_integers`):
-    # in round 0 its first-fold fit; later rounds hold round 0's integers, and its evidence with them.
-    carried = (c.rounds[0].get("integer_evidence") or {}) if c.rounds else {}
-    by_candidate = {name: ev for name, r in fits.items() if (ev := integer_evidence(r)) is not None} or dict(carried)
-    report["evidence_by_candidate"] = by_candidate
-    if report.get("integers") is not None:
-        searched_by = report["integers"].get("searched_by", chosen.name)
-        report["integers"]["evidence"] = by_candidate.get(searched_by)
-        if report["integers"]["evidence"] is not None and not integer_evidence(fits.get(searched_by)):
-            report["integers"]["evidence_from_round"] = 0
+    report["evidence_by_candidate"] = attach_integer_evidence(report, fits, c.rounds)
     if progress:
         progress(f"calibrating {chosen.name} on every run")
     result = _final(spec, base_doc, chosen, fitted, c, integers, fits.get(chosen.name), should_stop)
@@ -319,6 +310,25 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
         chosen, result, lambda cand: _final(spec, base_doc, cand, fitted, c, integers, fits.get(cand.name), should_stop),
         report, spec, c.base, runs, scored, c.texts, calibrate, progress, fits)
     return result, report
+
+
+def attach_integer_evidence(report: dict[str, Any], fits: Mapping[str, Mapping[str, Any]],
+                            rounds: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """What each candidate's search of the integers found (`integer_evidence`; read by
+    `model_error_corners` and `unpinned_integers`), by candidate name: its first-fold fit of this
+    round where that searched them (round 0), else round 0's (its `round.json` keeps them:
+    later rounds hold round 0's integers, and their evidence with them). The structure report's
+    `integers` gets the evidence of the candidate that searched them (`evidence`, and
+    `evidence_from_round: 0` when carried)."""
+    carried = (rounds[0].get("integer_evidence") or {}) if rounds else {}
+    fresh = {name: ev for name, r in fits.items() if (ev := integer_evidence(r)) is not None}
+    by_candidate = {**carried, **fresh}
+    if (ints := report.get("integers")) is not None:
+        searched_by = ints.get("searched_by", report.get("chosen"))
+        ints["evidence"] = by_candidate.get(searched_by)
+        if ints["evidence"] is not None and searched_by not in fresh:
+            ints["evidence_from_round"] = 0
+    return by_candidate
 
 
 def _final(spec: dict[str, Any], base_doc: dict[str, Any], cand: Candidate, fitted: list[str], c: Campaign,

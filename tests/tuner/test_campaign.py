@@ -21,6 +21,7 @@ from tuner.campaign import (
     RETUNE_SEED_STEP,
     ROUND_WALL_S,
     SCREEN_SUBSTEPS,
+    attach_integer_evidence,
     common_parameters,
     failed_draws_only,
     final_spec,
@@ -584,6 +585,29 @@ def test_integer_pairs_the_screen_cannot_tell_apart_are_tuned_on_alike():
     assert [(a.control_delay_samples, a.sensors.encoder_latency_samples) for a in alts] == [(1, 1), (1, 2)]
     assert alts[0].document() | {"name": "x", "control_delay_samples": 0, "sensors": {}} == \
         sc.document() | {"name": "x", "control_delay_samples": 0, "sensors": {}}  # nothing else moved
+
+
+def test_later_rounds_read_round_0s_search_of_the_integers():
+    """Round 0's first-fold fits searched the integers: their evidence goes to the structure
+    report (the searching candidate's) and into round.json; a later round, whose fits held the
+    integers, reads it from there (`evidence_from_round`); a candidate that searched anew in this
+    round uses its own."""
+    searched = _searched("inadequate", 1, 0, 5.9e4, {1: 2.3e3}, {0: 5.1e3}, screened={"1,0": 2140.0, "1,1": 1950.0})
+    held = _calibration("inadequate")
+    report = {"chosen": "first-order spool", "integers": {"values": {}, "searched_by": "first-order spool"}}
+    zero = attach_integer_evidence(report, {"first-order spool": searched, "second-order spool": held}, [])
+    assert set(zero) == {"first-order spool"} and report["integers"]["evidence"] == integer_evidence(searched)
+    assert "evidence_from_round" not in report["integers"]
+    record = {"round": 0, "integer_evidence": json.loads(json.dumps(zero))}
+    later = {"chosen": "first-order spool", "integers": {"values": {}, "searched_by": "first-order spool"}}
+    attach_integer_evidence(later, {"first-order spool": held}, [record])
+    assert later["integers"]["evidence"] == zero["first-order spool"] and later["integers"]["evidence_from_round"] == 0
+    anew = {"chosen": "second-order spool", "integers": {"values": {}, "searched_by": "second-order spool"}}
+    both = attach_integer_evidence(anew, {"second-order spool": searched}, [record])
+    assert set(both) == {"first-order spool", "second-order spool"} and "evidence_from_round" not in anew["integers"]
+    old = {"chosen": "first-order spool", "integers": {"values": {}, "searched_by": "first-order spool"}}
+    attach_integer_evidence(old, {"first-order spool": held}, [{"round": 0}])  # a round 0 that kept none
+    assert old["integers"]["evidence"] is None
 
 
 def test_later_rounds_hold_the_integers_round_0_found():
