@@ -362,8 +362,9 @@ class RoundStatus(BaseModel):
     )
     integers_unpinned: list[dict[str, Any]] = Field(
         default_factory=list,
-        description="the (control_delay_samples, sensors.encoder_latency_samples) pairs the runs' screens do not "
-        "tell from the fitted one (screen_ratio: a cost ratio within 1.05^2), each tuned on as a nominal scenario",
+        description="the (control_delay_samples, sensors.encoder_latency_samples) pairs the runs do not tell from "
+        "the fitted one (screen_ratio, first_stage_ratio: cost ratios within 1.05^2 on the screen's prefix of the "
+        "runs and on twice its length), each tuned on as a nominal scenario",
     )
     steps_toward_tuned: dict[str, Any] | None = Field(
         default=None,

@@ -558,6 +558,11 @@ class FitResult:
     # (delay, latency) -> the best screening cost (every pair on the same run prefixes and
     # evaluations, so comparable with each other; `shift_costs` mixes in whole-run costs)
     screen_costs: dict[tuple[int, int], float] = dataclasses.field(default_factory=dict)
+    # (delay, latency) -> its cost on each continuation stage it was fitted on (the finalists of
+    # the screening; a pair dropped at a stage has fewer entries), and the stages' run lengths
+    # [samples]: whether longer data told a pair the screen could not from the chosen one
+    stage_costs: dict[tuple[int, int], list[float]] = dataclasses.field(default_factory=dict)
+    stage_samples: list[int] = dataclasses.field(default_factory=list)
 
     def costs_of(self, which: int) -> dict[int, float]:
         """The best cost per delay (`which` 0) or per encoder latency (1)."""
@@ -640,6 +645,7 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
     # stage but the last, a finalist whose cost on that prefix is over `STAGE_RATIO` x the best
     # one's is not carried on (successive halving: a wrong delay is plain on a few seconds).
     alive: list[tuple[tuple[int, int], int, NDArray[np.float64]]] = [(d, k, z) for _c, d, k, z in finalists]
+    stage_costs: dict[tuple[int, int], list[float]] = {}
     for si, n in enumerate(stages):
         staged = []
         for d, k, z in alive:
@@ -647,6 +653,12 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
             res = Residuals(prob, [_prefix(r, n) for r in prob.runs], d, counter, check)
             sol = solve(res, z, spec.max_evaluations)
             staged.append((float(sol.cost), d, k, sol))
+        for c, d, _k, _sol in staged:
+            per_stage = stage_costs.setdefault(d, [])
+            if len(per_stage) > si:
+                per_stage[si] = min(per_stage[si], c)
+            else:
+                per_stage.append(c)
         if si < len(stages) - 1:
             lead = min(c for c, *_ in staged)
             staged = [s for s in staged if s[0] <= STAGE_RATIO * lead]
@@ -661,7 +673,8 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
     theta = np.array([p.theta(np.array(zj)) for p, zj in zip(prob.params, z, strict=True)], dtype=float)
     if progress is not None:
         progress(counter.replays + counter.jacobians, best[0], phase="done")
-    return FitResult(theta, d[0], cost, shift_costs, counter, time.monotonic() - t0, nfev, d[1], screen_costs)
+    return FitResult(theta, d[0], cost, shift_costs, counter, time.monotonic() - t0, nfev, d[1], screen_costs,
+                     stage_costs, stages)
 
 
 def _shift_label(prob: Problem, shift: tuple[int, int]) -> str:
@@ -761,6 +774,10 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
             }
             if which == 0 and fr.screen_costs:  # per (delay, latency) pair, "d,n" -> screening cost
                 parameters[path]["screened"] = {f"{a},{b}": c for (a, b), c in sorted(fr.screen_costs.items())}
+            if which == 0 and fr.stage_costs:  # the screening's finalists: "d,n" -> cost per stage
+                parameters[path]["continued"] = {
+                    "stage_samples": list(fr.stage_samples),
+                    "costs": {f"{a},{b}": c for (a, b), c in sorted(fr.stage_costs.items())}}
     d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(d, d)
     warnings = []

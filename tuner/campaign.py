@@ -378,32 +378,50 @@ def integer_evidence(result: Mapping[str, Any] | None) -> dict[str, Any] | None:
                            "latency_costs": {str(k): float(v) for k, v in (n.get("searched") or {}).items()}}
     if d.get("screened"):
         out["screened"] = {str(k): float(v) for k, v in d["screened"].items()}
+    if d.get("continued"):
+        out["continued"] = {"stage_samples": [int(v) for v in d["continued"]["stage_samples"]],
+                            "costs": {str(k): [float(c) for c in v] for k, v in d["continued"]["costs"].items()}}
     return out
 
 
 def unpinned_integers(evidence: Mapping[str, Any] | None,
                       known: Mapping[KnownPath, int] | None = None) -> list[dict[str, Any]]:
     """The (delay, latency) pairs other than the fitted one that the runs do not tell from it:
-    screened (`evidence["screened"]`, every pair on the same run prefixes and evaluations)
-    within the structure choice's tie (`SIMPLER_WITHIN`: an RMS within 5 %, a cost within
-    1.05^2) of the fitted pair's screen, or below it. A pair against a value the campaign
-    states (`known`) is not one. Each: `{"control_delay_samples", "sensors.encoder_latency_samples",
-    "screen_ratio"}` (its screen over the fitted pair's, a cost ratio), the closest first. None
-    without a per-pair screen."""
+    screened (`evidence["screened"]`, every pair on the runs' first 0.5 s with the same
+    evaluations) within the structure choice's tie (`SIMPLER_WITHIN`: an RMS within 5 %, a cost
+    within 1.05^2) of the fitted pair's screen, or below it, and, when the calibration carried
+    the pair on to its first longer prefix (`evidence["continued"]`: the screening's finalists,
+    fitted on twice the screen's length), within the same tie of the fitted pair's cost there.
+    The integers show in the opening transient, where the command jumps; the longer prefixes'
+    costs are the model's drift from the rig as much as its timing (on unseen-play-latency the
+    whole-run fits put the rig's own pair at 1.14x the fitted one's). A pair against a value the
+    campaign states (`known`) is not one. Each: `{"control_delay_samples",
+    "sensors.encoder_latency_samples", "screen_ratio", "first_stage_ratio"}` (its cost over the
+    fitted pair's on the screen and on the first prefix, None when it was only screened), the
+    closest screen first. None without a per-pair screen."""
     ev = evidence or {}
     screened = ev.get("screened") or {}
     d, lat = ev.get("delay"), ev.get("latency")
     if not screened or d is None or lat is None or not float(screened.get(f"{d},{lat}", 0.0)) > 0:
         return []
+    tie = (1 + SIMPLER_WITHIN) ** 2
     mine = float(screened[f"{d},{lat}"])
+    staged = (ev.get("continued") or {}).get("costs") or {}
+    fitted_first = (staged.get(f"{d},{lat}") or [0.0])[0]
     stated: dict[str, int] = {str(k): int(v) for k, v in (known or {}).items()}
     out = []
     for pair, cost in screened.items():
         a, b = (int(v) for v in pair.split(","))
         if (a, b) == (d, lat) or stated.get(DELAY_PATH, a) != a or stated.get(LATENCY_PATH, b) != b:
             continue
-        if cost <= (1 + SIMPLER_WITHIN) ** 2 * mine:
-            out.append({DELAY_PATH: a, LATENCY_PATH: b, "screen_ratio": float(cost / mine)})
+        if cost > tie * mine:
+            continue
+        first = None
+        if (own := staged.get(pair)) and fitted_first > 0:
+            first = float(own[0] / fitted_first)
+            if first > tie:
+                continue
+        out.append({DELAY_PATH: a, LATENCY_PATH: b, "screen_ratio": float(cost / mine), "first_stage_ratio": first})
     return sorted(out, key=lambda x: x["screen_ratio"])
 
 
@@ -990,10 +1008,13 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
                      f"{' (dropped: ' + cand['dropped'] + ')' if cand.get('dropped') else ''} | {cand['score']:.3g} |")
     if unpinned := gainset["campaign"].get("integers_unpinned"):
         lines += ["", "The runs cannot tell the fitted delay and latency from "
-                  + ", ".join(f"delay {u[DELAY_PATH]} with latency {u[LATENCY_PATH]} (screened at {u['screen_ratio']:.3g}x)"
+                  + ", ".join(f"delay {u[DELAY_PATH]} with latency {u[LATENCY_PATH]} (screened at {u['screen_ratio']:.3g}x"
+                              + (f", {u['first_stage_ratio']:.3g}x on twice its length"
+                                 if u.get("first_stage_ratio") is not None else "") + ")"
                               for u in unpinned)
-                  + " (their screens within 5 % RMS of its own): each is a nominal scenario of "
-                  "the tuning, the objective the worst of their rmse (docs/campaign.md, step 4)."]
+                  + " (their costs within 5 % RMS of its own or below, on the screen's prefix of the runs and on twice its length): "
+                  "each is a nominal scenario of the tuning, the objective the worst of their rmse "
+                  "(docs/campaign.md, step 4)."]
     ad = cal["adequacy"]
     lines += ["", f"## Adequacy: {ad['verdict']}", "",
               "| run | angle RMS / floor | lag-1 autocorrelation | pressure RMS / floor | verdict |",

@@ -99,6 +99,14 @@ def test_calibration_finds_the_servo_and_sensor_dynamics(texts: dict[str, str]) 
     assert len(screened) == len(p["control_delay_samples"]["searched"]) * 3
     assert min(screened, key=screened.get) == "2,1"
     assert screened["3,1"] > 10 * screened["2,1"] and screened["2,2"] > 10 * screened["2,1"]
+    # The screening's finalists carried on over longer prefixes: the chosen pair on every stage
+    # (the last one the whole runs), each finalist on the stages until it was dropped.
+    cont = p["control_delay_samples"]["continued"]
+    stages = cont["stage_samples"]
+    assert stages == sorted(stages) and len(cont["costs"]["2,1"]) == len(stages)
+    whole = {pair: c[-1] for pair, c in cont["costs"].items() if len(c) == len(stages)}
+    assert min(whole, key=whole.get) == "2,1"  # the fitted pair is the best on the whole runs
+    assert all(1 <= len(c) <= len(stages) for c in cont["costs"].values()) and set(cont["costs"]) <= set(screened)
     assert out["holdout"]["h.csv"]["angle_rmse_deg"] <= 0.002
     # The fitted scenario has the second-order spool the base did not have.
     fitted = load_scenario(out["scenario"])

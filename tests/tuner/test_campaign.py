@@ -561,8 +561,9 @@ def test_the_final_fit_holds_the_integers_and_starts_from_the_fold_fit():
 def test_integer_pairs_the_screen_cannot_tell_apart_are_tuned_on_alike():
     """A (delay, latency) pair screened within the structure choice's tie of the fitted pair's
     screen (an RMS within SIMPLER_WITHIN, a cost within 1.05^2), or below it, is one the runs do
-    not tell from it; a pair against a stated value is not one; without a per-pair screen there
-    are none. Each becomes the calibrated scenario with that pair, a nominal scenario of the
+    not tell from it, unless the calibration's fit on twice the screen's prefix puts it past the
+    tie; a pair against a stated value is not one; without a per-pair screen
+    there are none. Each becomes the calibrated scenario with that pair, a nominal scenario of the
     round's job."""
     sc = preset("rig-30m")
     # unseen-play-latency's round 0 (2026-12-24): the rig has (1, 1), the fit chose (1, 0)
@@ -575,13 +576,36 @@ def test_integer_pairs_the_screen_cannot_tell_apart_are_tuned_on_alike():
     assert got[1]["screen_ratio"] == pytest.approx(2297.1 / 2140.1)
     # 1.1 x the fitted pair's cost is past the tie (1.05^2 = 1.1025 is not)
     assert unpinned_integers({**ev, "screened": {"1,0": 1.0, "1,1": 1.11, "2,0": 1.1025}}) == [
-        {"control_delay_samples": 2, "sensors.encoder_latency_samples": 0, "screen_ratio": 1.1025}]
+        {"control_delay_samples": 2, "sensors.encoder_latency_samples": 0, "screen_ratio": 1.1025, "first_stage_ratio": None}]
     assert [u["sensors.encoder_latency_samples"] for u in unpinned_integers(ev, {"control_delay_samples": 1})] == [1, 2]
     assert unpinned_integers(ev, {"sensors.encoder_latency_samples": 0}) == []  # (1, 0) is the only one
     no_screen = {k: v for k, v in ev.items() if k != "screened"}
     assert unpinned_integers(no_screen) == [] and unpinned_integers(None) == []
     alts = integer_alternatives(sc, got)
     assert [a.name for a in alts] == ["rig-30m-delay1-latency1", "rig-30m-delay1-latency2"]
+    # ... unless the calibration, fitting its finalists on twice the screen's prefix, found them
+    # over the tie there. unseen-play-latency again (2026-12-25, the same fold): (1, 1) and (1, 2)
+    # at 0.90x and 0.88x on the first prefix (the whole runs later put them at 1.14x and dropped
+    # (1, 2) at 4.1x: the model's drift, not its timing): both stay.
+    cont = {"stage_samples": [1002, 2004, 4008, 8001],
+            "costs": {"1,0": [3944.8, 7844.6, 21048.6, 58896.6], "1,1": [3543.4, 6854.6, 28939.0, 67222.1],
+                      "1,2": [3483.6, 32044.0]}}
+    ev_c = integer_evidence(_searched("inadequate", 1, 0, 58896.6, {1: 2297.0}, {0: 5117.6}, screened=screened,
+                                      continued=cont))
+    assert ev_c is not None and ev_c["continued"] == cont
+    got = unpinned_integers(ev_c)
+    assert [(u["sensors.encoder_latency_samples"], round(u["first_stage_ratio"], 3)) for u in got] == [(1, 0.898), (2, 0.883)]
+    far = {**cont, "costs": {**cont["costs"], "1,1": [1.11 * 3944.8, 6854.6]}}
+    assert [u["sensors.encoder_latency_samples"] for u in unpinned_integers({**ev_c, "continued": far})] == [2]
+    # spool55-latency-sag-drift (the rig has (1, 1)): (1, 2) screened at 0.745x, but 3.2x the
+    # fitted pair's cost on the first prefix, as was (1, 0) at 4.3x: no alternative
+    s55 = {"1,0": 110601.0, "1,1": 96387.4, "1,2": 71777.1, "2,1": 112141.0, "0,1": 188412.0}
+    c55 = {"stage_samples": [1002, 2004, 4008, 8001],
+           "costs": {"1,0": [242497.3], "1,1": [56042.7, 477983.9, 2331731.6, 8805946.6], "1,2": [181367.0]}}
+    ev55 = integer_evidence(_searched("inadequate", 1, 1, 8805946.6, {1: 71777.1}, {2: 71777.1}, screened=s55,
+                                      continued=c55))
+    assert [u["control_delay_samples"] for u in unpinned_integers({**ev55, "continued": None})] == [1]  # screen only
+    assert unpinned_integers(ev55) == []
     assert [(a.control_delay_samples, a.sensors.encoder_latency_samples) for a in alts] == [(1, 1), (1, 2)]
     assert alts[0].document() | {"name": "x", "control_delay_samples": 0, "sensors": {}} == \
         sc.document() | {"name": "x", "control_delay_samples": 0, "sensors": {}}  # nothing else moved
