@@ -647,7 +647,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     if warm and all(x["measured"]["max_deg"] <= c.base.limits.max_angle_deg - margin
                     and (u_max is None or x["measured"]["u_tv"] <= u_max) for x in comparison):
         proven = warm[0]  # ... with the round's margin and the valve-wear bound: kept unless beaten
-    say(f"round {n}: model {structure['chosen']} ({verdict}); tuning over {len(tuning)} scenarios + 6 draws "
+    draws = int(getattr(spec.variations, "draws", 0) or 0)
+    say(f"round {n}: model {structure['chosen']} ({verdict}); tuning over {len(tuning)} scenarios + {draws} draws "
         f"(search wall {spec.budget.max_wall_s:.0f} s)")
     last = [0.0]
 

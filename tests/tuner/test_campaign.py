@@ -747,6 +747,7 @@ def test_a_small_round_keeps_the_hard_constraints_on_the_rig(tmp_path, capsys):
     out = tmp_path / "gains.json"
     code = main(["campaign", str(d), "-o", str(out)])
     assert code in (0, 1)
+    assert "scenarios + 6 draws (search wall" in capsys.readouterr().err  # the progress names the job's draws
     rounds = d / "rounds" / "0"
     assert {p.name for p in rounds.iterdir()} >= {"calibrated.json", "gains.json", "report.md", "fit.png", "round.json"}
     if code == 1:
