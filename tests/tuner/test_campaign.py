@@ -562,8 +562,8 @@ def test_integer_pairs_the_screen_cannot_tell_apart_are_tuned_on_alike():
     """A (delay, latency) pair screened within the structure choice's tie of the fitted pair's
     screen (an RMS within SIMPLER_WITHIN, a cost within 1.05^2), or below it, is one the runs do
     not tell from it, unless the calibration's fit on twice the screen's prefix puts it past the
-    tie; a pair against a stated value is not one; without a per-pair screen
-    there are none. Each becomes the calibrated scenario with that pair, a nominal scenario of the
+    tie; a pair against a stated value is not one; without a per-pair screen there are none.
+    Each becomes the calibrated scenario with that pair, a nominal scenario of the
     round's job."""
     sc = preset("rig-30m")
     # unseen-play-latency's round 0 (2026-12-24): the rig has (1, 1), the fit chose (1, 0)
@@ -583,6 +583,9 @@ def test_integer_pairs_the_screen_cannot_tell_apart_are_tuned_on_alike():
     assert unpinned_integers(no_screen) == [] and unpinned_integers(None) == []
     alts = integer_alternatives(sc, got)
     assert [a.name for a in alts] == ["rig-30m-delay1-latency1", "rig-30m-delay1-latency2"]
+    assert [(a.control_delay_samples, a.sensors.encoder_latency_samples) for a in alts] == [(1, 1), (1, 2)]
+    assert alts[0].document() | {"name": "x", "control_delay_samples": 0, "sensors": {}} == \
+        sc.document() | {"name": "x", "control_delay_samples": 0, "sensors": {}}  # nothing else moved
     # ... unless the calibration, fitting its finalists on twice the screen's prefix, found them
     # over the tie there. unseen-play-latency again (2026-12-25, the same fold): (1, 1) and (1, 2)
     # at 0.90x and 0.88x on the first prefix (the whole runs later put them at 1.14x and dropped
@@ -593,8 +596,8 @@ def test_integer_pairs_the_screen_cannot_tell_apart_are_tuned_on_alike():
     ev_c = integer_evidence(_searched("inadequate", 1, 0, 58896.6, {1: 2297.0}, {0: 5117.6}, screened=screened,
                                       continued=cont))
     assert ev_c is not None and ev_c["continued"] == cont
-    got = unpinned_integers(ev_c)
-    assert [(u["sensors.encoder_latency_samples"], round(u["first_stage_ratio"], 3)) for u in got] == [(1, 0.898), (2, 0.883)]
+    kept = unpinned_integers(ev_c)
+    assert [(u["sensors.encoder_latency_samples"], round(u["first_stage_ratio"], 3)) for u in kept] == [(1, 0.898), (2, 0.883)]
     far = {**cont, "costs": {**cont["costs"], "1,1": [1.11 * 3944.8, 6854.6]}}
     assert [u["sensors.encoder_latency_samples"] for u in unpinned_integers({**ev_c, "continued": far})] == [2]
     # spool55-latency-sag-drift (the rig has (1, 1)): (1, 2) screened at 0.745x, but 3.2x the
@@ -606,9 +609,6 @@ def test_integer_pairs_the_screen_cannot_tell_apart_are_tuned_on_alike():
                                       continued=c55))
     assert [u["control_delay_samples"] for u in unpinned_integers({**ev55, "continued": None})] == [1]  # screen only
     assert unpinned_integers(ev55) == []
-    assert [(a.control_delay_samples, a.sensors.encoder_latency_samples) for a in alts] == [(1, 1), (1, 2)]
-    assert alts[0].document() | {"name": "x", "control_delay_samples": 0, "sensors": {}} == \
-        sc.document() | {"name": "x", "control_delay_samples": 0, "sensors": {}}  # nothing else moved
 
 
 def test_later_rounds_read_round_0s_search_of_the_integers():
