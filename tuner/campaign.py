@@ -282,6 +282,7 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
 
     common = common_parameters(c.base)
     fits: dict[str, dict[str, Any]] = {}
+    fold_fits: dict[tuple[str, int], dict[str, Any]] = {}
     # After round 0 the structure is chosen forward: fitted on the runs the earlier rounds had,
     # scored on the runs new in this round (logged with the last round's gains: closed-loop data
     # no fit has seen, at the gains the next ones will be near). One fold instead of one per run.
@@ -294,7 +295,8 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
     # searching them costs each candidate 12 (delay, latency) screening fits.
     held = (c.rounds[0].get("integers") or {}) if c.rounds else {}
     chosen, report = choose_structure(spec, c.base, runs, scored, c.texts, common, calibrate, progress, fits, held,
-                                      known=c.spec.known, prefetch=lambda docs: prefetch_fits(docs, c.texts))
+                                      known=c.spec.known, prefetch=lambda docs: prefetch_fits(docs, c.texts),
+                                      fold_fits=fold_fits)
     if c.spec.known:
         report["integers_known"] = dict(c.spec.known)
     if held:
@@ -303,12 +305,15 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
         report["scored_on"] = "the runs new in this round, fitted on the earlier rounds' runs"
     integers = dict(report.get("integers", {}).get("values") or {})
     report["evidence_by_candidate"] = attach_integer_evidence(report, fits, c.rounds)
+    # The effects are tested for dropping on the first-fold fits' intervals (every candidate's is
+    # in `fits`, and a reduced structure's comes with its test), before the one whole-run fit: on
+    # every rig of the bench but one the play was dropped, and the chosen structure's whole-run
+    # fit with the play, whose intervals the test used to read, cost 50-70 s of a round.
+    chosen, _ = reduce_structure(chosen, fits[chosen.name], lambda cand: fits[cand.name], report, spec, c.base, runs,
+                                 scored, c.texts, calibrate, progress, fits, fold_fits)
     if progress:
         progress(f"calibrating {chosen.name} on every run")
     result = _final(spec, base_doc, chosen, fitted, c, integers, fits.get(chosen.name), should_stop)
-    _, result = reduce_structure(
-        chosen, result, lambda cand: _final(spec, base_doc, cand, fitted, c, integers, fits.get(cand.name), should_stop),
-        report, spec, c.base, runs, scored, c.texts, calibrate, progress, fits)
     return result, report
 
 

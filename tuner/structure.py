@@ -7,9 +7,10 @@ scored on the run(s) it did not fit: the named holdout runs if any, else leave-o
 the fitted runs (each run held out once, the others fitted). The score is the held-out residual
 RMS over the noise floor, angle and pressure averaged (`tuner.adequacy`), then averaged over the
 folds. The candidate with the lowest score wins, unless a simpler one (fewer fitted parameters)
-scores within `SIMPLER_WITHIN` of it. Then friction and the dead band are dropped from the
-winner when its fit cannot tell them from zero (their 95 % interval holds 0) and dropping them
-does not score worse. The report lists every candidate, its score per fold, and why one won.
+scores within `SIMPLER_WITHIN` of it. Then friction, the dead band and the linkage play are
+dropped from the winner when its first-fold fit cannot tell them from zero (their 95 % interval
+holds 0) and dropping them does not score worse on held-out data. The report lists every
+candidate, its score per fold, and why one won.
 
 Two shortcuts keep the choice within a round's time (issue 17: a round in 5 minutes):
 
@@ -107,6 +108,7 @@ def choose_structure(
     progress: ProgressFn | None = None, fits: dict[str, dict[str, Any]] | None = None,
     held: Mapping[str, Mapping[str, int]] | None = None, known: Mapping[Any, int] | None = None,
     prefetch: Callable[[list[dict[str, Any]]], None] | None = None,
+    fold_fits: dict[tuple[str, int], dict[str, Any]] | None = None,
 ) -> tuple[Candidate, dict[str, Any]]:
     """The structure chosen and the report (`candidates`: name, parameters, per-fold scores,
     score; `chosen`, `reason`, `scored_on`, `integers`: the delay and latency every fit held).
@@ -116,7 +118,8 @@ def choose_structure(
     round searched them on the same rig); `known` (path -> value) holds those for every candidate
     (a campaign's `known`: the datasheet's), over `held`. `prefetch(spec_docs)` (if given) is
     handed every candidate's first-fold spec before the first fit (to compile their replays
-    side by side, `tuner.calibrate.prefetch_fits`)."""
+    side by side, `tuner.calibrate.prefetch_fits`); `fold_fits` (if given) receives every fit by
+    (candidate name, fold index) (the starts of `drop_unseen_effects`' fits)."""
     af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa,
                     float(spec.get("noise", {}).get("angle_deg", 0.0027)), 0.01)
     plan = folds(runs, holdout)
@@ -132,7 +135,7 @@ def choose_structure(
     hold = [{**(held.get(cand.name) or {}), **(known or {})} or None for cand in cands]
     if prefetch is not None:
         prefetch([_fold_doc(cand, plan[0], spec, h) for cand, h in zip(cands, hold, strict=True)])
-    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, h, fits=fits)
+    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, h, fits=fits, fold_fits=fold_fits)
              for cand, h in zip(cands, hold, strict=True)]
     lead = min(score for score, _ in first)
     by_name = {cand.name: score for cand, (score, _) in zip(cands, first, strict=True)}
@@ -146,7 +149,7 @@ def choose_structure(
             why_dropped = (f"its pressure lag's interval holds 0 on the first fold and it scores no better than "
                            f"{parent} there: the same model with one more parameter")
         if why_dropped is None:
-            scores += [_fold(cand, k, plan, spec, texts, calibrate, af, pf, progress, fixed)[0]
+            scores += [_fold(cand, k, plan, spec, texts, calibrate, af, pf, progress, fixed, fold_fits=fold_fits)[0]
                        for k in range(1, len(plan))]
         entry: dict[str, Any] = {"name": cand.name, "parameters": sorted(cand.parameters), "fold_scores": scores,
                                  "score": float(sum(scores) / len(scores)), "integers": fixed}
@@ -189,15 +192,21 @@ def _fold(cand: Candidate, k: int, plan: Sequence[tuple[list[str], list[str]]], 
           texts: Mapping[str, str], calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]],
           af: float, pf: float, progress: ProgressFn | None = None, fixed: Mapping[str, int] | None = None,
           base_doc: Mapping[str, Any] | None = None,
-          fits: dict[str, dict[str, Any]] | None = None) -> tuple[float, dict[str, int]]:
+          fits: dict[str, dict[str, Any]] | None = None,
+          fold_fits: dict[tuple[str, int], dict[str, Any]] | None = None,
+          warm: bool = False) -> tuple[float, dict[str, int]]:
     """(held-out score, the integers the fit found) of one candidate on fold `k`. `fixed`: the
     delay and latency to hold (not searched), set in the base document. `fits`: the first fold's
-    calibration result is kept there under the candidate's name."""
+    calibration result is kept there under the candidate's name; `fold_fits`: every fold's, by
+    (name, k). `warm`: `base_doc` is a fit of this fold's runs (no continuation over prefixes)."""
     if progress:
-        progress(f"structure: {cand.name}, fold {k + 1}/{len(plan)}")
-    result = calibrate(_fold_doc(cand, plan[k], spec, fixed, base_doc), texts)
+        progress(f"structure: {cand.name}, fold {k + 1}/{len(plan)}" + (" (from the fit with it)" if warm else ""))
+    doc = _fold_doc(cand, plan[k], spec, fixed, base_doc)
+    result = calibrate(doc | {"continuation": False} if warm else doc, texts)
     if fits is not None and k == 0:
         fits[cand.name] = result
+    if fold_fits is not None:
+        fold_fits[(cand.name, k)] = result
     found = {path: int(result["parameters"][path]["estimate"]) for path in INTEGER_PATHS if path in result["parameters"]}
     return score_of(result, plan[k][1], af, pf), {**(fixed or {}), **found}
 
@@ -228,6 +237,7 @@ def drop_unseen_effects(
     runs: Sequence[str], holdout: Sequence[str], texts: Mapping[str, str],
     calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]], progress: ProgressFn | None = None,
     fits: dict[str, dict[str, Any]] | None = None, tried: set[str] | None = None,
+    fold_fits: dict[tuple[str, int], dict[str, Any]] | None = None,
 ) -> Candidate:
     """Friction, the dead band and the linkage play off (`UNSEEN_EFFECTS`: friction forces and
     dead band 0, the play's fields out of the document) when the chosen fit's interval of each
@@ -237,7 +247,15 @@ def drop_unseen_effects(
     a rig without play, fitted 0.09 deg, interval [-0.06, 0.24], and no gains kept the limit's
     margin on that model). The fits hold the integers of `report["integers"]` (else those of
     `result`); `fits` as in `choose_structure`; `tried` (if given): effects not to test again,
-    and the effects this call scores are added to it."""
+    and the effects this call scores are added to it. `fold_fits` (if given, as in
+    `choose_structure`): an effect is tested only if its intervals hold 0 in every fold's fit
+    of `chosen` there too (not only in `result`'s: a campaign hands the first fold's, of one run
+    fewer than the whole, whose wider intervals alone sent spool55-latency-sag-drift's friction and
+    dead band to be scored, 55 s, and both were kept; an effect pinned on a fold is listed in
+    the report's `kept_pinned`); a fold whose fit of `chosen` is there starts from it with the effect
+    switched off and fits the whole runs at once (no continuation over their prefixes: the start
+    is a fit of those runs; a fold fit from the base took 15-20 s of a round), and every new fold
+    fit is added."""
     af, pf = floors(base.sensors.encoder_resolution_deg, base.sensors.pressure_noise_mpa, 0.0027, 0.01)
     plan = folds(runs, holdout)
     for effect, (tested, removed) in UNSEEN_EFFECTS.items():
@@ -246,15 +264,25 @@ def drop_unseen_effects(
             continue
         if not all(result["parameters"][p]["ci95"][0] <= 0.0 for p in present):
             continue
+        pinned = [k + 1 for k in range(len(plan)) if not _holds_zero((fold_fits or {}).get((chosen.name, k)), present)]
+        if pinned:
+            report.setdefault("kept_pinned", []).append({"effect": effect, "structure": chosen.name, "folds": pinned})
+            report["reason"] = (report.get("reason", "") + f"; {effect} kept (its interval holds 0 on the first fold's fit "
+                                f"but not on fold {', '.join(map(str, pinned))}'s)")
+            continue
         if tried is not None:
             tried.add(effect)
         reduced = Candidate(f"{chosen.name} without {effect}",
                             {k: v for k, v in chosen.parameters.items() if k not in removed}, (*chosen.dropped, effect))
         fixed = dict((report.get("integers") or {}).get("values") or {}) or {
             path: int(result["parameters"][path]["estimate"]) for path in INTEGER_PATHS if path in result["parameters"]}
-        base_doc = reduced.base_document(spec["base"])
-        scores = [_fold(reduced, k, plan, spec, texts, calibrate, af, pf, progress, fixed, base_doc, fits)[0]
-                  for k in range(len(plan))]
+        scores = []
+        for k in range(len(plan)):
+            start = (fold_fits or {}).get((chosen.name, k))
+            warm = start is not None and isinstance(start.get("scenario"), dict)
+            base_doc = reduced.base_document(start["scenario"] if warm and start is not None else spec["base"])
+            scores.append(_fold(reduced, k, plan, spec, texts, calibrate, af, pf, progress, fixed, base_doc, fits,
+                                fold_fits, warm)[0])
         score = float(sum(scores) / len(scores))
         report["candidates"].append({"name": reduced.name, "parameters": sorted(reduced.parameters),
                                      "fold_scores": scores, "score": score})
@@ -266,21 +294,30 @@ def drop_unseen_effects(
     return chosen
 
 
+def _holds_zero(fit: Mapping[str, Any] | None, paths: Sequence[str]) -> bool:
+    """Whether `fit`'s 95 % interval of every one of `paths` holds 0 (a path it has no interval
+    of, or no fit, says nothing against it)."""
+    params = (fit or {}).get("parameters") or {}
+    return all((ci := (params.get(p) or {}).get("ci95")) is None or float(ci[0]) <= 0.0 for p in paths)
+
+
 def reduce_structure(
     chosen: Candidate, result: dict[str, Any], refit: Callable[[Candidate], dict[str, Any]],
     report: dict[str, Any], spec: Mapping[str, Any], base: Scenario, runs: Sequence[str], holdout: Sequence[str],
     texts: Mapping[str, str], calibrate: Callable[[dict[str, Any], Mapping[str, str]], dict[str, Any]],
     progress: ProgressFn | None = None, fits: dict[str, dict[str, Any]] | None = None,
+    fold_fits: dict[tuple[str, int], dict[str, Any]] | None = None,
 ) -> tuple[Candidate, dict[str, Any]]:
-    """(structure, its fit on every run): `drop_unseen_effects` until nothing more drops. After
-    a drop the reduced structure is fitted again (`refit`), and the effects not yet scored are
-    tested on that fit's intervals: one effect's interval can hold 0 only once another is gone
+    """(structure, the fit its effects were last tested on): `drop_unseen_effects` on `result`'s
+    intervals until nothing more drops. After a drop the effects not yet scored are tested on the
+    reduced structure's fit (`refit(reduced)`; a campaign hands its first-fold fit, which the drop's
+    own scoring made): one effect's interval can hold 0 only once another is gone
     (unseen-sagdyn-fricasym, 2026-12-24: the friction forces pinned beside a linkage play, and
     their intervals holding 0 once the play was dropped). At most one pass per effect."""
     tried: set[str] = set()
     for _ in range(len(UNSEEN_EFFECTS)):
         reduced = drop_unseen_effects(chosen, result, report, spec, base, runs, holdout, texts, calibrate, progress,
-                                      fits, tried)
+                                      fits, tried, fold_fits)
         if reduced is chosen:
             break
         chosen, result = reduced, refit(reduced)

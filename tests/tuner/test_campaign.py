@@ -487,6 +487,55 @@ def test_a_linkage_play_the_runs_cannot_tell_from_zero_is_dropped():
     assert run([-0.06, 0.24])[0] is cand and len(seen) == 3  # worse without: kept
 
 
+def test_the_fits_without_an_effect_start_from_the_folds_fits_with_it():
+    """Given the chosen structure's fit of each fold (`fold_fits`), the structure without the play
+    is fitted on that fold from it, the play's fields out of it (absent: off), on the whole runs at
+    once (no continuation), holding the integers; every new fold fit is kept by (name, fold). A
+    fold without such a fit (or one without a scenario) starts from the base, as before. The
+    play is tested only if its interval holds 0 in every fold's fit."""
+    base = preset("rig-30m")
+    common = {"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0}} | LINKAGE_PLAY_PARAMETERS
+    (cand,) = [c for c in spool_candidates(base, common) if c.name == "first-order spool"]
+    spec = {"base": base.model_dump(mode="json"), "noise": {"angle_deg": 0.0027}}
+    seen: list[dict] = []
+
+    def calibrate(d, texts):
+        seen.append(d)
+        return {"fit": {}, "holdout": {h: {"angle_rmse_deg": 0.00078} for h in d["holdout"]}, "parameters": {},
+                "scenario": d["base"]}
+
+    def fitted(k):  # the chosen structure's fit of fold k: its own bulk modulus factor, a play
+        doc = base.model_dump(mode="json")
+        doc["truth_factors"] = {**doc["truth_factors"], "bulk_modulus": 1.0 + 0.1 * k}
+        doc["kinematics"] = {**doc["kinematics"], "linkage_play_deg": 0.01, "linkage_play_smoothing_force_n": 2000.0}
+        return {"parameters": {}, "scenario": doc}
+
+    fold_fits = {(cand.name, 0): fitted(0), (cand.name, 1): fitted(1), (cand.name, 2): {"parameters": {}}}
+    result = {"parameters": {"kinematics.linkage_play_deg": {"estimate": 0.01, "ci95": [-0.06, 0.24]}}}
+    report = {"candidates": [{"name": cand.name, "score": 1.0}], "reason": "lowest score", "chosen": cand.name,
+              "integers": {"values": {"control_delay_samples": 2}}}
+    reduced = drop_unseen_effects(cand, result, report, spec, base, ["a", "b", "c"], [], {}, calibrate,
+                                  fold_fits=fold_fits)
+    assert reduced.name == "first-order spool without linkage play"
+    assert [d.get("continuation") for d in seen] == [False, False, None]  # fold 3 had no scenario: from the base
+    assert [d["base"]["truth_factors"]["bulk_modulus"] for d in seen] == [1.0, 1.1,
+                                                                         spec["base"]["truth_factors"]["bulk_modulus"]]
+    assert all(not any(k.startswith("linkage_play") for k in d["base"]["kinematics"]) for d in seen)
+    assert all(d["base"]["control_delay_samples"] == 2 and "control_delay_samples" not in d["parameters"] for d in seen)
+    assert [d["runs"] for d in seen] == [["b", "c"], ["a", "c"], ["a", "b"]]
+    assert {k for k in fold_fits if k[0] == reduced.name} == {(reduced.name, k) for k in range(3)}
+    # A play pinned in one fold's fit (its interval above 0 there) is not tested: kept, said.
+    seen.clear()
+    fold_fits = {(cand.name, 0): fitted(0), (cand.name, 1): fitted(1) | {
+        "parameters": {"kinematics.linkage_play_deg": {"estimate": 0.05, "ci95": [0.02, 0.08]}}}}
+    report = {"candidates": [{"name": cand.name, "score": 1.0}], "reason": "lowest score", "chosen": cand.name,
+              "integers": {"values": {"control_delay_samples": 2}}}
+    assert drop_unseen_effects(cand, result, report, spec, base, ["a", "b", "c"], [], {}, calibrate,
+                               fold_fits=fold_fits) is cand
+    assert not seen and report["kept_pinned"] == [{"effect": "linkage play", "structure": cand.name, "folds": [2]}]
+    assert "linkage play kept (its interval holds 0 on the first fold's fit but not on fold 2's)" in report["reason"]
+
+
 def test_effects_are_tested_again_on_the_fit_without_the_one_dropped():
     """`reduce_structure`: the friction's interval is pinned beside the play and holds 0 once the
     play is dropped and the structure fitted again: the second pass drops it too (scored no
@@ -735,19 +784,36 @@ SHORT = [({"target_deg": 60, "move_time_s": 3}, 4), ({"target_deg": 45, "move_ti
 
 @pytest.mark.slow
 @pytest.mark.acceptance
-def test_a_small_round_keeps_the_hard_constraints_on_the_rig(tmp_path, capsys):
+def test_a_small_round_keeps_the_hard_constraints_on_the_rig(tmp_path, capsys, monkeypatch):
     """A CI-sized round on the in-family rig (three 4 s runs, one held out: one fold per
     candidate structure; a 20 s search): the gains it calls safe keep every hard constraint and
     u_tv <= 0.3 on the rig itself (judged by the reference simulator), and beat the paper's.
+    One whole-run fit, of the structure chosen after the drops (they read the fold fits).
     The full-size rounds on every test rig: `python -m bench.campaign`."""
+    import tuner.campaign as campaign
+
     runs = {f"run-{i}.csv": log_run("in-family", paper_gains(), reference=ref, seed=seed, duration_s=4.0, substeps=4)
             for i, (ref, seed) in enumerate(SHORT)}
     spec = "base: rig-30m\nholdout: [run-2.csv]\ntuning: {budget: {max_wall_s: 20, max_simulations: 3000}}\n"
     d = folder(tmp_path, runs, spec)
     out = tmp_path / "gains.json"
+    calibrations: list[dict] = []
+    real = campaign.run_calibration
+
+    def traced(doc, texts, **kw):  # the real calibration, each spec it is handed recorded
+        calibrations.append(doc)
+        return real(doc, texts, **kw)
+
+    monkeypatch.setattr(campaign, "run_calibration", traced)
     code = main(["campaign", str(d), "-o", str(out)])
     assert code in (0, 1)
     assert "scenarios + 6 draws (search wall" in capsys.readouterr().err  # the progress names the job's draws
+    finals = [doc for doc in calibrations if "polish_evaluations" in doc]  # `final_spec`'s whole-run fits
+    assert calibrations[-1] is finals[0] and len(finals) == 1
+    structure = json.loads((d / "rounds" / "0" / "gains.json").read_text())["campaign"]["structure"]
+    scored = {c["name"]: c for c in structure["candidates"]}
+    assert sorted(finals[0]["parameters"]) == sorted(
+        p for p in scored[structure["chosen"]]["parameters"] if p not in structure["integers"]["values"])
     rounds = d / "rounds" / "0"
     assert {p.name for p in rounds.iterdir()} >= {"calibrated.json", "gains.json", "report.md", "fit.png", "round.json"}
     if code == 1:
