@@ -146,6 +146,11 @@ class CalibrationSpec(Strict):
     # (null: `max_evaluations`). For a start that is a fit already: most of the way is cheap.
     fit_substeps: Annotated[int, Field(ge=1, le=16)] | None = None
     polish_evaluations: Annotated[int, Field(ge=1, le=5000)] | None = None
+    # Costs to beat per continuation stage (0.5 sum of squared weighted residuals on that stage's
+    # prefixes): after a stage but the last where every finalist's cost is over its entry, the fit
+    # stops there (`search.raced_out_at_stage`). A structure race hands another structure's stage
+    # costs on the same runs, times a ratio (`tuner.structure.RACE_DROP` squared).
+    race_costs: list[Annotated[float, Field(gt=0)]] | None = None
 
     @model_validator(mode="after")
     def _distinct_runs(self) -> CalibrationSpec:
@@ -563,6 +568,18 @@ class FitResult:
     # [samples]: whether longer data told a pair the screen could not from the chosen one
     stage_costs: dict[tuple[int, int], list[float]] = dataclasses.field(default_factory=dict)
     stage_samples: list[int] = dataclasses.field(default_factory=list)
+    raced_out_at_stage: int | None = None  # the stage after which the fit stopped (`race_costs`)
+
+    def best_stage_costs(self) -> list[float]:
+        """The best cost on each continuation stage, over the finalists fitted on it."""
+        out: list[float] = []
+        for costs in self.stage_costs.values():
+            for i, c in enumerate(costs):
+                if i < len(out):
+                    out[i] = min(out[i], c)
+                else:
+                    out.append(c)
+        return out
 
     def costs_of(self, which: int) -> dict[int, float]:
         """The best cost per delay (`which` 0) or per encoder latency (1)."""
@@ -646,6 +663,7 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
     # one's is not carried on (successive halving: a wrong delay is plain on a few seconds).
     alive: list[tuple[tuple[int, int], int, NDArray[np.float64]]] = [(d, k, z) for _c, d, k, z in finalists]
     stage_costs: dict[tuple[int, int], list[float]] = {}
+    raced_out: int | None = None
     for si, n in enumerate(stages):
         staged = []
         for d, k, z in alive:
@@ -660,6 +678,10 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
             else:
                 per_stage.append(c)
         if si < len(stages) - 1:
+            race = spec.race_costs
+            if race is not None and si < len(race) and all(c > race[si] for c, *_ in staged):
+                raced_out = si  # another structure fits these prefixes that much better: no further
+                break
             lead = min(c for c, *_ in staged)
             staged = [s for s in staged if s[0] <= STAGE_RATIO * lead]
         alive = [(d, k, sol.x) for _c, d, k, sol in staged]
@@ -674,7 +696,7 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
     if progress is not None:
         progress(counter.replays + counter.jacobians, best[0], phase="done")
     return FitResult(theta, d[0], cost, shift_costs, counter, time.monotonic() - t0, nfev, d[1], screen_costs,
-                     stage_costs, stages)
+                     stage_costs, stages, raced_out)
 
 
 def _shift_label(prob: Problem, shift: tuple[int, int]) -> str:
@@ -809,7 +831,9 @@ def build_result(prob: Problem, fr: FitResult, wall_s: float) -> dict[str, Any]:
                        "weighted_rms": math.sqrt(s2)},
         "search": {"replays": fr.counter.replays, "jacobians": fr.counter.jacobians, "starts": prob.spec.starts,
                    "delays": list(prob.delays), "latencies": list(prob.latencies), "substeps": prob.key.substeps,
-                   "final_evaluations": fr.iterations, "fit_wall_s": round(fr.wall_s, 3)},
+                   "final_evaluations": fr.iterations, "fit_wall_s": round(fr.wall_s, 3),
+                   "stage_samples": list(fr.stage_samples), "stage_costs": fr.best_stage_costs(),
+                   "raced_out_at_stage": fr.raced_out_at_stage},
         "provenance": {
             "spec": prob.spec.model_dump(mode="json"),
             "base": {"name": prob.base.name, "sha256": _sha(base_doc), "document": base_doc},

@@ -133,17 +133,30 @@ def choose_structure(
     held = held or {}
     fits = fits if fits is not None else {}
     hold = [{**(held.get(cand.name) or {}), **(known or {})} or None for cand in cands]
+    # The first folds run the most flexible candidate first: its costs on the continuation's
+    # prefixes are the ones to beat, and a candidate whose every fit is over RACE_DROP^2 of the
+    # best so far on a prefix stops there (`_race_costs`; the race below drops it).
+    order = sorted(range(len(cands)), key=lambda i: -len(cands[i].parameters))
     if prefetch is not None:
-        prefetch([_fold_doc(cand, plan[0], spec, h) for cand, h in zip(cands, hold, strict=True)])
-    first = [_fold(cand, 0, plan, spec, texts, calibrate, af, pf, progress, h, fits=fits, fold_fits=fold_fits)
-             for cand, h in zip(cands, hold, strict=True)]
+        prefetch([_fold_doc(cands[i], plan[0], spec, hold[i]) for i in order])
+    first_by: dict[int, tuple[float, dict[str, int]]] = {}
+    done: list[dict[str, Any]] = []
+    for i in order:
+        first_by[i] = _fold(cands[i], 0, plan, spec, texts, calibrate, af, pf, progress, hold[i], fits=fits,
+                            fold_fits=fold_fits, race=_race_costs(done))
+        done.append(fits[cands[i].name])
+    first = [first_by[i] for i in range(len(cands))]
     lead = min(score for score, _ in first)
     by_name = {cand.name: score for cand, (score, _) in zip(cands, first, strict=True)}
     entries: list[dict[str, Any]] = []
     for cand, (score, fixed) in zip(cands, first, strict=True):
         scores = [score]
         why_dropped = None
-        if len(plan) > 1 and score > RACE_DROP * lead:
+        raced = ((fits[cand.name].get("search") or {}).get("raced_out_at_stage"))
+        if raced is not None:
+            why_dropped = (f"its first-fold fit stopped after continuation stage {raced + 1}: its cost there over "
+                           f"{RACE_DROP ** 2:g}x the best candidate's so far")
+        elif len(plan) > 1 and score > RACE_DROP * lead:
             why_dropped = f"over {RACE_DROP:g}x the best first-fold score, {lead:.3g}"
         elif len(plan) > 1 and (parent := _lag_adds_nothing(cand, fits.get(cand.name), by_name)) is not None:
             why_dropped = (f"its pressure lag's interval holds 0 on the first fold and it scores no better than "
@@ -171,6 +184,23 @@ def choose_structure(
     return chosen, report
 
 
+def _race_costs(results: Sequence[Mapping[str, Any]]) -> list[float] | None:
+    """The costs a next candidate's first-fold fit must beat on each continuation stage:
+    `RACE_DROP`^2 (the race's ratio, on residual RMS, in cost) x the best of `results`' stage
+    costs (fits of the same runs: the same prefixes); None without any."""
+    best: list[float] = []
+    samples: list[int] | None = None
+    for r in results:
+        search = r.get("search") or {}
+        costs, stages = search.get("stage_costs") or [], search.get("stage_samples") or []
+        if not costs or (samples is not None and stages != samples):
+            continue
+        samples = samples or list(stages)
+        best = [min(c for c in (best[j] if j < len(best) else None, costs[j] if j < len(costs) else None)
+                    if c is not None) for j in range(max(len(best), len(costs)))]
+    return [RACE_DROP ** 2 * c for c in best] or None
+
+
 def _lag_adds_nothing(cand: Candidate, result: Mapping[str, Any] | None, first_scores: Mapping[str, float]) -> str | None:
     """The candidate without the pressure lag (its name) when `cand` adds the lag and its
     first-fold fit (`result`) cannot tell the lag from 0 (its 95 % interval holds 0) while it
@@ -194,15 +224,17 @@ def _fold(cand: Candidate, k: int, plan: Sequence[tuple[list[str], list[str]]], 
           base_doc: Mapping[str, Any] | None = None,
           fits: dict[str, dict[str, Any]] | None = None,
           fold_fits: dict[tuple[str, int], dict[str, Any]] | None = None,
-          warm: bool = False) -> tuple[float, dict[str, int]]:
+          warm: bool = False, race: list[float] | None = None) -> tuple[float, dict[str, int]]:
     """(held-out score, the integers the fit found) of one candidate on fold `k`. `fixed`: the
     delay and latency to hold (not searched), set in the base document. `fits`: the first fold's
     calibration result is kept there under the candidate's name; `fold_fits`: every fold's, by
-    (name, k). `warm`: `base_doc` is a fit of this fold's runs (no continuation over prefixes)."""
+    (name, k). `warm`: `base_doc` is a fit of this fold's runs (no continuation over prefixes).
+    `race`: the fit's `race_costs`."""
     if progress:
         progress(f"structure: {cand.name}, fold {k + 1}/{len(plan)}" + (" (from the fit with it)" if warm else ""))
     doc = _fold_doc(cand, plan[k], spec, fixed, base_doc)
-    result = calibrate(doc | {"continuation": False} if warm else doc, texts)
+    doc = doc | ({"continuation": False} if warm else {}) | ({"race_costs": race} if race else {})
+    result = calibrate(doc, texts)
     if fits is not None and k == 0:
         fits[cand.name] = result
     if fold_fits is not None:
@@ -267,8 +299,8 @@ def drop_unseen_effects(
         pinned = [k + 1 for k in range(len(plan)) if not _holds_zero((fold_fits or {}).get((chosen.name, k)), present)]
         if pinned:
             report.setdefault("kept_pinned", []).append({"effect": effect, "structure": chosen.name, "folds": pinned})
-            report["reason"] = (report.get("reason", "") + f"; {effect} kept (its interval holds 0 on the first fold's fit "
-                                f"but not on fold {', '.join(map(str, pinned))}'s)")
+            report["reason"] = (report.get("reason", "") + f"; {effect} kept on {chosen.name} (its interval does not "
+                                f"hold 0 in the fit of fold {', '.join(map(str, pinned))})")
             continue
         if tried is not None:
             tried.add(effect)

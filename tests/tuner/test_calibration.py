@@ -189,3 +189,22 @@ def test_an_unseen_log_parameter_has_a_finite_interval():
     lo, hi = _interval(prm, 150.0, 15.0)  # an ordinary one: multiplicative around the estimate
     assert lo == pytest.approx(150.0 * math.exp(-Z95 * 0.1)) and hi == pytest.approx(150.0 * math.exp(Z95 * 0.1))
 
+
+
+def test_race_costs_stop_the_continuation_after_a_stage_lost() -> None:
+    """`race_costs`: a fit whose every finalist costs more than the entry of a stage (not the
+    last) stops after it (`search.raced_out_at_stage`, its stage costs up to there); costs it
+    beats change nothing; a bad entry is refused naming it."""
+    texts = runs_text(rows=2500)  # continuation stages of 1002, 2004 and 2500 samples
+    spec = {**SMALL, "starts": 1, "parameters": {k: v for k, v in SMALL["parameters"].items()
+                                                 if k in ("truth_factors.bulk_modulus", "load[2].force_n")}}
+    full = run_calibration(spec, texts)
+    assert full["search"]["stage_samples"] == [1002, 2004, 2500]
+    assert full["search"]["raced_out_at_stage"] is None and len(full["search"]["stage_costs"]) == 3
+    raced = run_calibration({**spec, "race_costs": [1e-6, 1e-6]}, texts)
+    assert raced["search"]["raced_out_at_stage"] == 0 and len(raced["search"]["stage_costs"]) == 1
+    assert raced["search"]["stage_costs"][0] == full["search"]["stage_costs"][0]
+    beaten = run_calibration({**spec, "race_costs": [1e12, 1e12]}, texts)
+    assert beaten["search"]["raced_out_at_stage"] is None
+    assert beaten["parameters"] == full["parameters"] and beaten["search"]["stage_costs"] == full["search"]["stage_costs"]
+    assert spec_error(SMALL["parameters"], race_costs=[1.0, -1.0]).startswith("race_costs.1:")

@@ -533,7 +533,7 @@ def test_the_fits_without_an_effect_start_from_the_folds_fits_with_it():
     assert drop_unseen_effects(cand, result, report, spec, base, ["a", "b", "c"], [], {}, calibrate,
                                fold_fits=fold_fits) is cand
     assert not seen and report["kept_pinned"] == [{"effect": "linkage play", "structure": cand.name, "folds": [2]}]
-    assert "linkage play kept (its interval holds 0 on the first fold's fit but not on fold 2's)" in report["reason"]
+    assert "linkage play kept on first-order spool (its interval does not hold 0 in the fit of fold 2)" in report["reason"]
 
 
 def test_effects_are_tested_again_on_the_fit_without_the_one_dropped():
