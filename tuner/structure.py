@@ -12,7 +12,7 @@ dropped from the winner when its first-fold fit cannot tell them from zero (thei
 holds 0) and dropping them does not score worse on held-out data. The report lists every
 candidate, its score per fold, and why one won.
 
-Two shortcuts keep the choice within a round's time (issue 17: a round in 5 minutes):
+Three shortcuts keep the choice within a round's time (issue 17: a round in 5 minutes):
 
 - **the integers are searched once per candidate**: the control delay and the encoder latency
   are searched (over their whole ranges) in the candidate's first fold (in a campaign's later
@@ -22,6 +22,10 @@ Two shortcuts keep the choice within a round's time (issue 17: a round in 5 minu
   latency) pair there. Not once for all candidates: a second-order spool absorbs a sample of
   delay (on the in-family rig it found 1 sample of the true 2, and the first-order candidates,
   held at 1, lost). The chosen structure's final fit holds its values (the report's `integers`);
+- **a race inside the first fold**: the first folds run the most flexible candidate first, and
+  a later candidate's fit stops after a continuation stage on which it costs over `RACE_DROP`^2
+  x the best candidate's so far on the same prefixes (`_race_costs`, the calibration's
+  `race_costs`); it is dropped (it cannot win);
 - **a race over the folds**: every candidate is scored on the first fold; one that misses the
   held-out run by more than `RACE_DROP` x the best candidate's first-fold score is not scored on
   the other folds and cannot win (its report entry says `dropped`; its score is that fold's).
@@ -146,13 +150,15 @@ def choose_structure(
                             fold_fits=fold_fits, race=_race_costs(done))
         done.append(fits[cands[i].name])
     first = [first_by[i] for i in range(len(cands))]
-    lead = min(score for score, _ in first)
+    raced_at = [(fits[c.name].get("search") or {}).get("raced_out_at_stage") for c in cands]
+    # the best first-fold score of a fit that ran to the end (a raced-out fit's is not a full fit's)
+    lead = min([score for (score, _), r in zip(first, raced_at, strict=True) if r is None]
+               or [score for score, _ in first])
     by_name = {cand.name: score for cand, (score, _) in zip(cands, first, strict=True)}
     entries: list[dict[str, Any]] = []
-    for cand, (score, fixed) in zip(cands, first, strict=True):
+    for cand, (score, fixed), raced in zip(cands, first, raced_at, strict=True):
         scores = [score]
         why_dropped = None
-        raced = ((fits[cand.name].get("search") or {}).get("raced_out_at_stage"))
         if raced is not None:
             why_dropped = (f"its first-fold fit stopped after continuation stage {raced + 1}: its cost there over "
                            f"{RACE_DROP ** 2:g}x the best candidate's so far")

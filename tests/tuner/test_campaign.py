@@ -412,6 +412,44 @@ def test_structure_race_searches_the_integers_once_per_candidate_and_drops_the_f
     assert set(fits) == {c.name for c in cands}  # every first-fold fit kept (the final starts from one)
 
 
+def test_first_folds_race_the_most_flexible_candidates_stage_costs():
+    """The first folds run the most flexible candidate first; each later one is handed
+    `race_costs`: 1.5^2 x the best stage costs so far (per continuation stage, fits of the same
+    runs). A fit that stops on them (`raced_out_at_stage`) is dropped, named as such, not scored
+    on the other folds, and cannot win although its held-out score is the best."""
+    base = preset("rig-30m")
+    common = {"truth_factors.bulk_modulus": {"low": 0.3, "high": 3.0}}
+    cands = spool_candidates(base, common)
+    stage = {"second-order spool + pressure lag": [10.0, 40.0, 100.0], "second-order spool": [12.0, 30.0, 80.0],
+             "first-order spool + pressure lag": [30.0, 200.0, 900.0], "first-order spool": [11.0, 50.0, 130.0]}
+    misfit = {"second-order spool + pressure lag": 1.3, "second-order spool": 1.2,
+              "first-order spool + pressure lag": 0.5, "first-order spool": 1.4}
+    calls: list[tuple[str, list[float] | None]] = []
+
+    def calibrate(doc, texts):
+        name = next(c.name for c in cands if set(doc["parameters"]) | set(common) == set(c.parameters))
+        race = doc.get("race_costs")
+        calls.append((name, race))
+        costs = stage[name]
+        out = next((i for i, c in enumerate(costs[:-1]) if race and c > race[i]), None)
+        return {"fit": {}, "holdout": {h: {"angle_rmse_deg": misfit[name] * 0.00078} for h in doc["holdout"]},
+                "parameters": {}, "search": {"stage_samples": [1002, 2004, 8001], "raced_out_at_stage": out,
+                                             "stage_costs": costs if out is None else costs[: out + 1]}}
+
+    spec = {"base": base.model_dump(mode="json"), "noise": {"angle_deg": 0.0027}}
+    chosen, report = choose_structure(spec, base, ["a", "b", "c"], [], {}, common, calibrate)
+    firsts = calls[:4]
+    assert [n for n, _ in firsts] == ["second-order spool + pressure lag", "second-order spool",
+                                      "first-order spool + pressure lag", "first-order spool"]
+    assert firsts[0][1] is None and firsts[1][1] == [22.5, 90.0, 225.0]
+    assert firsts[2][1] == [22.5, 67.5, 180.0]  # the best of the two before, stage by stage
+    by = {c["name"]: c for c in report["candidates"]}
+    assert "stopped after continuation stage 1" in by["first-order spool + pressure lag"]["dropped"]
+    assert [n for n, _ in calls].count("first-order spool + pressure lag") == 1
+    assert chosen.name == "second-order spool"  # 1.2: the best of those not dropped (the raced-out one scored 0.5)
+    assert [c["name"] for c in report["candidates"]] == [c.name for c in cands]  # the report keeps its order
+
+
 def test_a_pressure_lag_that_fits_zero_is_not_scored_further():
     """A "+ pressure lag" candidate whose first-fold fit cannot tell the lag from 0 and that scores
     no better than the same spool without it (within SIMPLER_WITHIN) is not run on the other
