@@ -674,21 +674,26 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     retuned: list[str] = []
     retune_skipped = None
     for _ in range(MAX_RETUNES):
-        failed = failed_draws_only(gainset, scenarios, spec.constraints)
-        if not failed:
+        failed = retune_failures(gainset, scenarios, spec.constraints)
+        if failed is None:
             break
+        draws_only = failed_draws_only(gainset, scenarios, spec.constraints)
+        what = (f"{len(failed)} validation draw(s) and nothing else" if draws_only else
+                "hard constraints on tuning scenarios (the search found no gains keeping them all)"
+                + (f" and {len(failed)} validation draw(s)" if failed else ""))
         wall = (retune_wall_s(gainset, time.monotonic() - t0, spec.budget.max_wall_s) if deadline
                 else spec.budget.max_wall_s)
         if wall is None:
-            retune_skipped = (f"no further tuning for the {len(failed)} failed validation draw(s): less than "
+            retune_skipped = (f"no further tuning for the gains that fail {what}: less than "
                               f"{MIN_RETUNE_WALL_S} s of search wall left of the round's {ROUND_WALL_S} s")
             say(f"round {n}: {retune_skipped}")
             break
-        say(f"round {n}: the gains fail {len(failed)} validation draw(s) and nothing else; tuning again with "
-            f"those draws among the tuning scenarios, judged on fresh draws (search wall {wall:.0f} s)")
+        say(f"round {n}: the gains fail {what}; tuning again from them"
+            + (", with those draws among the tuning scenarios" if failed else "")
+            + f", judged on fresh draws (search wall {wall:.0f} s)")
         job = retune_job(job, [scenarios[name] for name in failed], gainset["gains"])
         job["budget"] = {**job.get("budget", {}), "max_wall_s": wall}
-        retuned += [d["name"] for d in job["scenarios"][-len(failed):]]
+        retuned += [d["name"] for d in job["scenarios"][len(job["scenarios"]) - len(failed):]]
         spec = parse_job(job)
         gainset, scenarios = tune(spec)
         safe, reason, predicted = judge_prediction(gainset, scenarios, spec.constraints)
@@ -805,7 +810,7 @@ def replay_misfit_deg(cal: Mapping[str, Any]) -> float | None:
 
 
 RETUNE_SEED_STEP = 1000  # each further tuning's validation draws: the last seed + this (`retune_job`)
-MAX_RETUNES = 1  # further tunings of a round whose gains fail validation draws and nothing else (2 cost
+MAX_RETUNES = 1  # further tunings of a round whose gains fail hard constraints (`retune_failures`; 2 cost
 # spool55-latency-sag-drift 70 s more and deployed nothing either: its third search missed the margin)
 DRAW_MARGIN_FRACTION = 0.5  # of the round's margin, kept on each validation draw (`judge_prediction`)
 # The validation draws' names in a gain set: `tuner.tune.validation_scenarios` names the Monte-Carlo
@@ -870,6 +875,26 @@ def failed_draws_only(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenar
     return sorted(names)
 
 
+def retune_failures(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenario],
+                    constraints: Constraints) -> list[str] | None:
+    """Whether a further tuning may mend the gains, and the validation draws it takes on: the
+    failed draws (to join the tuning scenarios, `retune_job`) when everything the gains fail is a
+    hard constraint (the angle limit, the in-place band, `u_tv`) on validation draws or on tuning
+    scenarios (the search's budget ended before it found gains keeping them all); None when
+    nothing failed, or something else did (the certificate, a diverged or missing run).
+
+    Why tuning scenarios too: spool80-sag-drift round 0 (2026-12-25), with the calibration's race
+    leaving 120 s of the round, ended its 38000 simulations 0.0009 deg short of the in-place band
+    on one tuning draw and deployed nothing."""
+    problems, *_ = prediction_problems(gainset, scenarios, constraints)
+    if not problems:
+        return None
+    for name, why in problems:
+        if name == "" or why.endswith((": diverged", ": no u_tv", ": not a scenario of the job")):
+            return None
+    return sorted({name for name, _ in problems if _VALIDATION_DRAW.fullmatch(name)})
+
+
 def first_tuning_wall_s(elapsed_s: float, job_wall_s: float) -> float:
     """The first search's wall [s], `elapsed_s` into a round (the calibration's time): the job's
     wall, cut to what `ROUND_WALL_S` leaves once `FIRST_TUNING_OVERHEAD_S` is set aside for the
@@ -895,8 +920,8 @@ def retune_wall_s(gainset: Mapping[str, Any], elapsed_s: float, job_wall_s: floa
 
 
 def retune_job(job: Mapping[str, Any], failed: Sequence[Scenario], gains: Mapping[str, float]) -> dict[str, Any]:
-    """The round's job for a further tuning (`run_round`, when only validation draws failed, at
-    most `MAX_RETUNES` times): those draws join the tuning scenarios (there with the full margin,
+    """The round's job for a further tuning (`run_round`, when the gains fail hard constraints
+    only, `retune_failures`, at most `MAX_RETUNES` times): the failed validation draws join the tuning scenarios (there with the full margin,
     named `<draw>-seed<validation seed>`, as draws of different seeds share names), the gains that
     failed them are one more warm start, and the validation's Monte-Carlo draws are fresh (its
     seed moved by `RETUNE_SEED_STEP`): the new gains are judged on draws nothing was tuned on.

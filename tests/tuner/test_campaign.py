@@ -38,6 +38,7 @@ from tuner.campaign import (
     model_error_corners,
     replay_misfit_deg,
     report_md,
+    retune_failures,
     retune_job,
     retune_wall_s,
     unpinned_integers,
@@ -332,6 +333,21 @@ def test_only_failed_validation_draws_send_the_round_to_a_second_tuning():
     assert failed(95.104, **{"mc-0": 95.16}) == []  # a tuning scenario failed too: no second tuning helps
     assert failed(certificate=False, **{"mc-0": 95.16}) == []
     assert failed(b=95.104, **{"mc-0": 95.16}) == []  # an explicit validation scenario is not a draw
+
+    def retune(tuned: float = 95.0, certificate: bool = True, **draws: float) -> list[str] | None:
+        gs = {"metrics": {"a": _metrics(max_deg=tuned)}, "certificate": {"admissible": certificate},
+              "validation": {"scenarios": {k: _metrics(max_deg=v) for k, v in draws.items()}}}
+        return retune_failures(gs, names, c)
+
+    # `retune_failures`: any hard-constraint failure is worth a second search (a tuning scenario's
+    # too: the search ran out of budget), the draws it failed joining; nothing else is
+    assert retune(**{"mc-0": 95.16, "mc-1": 95.12}) == ["validation:mc-0"]
+    assert retune(95.104, **{"mc-0": 95.16}) == ["validation:mc-0"]
+    assert retune(95.104, **{"mc-0": 95.12}) == []
+    assert retune(**{"mc-0": 95.14}) is None  # nothing failed
+    assert retune(certificate=False, **{"mc-0": 95.16}) is None
+    gs = {"metrics": {"a": None}, "certificate": {"admissible": True}, "validation": {"scenarios": {}}}
+    assert retune_failures(gs, names, c) is None  # no metrics: the certificate refused them, or a run failed
     job = {"scenarios": [sc.document()], "warm_start": [dict(PAPER_EXPERIMENT_GAINS)],
            "validation": {"monte_carlo": {"draws": 8, "seed": 3}}}
     before = json.dumps(job, sort_keys=True)
