@@ -22,10 +22,10 @@ Three shortcuts keep the choice within a round's time (issue 17: a round in 5 mi
   latency) pair there. Not once for all candidates: a second-order spool absorbs a sample of
   delay (on the in-family rig it found 1 sample of the true 2, and the first-order candidates,
   held at 1, lost). The chosen structure's final fit holds its values (the report's `integers`);
-- **a race inside the first fold**: the first folds run the most flexible candidate first, and
-  a later candidate's fit stops after a continuation stage on which it costs over `RACE_DROP`^2
-  x the best candidate's so far on the same prefixes (`_race_costs`, the calibration's
-  `race_costs`); it is dropped (it cannot win);
+- **a race inside the first fold** (with several folds): the first folds run the most flexible
+  candidate first, and a later candidate's fit stops after a continuation stage on which it
+  costs over `RACE_DROP`^2 x the best candidate's so far on the same prefixes (`_race_costs`, the
+  calibration's `race_costs`); it is dropped (it cannot win);
 - **a race over the folds**: every candidate is scored on the first fold; one that misses the
   held-out run by more than `RACE_DROP` x the best candidate's first-fold score is not scored on
   the other folds and cannot win (its report entry says `dropped`; its score is that fold's).
@@ -139,7 +139,11 @@ def choose_structure(
     hold = [{**(held.get(cand.name) or {}), **(known or {})} or None for cand in cands]
     # The first folds run the most flexible candidate first: its costs on the continuation's
     # prefixes are the ones to beat, and a candidate whose every fit is over RACE_DROP^2 of the
-    # best so far on a prefix stops there (`_race_costs`; the race below drops it).
+    # best so far on a prefix stops there (`_race_costs`; the race below drops it). Only with
+    # several folds, as the race over the folds: one fold is a forward one in a campaign (scored
+    # on runs at other gains), where the fitted cost does not rank the held-out misfit
+    # (spool55-latency-sag-drift round 1, 2026-12-25: the first-order spool, raced out on its
+    # cost at 2.25x the leader's, then scored 209 against the leader's 1806 fitted in full).
     order = sorted(range(len(cands)), key=lambda i: -len(cands[i].parameters))
     if prefetch is not None:
         prefetch([_fold_doc(cands[i], plan[0], spec, hold[i]) for i in order])
@@ -147,7 +151,7 @@ def choose_structure(
     done: list[dict[str, Any]] = []
     for i in order:
         first_by[i] = _fold(cands[i], 0, plan, spec, texts, calibrate, af, pf, progress, hold[i], fits=fits,
-                            fold_fits=fold_fits, race=_race_costs(done))
+                            fold_fits=fold_fits, race=_race_costs(done) if len(plan) > 1 else None)
         done.append(fits[cands[i].name])
     first = [first_by[i] for i in range(len(cands))]
     raced_at = [(fits[c.name].get("search") or {}).get("raced_out_at_stage") for c in cands]

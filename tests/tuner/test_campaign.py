@@ -464,6 +464,9 @@ def test_first_folds_race_the_most_flexible_candidates_stage_costs():
     assert [n for n, _ in calls].count("first-order spool + pressure lag") == 1
     assert chosen.name == "second-order spool"  # 1.2: the best of those not dropped (the raced-out one scored 0.5)
     assert [c["name"] for c in report["candidates"]] == [c.name for c in cands]  # the report keeps its order
+    calls.clear()  # one fold (a holdout, or a campaign's forward fold): no race inside it
+    chosen, report = choose_structure(spec, base, ["a", "b"], ["c"], {}, common, calibrate)
+    assert all(race is None for _, race in calls) and chosen.name == "first-order spool + pressure lag"
 
 
 def test_a_pressure_lag_that_fits_zero_is_not_scored_further():
