@@ -5,6 +5,7 @@ product does not model, at converged substeps) against the gains tuned directly 
 (`tests/rigs/*.json`, `tests.rigs.rig_optimum`).
 
     python -m bench.campaign [--rig NAME ...] [--rounds 2] [--unseen | --all] [--work DIR] [--out FILE]
+                             [--compile-log]
 
 Default rigs: in-family and the outside ones; `--unseen` the unseen ones instead, `--all` both.
 Prints, per rig and round: the structure chosen, the adequacy, the gains' rmse / max / u_tv on
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import platform
 import sys
@@ -132,7 +134,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--known", action="append", default=[], metavar="PATH=N",
                     help="campaign.yaml's `known` (e.g. sensors.encoder_latency_samples=1): the rig's datasheet "
                          "values, for a trial; the acceptance rows state nothing")
+    ap.add_argument("--compile-log", action="store_true",
+                    help="log every C compilation (the library, its size, seconds) to stderr: where a cold cache's time goes")
     args = ap.parse_args(argv)
+    if args.compile_log:
+        logging.basicConfig(format="  %(relativeCreated)9.0f ms [%(threadName)s] %(message)s")
+        logging.getLogger("tuner.compile").setLevel(logging.INFO)
     known = {k: int(v) for k, _, v in (x.partition("=") for x in args.known)}
     rigs = args.rig or (UNSEEN if args.unseen else IN_FAMILY + OUTSIDE + UNSEEN if args.all else IN_FAMILY + OUTSIDE)
     started = datetime.now(UTC).isoformat(timespec="seconds")

@@ -20,6 +20,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -156,8 +157,11 @@ def compile_library(
         src = directory / f"{name}-{digest}.{os.getpid()}.c"
         src.write_bytes(source)
         tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
+        started = time.monotonic()
         try:
             subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm", *libs], check=True, capture_output=True)
+            log.info("compiled %s (%d kB of C, %s) in %.1f s", name, len(source) // 1000, opt,
+                     time.monotonic() - started)
         except (OSError, subprocess.CalledProcessError) as exc:
             log.warning("C compilation failed (%s); using the CasADi virtual machine", exc)
             return None
