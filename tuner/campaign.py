@@ -70,6 +70,8 @@ from tuner.jobspec import Constraints, JobSpec, parse_job
 from tuner.objective import aggregate
 from tuner.recordings import Recording, parse_recording
 from tuner.refutation import refute_corners
+from tuner.rollout import DEFAULT_SUBSTEPS, ModelKey, model_key, prefetch_models
+from tuner.search import FINE_FACTOR
 from tuner.structure import SIMPLER_WITHIN, Candidate, choose_structure, reduce_structure
 from tuner.trust_step import Judged, step_toward
 
@@ -313,6 +315,8 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
                                  scored, c.texts, calibrate, progress, fits, fold_fits)
     if progress:
         progress(f"calibrating {chosen.name} on every run")
+    if (fold_fit := fits.get(chosen.name)) is not None:
+        prefetch_models(tuning_model_keys(c, fold_fit, report.get("integers")))
     result = _final(spec, base_doc, chosen, fitted, c, integers, fits.get(chosen.name), should_stop)
     return result, report
 
@@ -975,6 +979,28 @@ def judge_prediction(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenari
                + (f" ({half.angle_margin_deg:g} deg, half, on the {draws} validation draws)" if draws else ""))
     return True, (f"every hard constraint holds on {len(per)} scenarios with {margins}"
                   + (f" and u_tv <= {full.u_tv_max}" if full.u_tv_max is not None else "")), predicted
+
+
+def tuning_model_keys(c: Campaign, cal: Mapping[str, Any], integers: Mapping[str, Any] | None) -> list[ModelKey]:
+    """The compiled models a round's tuning on calibration `cal` (`calibration/v1`) builds: its
+    scenario, the integer alternatives and the corners (`model_error_corners`, before any is
+    refuted), at the search's substeps and then at its fine pick's (`FINE_FACTOR` times). With a
+    fold's fit of the chosen structure as `cal`, they compile in the background while the
+    whole-run fit runs (`calibrate_campaign`): the same structures, as the whole-run fit keeps
+    the candidate and its integers. With a cold cache they were 6 libraries of 4-6 s of gcc each
+    on spool80-sag-drift, 12 s of them before the first search could start. A calibration whose
+    scenario does not load gives no keys."""
+    try:
+        calibrated = scenario_from_document(cal["scenario"], prefix="scenario")
+    except (InvalidInput, KeyError, TypeError):
+        return []
+    unpinned = unpinned_integers((integers or {}).get("evidence"), c.spec.known)
+    scenarios = [calibrated, *integer_alternatives(calibrated, unpinned),
+                 *model_error_corners(calibrated, cal, integers, c.spec.known)]
+    controller = str(c.spec.tuning.get("controller", "absmc"))
+    substeps = int(c.spec.tuning.get("substeps") or DEFAULT_SUBSTEPS)
+    return list(dict.fromkeys(model_key(sc, controller, n) for n in (substeps, FINE_FACTOR * substeps)
+                              for sc in scenarios))
 
 
 def job_scenarios(spec: JobSpec) -> dict[str, Scenario]:

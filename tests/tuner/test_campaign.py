@@ -3,6 +3,7 @@ small round against a test rig the model cannot describe keeps every hard constr
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -47,6 +48,7 @@ from tuner.cli import main
 from tuner.gains import PAPER_EXPERIMENT_GAINS, PAPER_SIMULATION_GAINS
 from tuner.jobspec import Constraints, parse_job
 from tuner.recordings import parse_recording
+from tuner.search import FINE_FACTOR
 from tuner.structure import (
     RACE_DROP,
     choose_structure,
@@ -862,8 +864,20 @@ def test_a_small_round_keeps_the_hard_constraints_on_the_rig(tmp_path, capsys, m
         return real(doc, texts, **kw)
 
     monkeypatch.setattr(campaign, "run_calibration", traced)
+    import tuner.objective as objective
+
+    prefetched: list = []  # the models the round compiles during the whole-run fit ...
+    built: list = []  # ... and the ones its tunings' objectives build (every scenario, draws too)
+    real_prefetch, real_build = campaign.prefetch_models, objective.build_models
+    monkeypatch.setattr(campaign, "prefetch_models", lambda keys: (prefetched.append(list(keys)),
+                                                                   real_prefetch(prefetched[-1]))[1])
+    monkeypatch.setattr(objective, "build_models", lambda keys, *a: (built.append(list(keys)),
+                                                                     real_build(built[-1], *a))[1])
     code = main(["campaign", str(d), "-o", str(out)])
     assert code in (0, 1)
+    assert len(prefetched) == 1 and built
+    fine = {dataclasses.replace(k, substeps=FINE_FACTOR * k.substeps) for k in built[0]}
+    assert set(built[0]) | fine == set(prefetched[0])  # the tuning's structures, at 2 and 8 substeps
     assert "scenarios + 6 draws (search wall" in capsys.readouterr().err  # the progress names the job's draws
     finals = [doc for doc in calibrations if "polish_evaluations" in doc]  # `final_spec`'s whole-run fits
     assert calibrations[-1] is finals[0] and len(finals) == 1
