@@ -19,6 +19,8 @@ Constraints enter as penalties, with small margins during the search (``MARGIN_D
    time and the command.
 
 Run: ``PYTHONPATH=. .venv/bin/python -m bench.rig_optimum [--rig NAME ...] [--skip-existing]``
+``[--starts stored] [--bench SUMMARY.json] [--keep-better]`` (the last three: a search again from
+the stored optima and a campaign bench's deployed gains, stored only where it beats the stored one)
 (no ``--rig``: every rig, in-family first, unseen last). One process; ~5-10 minutes per rig here.
 """
 
@@ -133,16 +135,28 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def start_points(starts: str, directory: Path) -> dict[str, dict[str, float]]:
-    """The candidate starts: the paper's experimental gains, and with ``starts="stored"`` also
-    every optimum stored in ``directory`` (of this rig and of the others)."""
+def _inside(gains: dict[str, float]) -> dict[str, float]:
+    """``gains`` inside the search's bounds (a gain left out, e.g. the switching term, or zero, e.g.
+    an adaptation rate switched off, at its start value or lower bound)."""
+    return {p: min(max(gains.get(p, START[p]) or lo, lo), hi) for p, lo, hi in PARAMS}
+
+
+def start_points(starts: str, directory: Path, rig: str | None = None,
+                 bench: list[Path] | None = None) -> dict[str, dict[str, float]]:
+    """The candidate starts: the paper's experimental gains, with ``starts="stored"`` also every
+    optimum stored in ``directory`` (of this rig and of the others), and the gains every round of
+    the ``bench`` summaries (``python -m bench.campaign --out``) deployed on ``rig``: a campaign's
+    gains that beat the stored optimum on its own rig say the stored one is not the rig's best."""
     out = {"paper": START}
     if starts == "stored":
         for other in RIGS:
             path = directory / f"{other}.json"
             if path.exists():
-                gains = json.loads(path.read_text())["gains"]
-                out[f"stored:{other}"] = {p: min(max(gains.get(p, START[p]), lo), hi) for p, lo, hi in PARAMS}
+                out[f"stored:{other}"] = _inside(json.loads(path.read_text())["gains"])
+    for summary in bench or []:
+        for row in json.loads(summary.read_text())["rows"]:
+            if row["rig"] == rig and row.get("gains") and row.get("ok_on_rig"):
+                out[f"campaign:{summary.name}:round-{row['round']}"] = _inside(row["gains"])
     return out
 
 
@@ -260,6 +274,9 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=RIGS_DIR, help="where to store <rig>.json (default tests/rigs)")
     ap.add_argument("--starts", choices=("paper", "stored"), default="paper",
                     help="CMA-ES from the paper's gains, or from the best of them and every stored optimum")
+    ap.add_argument("--bench", type=Path, action="append", default=[], metavar="SUMMARY.json",
+                    help="also start from the gains each round of this `bench.campaign` summary deployed on the rig "
+                         "(and held there; repeatable)")
     ap.add_argument("--keep-better", action="store_true",
                     help="replace a stored optimum only by a better one (lower rmse on the rig)")
     ap.add_argument("--table", action="store_true", help="print the stored optima as a table, compute nothing")
@@ -277,9 +294,10 @@ def main() -> int:
             continue
         res = optimise(name, cma_evals=args.cma_evals, nm_evals=args.nm_evals, cma_substeps=args.cma_substeps,
                        nm_substeps=args.nm_substeps, seed=args.seed, sigma=args.sigma,
-                       starts=start_points(args.starts, args.out))
+                       starts=start_points(args.starts, args.out, name, args.bench))
         if args.starts != "paper":
             res["command"] += f" --starts {args.starts}"
+        res["command"] += "".join(f" --bench {b}" for b in args.bench)
         if path.exists():
             before = json.loads(path.read_text())
             res["previous"] = {k: before.get(k) for k in ("gains", "metrics", "evaluations", "wall_time_s", "command")}

@@ -276,3 +276,25 @@ def test_stored_optimum_holds_on_its_rig_and_beats_the_paper(name: str) -> None:
     paper = rigs.run(name, PAPER_EXP_GAINS, substeps=opt["paper_experimental"]["metrics"]["substeps"])["metrics"]
     assert paper["rmse_deg"] == pytest.approx(opt["paper_experimental"]["metrics"]["rmse_deg"], rel=1e-9)
     assert m["rmse_deg"] < paper["rmse_deg"]
+
+
+def test_the_optimum_search_starts_from_the_gains_a_campaign_deployed_and_held(tmp_path) -> None:
+    """`bench.rig_optimum --bench SUMMARY.json` adds, for the rig searched, every round's gains
+    that held on it (only those), clipped into the search's bounds (an adaptation rate of 0 at its
+    lower bound, a switching term left out at the start's)."""
+    import json
+
+    from bench.rig_optimum import PARAMS, START, start_points
+
+    summary = tmp_path / "bench.json"
+    summary.write_text(json.dumps({"rows": [
+        {"rig": "in-family", "round": 0, "gains": {**rigs.paper_gains(), "k1": 300.0, "tau2": 0.0}, "ok_on_rig": True},
+        {"rig": "in-family", "round": 1, "gains": {**rigs.paper_gains(), "k1": 301.0}, "ok_on_rig": False},
+        {"rig": "asymmetric", "round": 0, "gains": {**rigs.paper_gains(), "k1": 302.0}, "ok_on_rig": True},
+        {"rig": "in-family", "round": 1, "gains": None, "ok_on_rig": False}]}))
+    got = start_points("paper", tmp_path, "in-family", [summary])
+    assert list(got) == ["paper", "campaign:bench.json:round-0"]
+    start = got["campaign:bench.json:round-0"]
+    low = {p: lo for p, lo, _ in PARAMS}
+    assert start["k1"] == 300.0 and start["tau2"] == low["tau2"] and start["eta"] == START["eta"]
+    assert set(start) == set(low)
