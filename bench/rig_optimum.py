@@ -213,6 +213,17 @@ def optimise(name: str, *, cma_evals: int, nm_evals: int, cma_substeps: int, nm_
             break
         if judged >= 20:
             break
+    # A campaign's deployed gains are judged at converged substeps too: the search scores its starts
+    # at its own substeps, where gains the rig holds at converged ones can look far worse (unseen-50m's
+    # round-1 gains: 0.0054 deg converged, 0.046 at 4 substeps); the best that holds is stored.
+    picked = "search"
+    for label, g in starts.items():
+        if not label.startswith("campaign:"):
+            continue
+        m = judge(name, g)
+        log(f"{name}: judged start {label}: rig rmse {m['rmse_deg']}, max {m['max_deg']}, u_tv {m['u_tv']}, ok {m['ok']}")
+        if m["ok"] and (verdict is None or m["rmse_deg"] < verdict["rmse_deg"]):
+            chosen, verdict, picked = g, m, label
     wall = time.time() - t0
     paper = judge(name, paper_gains())
     cert = certify("absmc", chosen, TH1).document() if chosen is not None else None
@@ -233,7 +244,7 @@ def optimise(name: str, *, cma_evals: int, nm_evals: int, cma_substeps: int, nm_
             "cma_sigma": sigma, "seed": seed,
             "nm_evaluations": search.evaluations - cma_done, "nm_substeps": nm_substeps,
             "bounds": {p: [lo, hi] for p, lo, hi in PARAMS}, "start": starts[start_label],
-            "start_from": start_label, "starts_scored": scored,
+            "start_from": start_label, "starts_scored": scored, "stored_from": picked,
             "margin_deg": MARGIN_DEG, "u_tv_search": U_TV_SEARCH, "u_tv_max": U_TV_MAX,
             "judged_candidates": judged,
         },
