@@ -425,7 +425,7 @@ def test_service_with_a_dask_address_runs_the_job_on_the_cluster(
 ) -> None:
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=40
     ) as cluster:
         monkeypatch.setenv("TUNER_DASK_ADDRESS", cluster.scheduler_address)
         job, _ = sqlite_store.submit(DASK_JOB)
