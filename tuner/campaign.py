@@ -619,6 +619,8 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
     evidence_by_candidate = structure.pop("evidence_by_candidate", None)
     verdict = cal["adequacy"]["verdict"]
     calibrated = scenario_from_document(cal["scenario"], prefix="scenario")
+    for advice in bound_advice(cal):
+        say(f"round {n}: " + advice.replace("**", ""))
     margin = MARGIN_DEG[verdict]
     warm = []
     comparison = []
@@ -1084,7 +1086,10 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
               "(docs/calibration.md).", "", "## Fitted parameters", "", "| parameter | estimate | 95 % interval |",
               "|---|---|---|"]
     for path, prm in cal["parameters"].items():
-        lines.append(f"| {path} | {_f(prm['estimate'])} | [{_f(prm['ci95'][0])}, {_f(prm['ci95'][1])}] |")
+        lines.append(f"| {path} | {_f(prm['estimate'])} | [{_f(prm['ci95'][0])}, {_f(prm['ci95'][1])}]"
+                     f"{' (at its bound)' if prm.get('at_bound') else ''} |")
+    if advice := bound_advice(cal):
+        lines += ["", *advice]
     pred = camp["predicted"]
     lines += ["", "## Gains and predicted tracking", "", "`" + " ".join(f"{k}={_f(v)}" for k, v in gainset["gains"].items())
               + "`", "", f"Predicted rmse {_f(pred.get('rmse_deg'))} deg (range {pred.get('rmse_deg_range')}), "
@@ -1117,6 +1122,30 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
                                 str(t["reason"]).replace("|", "/")] for t in steps["tried"]]), ""]
     lines += ["![fit](fit.png)", ""]
     return "\n".join(lines)
+
+
+def bound_advice(cal: Mapping[str, Any]) -> list[str]:
+    """What to change in the campaign's base when a fit ended at a bound that the base sets
+    (`common_parameters`: the Coulomb force in [0, Fs] and the static force in [Fs, 3 Fs] of the
+    base's static force Fs): such an estimate and its interval say nothing of the rig (on
+    unseen-50m-sag-asym, 500 N of static friction against a base's 600, the fit ended at 600 N with
+    an interval of +-2 N, the draws varied nothing, and round 0's gains chattered on the rig). The
+    runs often do not excite the breakaway force at all (the bench's fits ended at the base's 600 N
+    on rigs with 600 and 700 N too), so the advice is conditional."""
+    params = cal.get("parameters") or {}
+    out = []
+    for path, end, what in (("friction.static_n", 0, "the rig's breakaway (static) force may be lower than the "
+                             "base's, or the runs do not excite it. If the seals' breakaway force is known to be lower, "
+                             "give the base a smaller `friction.static_n`"),
+                            ("friction.coulomb_n", 1, "the rig's running (Coulomb) force may be higher than the base's "
+                             "static force allows. If so, give the base a larger `friction.static_n`")):
+        prm = params.get(path) or {}
+        bounds = prm.get("bounds")
+        if prm.get("at_bound") and bounds and abs(prm["estimate"] - bounds[end]) <= 1e-6 * max(1.0, abs(bounds[end])):
+            out.append(f"**{path} ended at its {'lower' if end == 0 else 'upper'} bound, {_f(float(bounds[end]))} N, "
+                       f"the base's static friction; its interval says nothing of the rig**: {what}, between the "
+                       "seals' running and breakaway forces, and run the round again (docs/campaign.md, step 2).")
+    return out
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:

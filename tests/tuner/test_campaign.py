@@ -23,6 +23,7 @@ from tuner.campaign import (
     ROUND_WALL_S,
     SCREEN_SUBSTEPS,
     attach_integer_evidence,
+    bound_advice,
     common_parameters,
     failed_draws_only,
     final_spec,
@@ -925,3 +926,30 @@ def test_the_report_lists_the_steps_toward_the_tuned_gains():
     assert "cannot tell the fitted delay and latency from delay 1 with latency 1 (screened at 0.911x)" in \
         report_md(1, cal, gs, structure, [])
     assert "cannot tell" not in text
+    assert "at its bound" not in text
+
+
+def test_the_report_says_what_to_change_when_the_friction_ends_at_the_bases_bound():
+    """A static force fitted at its lower bound (the base's static friction: unseen-50m-sag-asym's
+    500 N against the base's 600) or a Coulomb force at its upper one: report.md marks the
+    parameter and says which way to move the base's `static_n`; inside its box, nothing."""
+    structure = {"chosen": "first-order spool", "reason": "lowest score", "scored_on": "holdout", "candidates": []}
+    gs = {"gains": {"k1": 255.0}, "campaign": {"safe": True, "reason": "ok", "predicted": {}, "margin_deg": 0.03}}
+
+    def cal(static: float, coulomb: float) -> dict:
+        def prm(est: float, lo: float, hi: float) -> dict:
+            at = min(est - lo, hi - est) <= 1e-6 * (hi - lo)
+            return {"estimate": est, "ci95": [est - 1.0, est + 1.0], "bounds": [lo, hi], "at_bound": at}
+        return {"adequacy": {"verdict": "adequate", "runs": {}, "interval_inflation": 1.0},
+                "parameters": {"friction.coulomb_n": prm(coulomb, 0.0, 600.0),
+                               "friction.static_n": prm(static, 600.0, 1800.0)}}
+
+    low = report_md(0, cal(600.0, 291.5), gs, structure, [])
+    assert "| friction.static_n | 600 | [599, 601] (at its bound) |" in low
+    assert "friction.static_n ended at its lower bound, 600 N" in low and "smaller `friction.static_n`" in low
+    assert bound_advice(cal(600.0, 291.5)) and "larger" not in low
+    high = report_md(0, cal(900.0, 600.0), gs, structure, [])
+    assert "friction.coulomb_n ended at its upper bound, 600 N" in high and "larger `friction.static_n`" in high
+    assert bound_advice(cal(1800.0, 300.0)) == []  # the static force's upper bound is not the base's
+    assert bound_advice(cal(700.0, 300.0)) == [] and "at its bound" not in report_md(0, cal(700.0, 300.0), gs,
+                                                                                         structure, [])
