@@ -317,7 +317,7 @@ def calibrate_campaign(c: Campaign, progress: ProgressFn | None = None,
         progress(f"calibrating {chosen.name} on every run")
     if (fold_fit := fits.get(chosen.name)) is not None:
         prefetch_models(tuning_model_keys(c, fold_fit, report.get("integers")))
-    result = _final(spec, base_doc, chosen, fitted, c, integers, fits.get(chosen.name), should_stop)
+    result = _final(spec, base_doc, chosen, fitted, c, integers, fold_fit, should_stop)
     return result, report
 
 
@@ -632,7 +632,7 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
                                "predicted": previous.get("predicted")})
         if comparison and all(x["measured"]["hard_constraints_met"] for x in comparison):
             warm.append(previous["gains"])  # gains that ran safely: the search starts from them too
-    corners = model_error_corners(calibrated, cal, structure.get("integers"), c.spec.known)
+    unpinned, alternatives, corners = round_scenarios(c, calibrated, cal, structure.get("integers"))
     refutation: dict[str, Any] = {}
     if comparison and previous is not None and previous.get("gains"):  # the last gains ran on the rig
         corners, refutation = refute_corners(calibrated, corners, previous["gains"],
@@ -641,8 +641,6 @@ def run_round(directory: str | Path, progress: ProgressFn | None = None,
         if refutation.get("refuted"):
             say(f"round {n}: corners refuted by the runs logged with round {previous['round']}'s gains: "
                 f"{', '.join(refutation['refuted'])}")
-    unpinned = unpinned_integers((structure.get("integers") or {}).get("evidence"), c.spec.known)
-    alternatives = integer_alternatives(calibrated, unpinned)
     if unpinned:
         say(f"round {n}: the runs cannot tell the fitted delay and latency from "
             + ", ".join(f"({u[DELAY_PATH]}, {u[LATENCY_PATH]})" for u in unpinned) + ": tuned on alike")
@@ -983,6 +981,17 @@ def judge_prediction(gainset: Mapping[str, Any], scenarios: Mapping[str, Scenari
                   + (f" and u_tv <= {full.u_tv_max}" if full.u_tv_max is not None else "")), predicted
 
 
+def round_scenarios(c: Campaign, calibrated: Scenario, cal: Mapping[str, Any], integers: Mapping[str, Any] | None,
+                    ) -> tuple[list[dict[str, Any]], list[Scenario], list[Scenario]]:
+    """What a round tunes on beside `calibrated` (the scenario of calibration `cal`): the (delay,
+    latency) pairs the runs cannot tell from the fitted one (`unpinned_integers`, from the
+    structure report's `integers`), the calibrated scenario with each (`integer_alternatives`), and
+    the corners (`model_error_corners`, before any is refuted)."""
+    unpinned = unpinned_integers((integers or {}).get("evidence"), c.spec.known)
+    return unpinned, integer_alternatives(calibrated, unpinned), model_error_corners(calibrated, cal, integers,
+                                                                                      c.spec.known)
+
+
 def tuning_model_keys(c: Campaign, cal: Mapping[str, Any], integers: Mapping[str, Any] | None) -> list[ModelKey]:
     """The compiled models a round's tuning on calibration `cal` (`calibration/v1`) builds: its
     scenario, the integer alternatives and the corners (`model_error_corners`, before any is
@@ -996,9 +1005,8 @@ def tuning_model_keys(c: Campaign, cal: Mapping[str, Any], integers: Mapping[str
         calibrated = scenario_from_document(cal["scenario"], prefix="scenario")
     except (InvalidInput, KeyError, TypeError):
         return []
-    unpinned = unpinned_integers((integers or {}).get("evidence"), c.spec.known)
-    scenarios = [calibrated, *integer_alternatives(calibrated, unpinned),
-                 *model_error_corners(calibrated, cal, integers, c.spec.known)]
+    _, alternatives, corners = round_scenarios(c, calibrated, cal, integers)
+    scenarios = [calibrated, *alternatives, *corners]
     controller = str(c.spec.tuning.get("controller", "absmc"))
     substeps = int(c.spec.tuning.get("substeps") or DEFAULT_SUBSTEPS)
     return list(dict.fromkeys(model_key(sc, controller, n) for n in (substeps, FINE_FACTOR * substeps)
