@@ -71,6 +71,11 @@ DELAY_PATH = "control_delay_samples"
 LATENCY_PATH = "sensors.encoder_latency_samples"
 INTEGER_PATHS = (DELAY_PATH, LATENCY_PATH)  # searched over their range, not differentiated
 SPOOL_PATH = "valve.natural_frequency_hz"  # absent (null) in a base: fitting it adds the spool's 2nd order
+# A derived path: the static friction's excess over the Coulomb force, `Fs - Fc` [N]. Fitted beside
+# `friction.coulomb_n`, a box on the two keeps `Fs >= Fc` while letting `Fs` move either way from the
+# base's (a box on `coulomb_n` and `static_n` themselves must keep one below the other's lowest value).
+STATIC_EXCESS_PATH = "friction.static_excess_n"
+DERIVED_PATHS: dict[str, tuple[str, str]] = {STATIC_EXCESS_PATH: ("friction.static_n", "friction.coulomb_n")}
 # Fields absent (null, off) in a base that a fit switches on, and where the fit starts them: at
 # their neutral value (the plant as without them), or mid-range (None: the spool frequency).
 OPTIONAL_STARTS: dict[str, float | None] = {
@@ -184,7 +189,11 @@ def parse_path(path: str) -> list[str | int]:
 
 
 def get_path(doc: Any, path: str) -> Any:
-    """The value at `path` in a scenario document; `InvalidInput` naming the field if absent."""
+    """The value at `path` in a scenario document (a `DERIVED_PATHS` one: the field's excess over
+    the other); `InvalidInput` naming the field if absent."""
+    if path in DERIVED_PATHS:
+        field, over = DERIVED_PATHS[path]
+        return float(get_path(doc, field)) - float(get_path(doc, over))
     node = doc
     for i, key in enumerate(parse_path(path)):
         where = ".".join(str(k) for k in parse_path(path)[: i + 1])
@@ -198,7 +207,11 @@ def get_path(doc: Any, path: str) -> Any:
 
 
 def set_path(doc: Any, path: str, value: Any) -> Any:
-    """A deep copy of `doc` with `value` at `path` (which must exist)."""
+    """A deep copy of `doc` with `value` at `path` (which must exist; a `DERIVED_PATHS` one sets
+    its field to the other's present value plus `value`: set the other first, `set_paths`)."""
+    if path in DERIVED_PATHS:
+        field, over = DERIVED_PATHS[path]
+        return set_path(doc, field, float(get_path(doc, over)) + float(value))
     get_path(doc, path)
     out = json.loads(json.dumps(doc))
     keys = parse_path(path)
@@ -207,6 +220,14 @@ def set_path(doc: Any, path: str, value: Any) -> Any:
         node = node[key]
     node[keys[-1]] = value
     return out
+
+
+def set_paths(doc: Any, values: Sequence[tuple[str, Any]]) -> Any:
+    """A deep copy of `doc` with every (path, value) set, the `DERIVED_PATHS` ones last (after the
+    fields they are measured from)."""
+    for path, value in sorted(values, key=lambda pv: pv[0] in DERIVED_PATHS):
+        doc = set_path(doc, path, value)
+    return doc
 
 
 def numeric_target(doc: Any, path: str) -> float | int:
@@ -272,9 +293,7 @@ class Problem:
 
     def document(self, theta: Sequence[float] | NDArray[np.float64], delay: int, latency: int = 0) -> dict[str, Any]:
         """The scenario document with the fitted values (validated)."""
-        doc = self.base_doc
-        for prm, v in zip(self.params, theta, strict=True):
-            doc = set_path(doc, prm.path, float(v))
+        doc = _with(self.base_doc, self.params, theta)
         if DELAY_PATH in self.spec.parameters:
             doc = set_path(doc, DELAY_PATH, int(delay))
         if LATENCY_PATH in self.spec.parameters:
@@ -332,6 +351,9 @@ def prepare_problem(
         DELAY_PATH: (base.control_delay_samples,), LATENCY_PATH: (base.sensors.encoder_latency_samples,)}
     for path, b in spec.parameters.items():
         field = f"parameters.{path}"
+        if path in DERIVED_PATHS and DERIVED_PATHS[path][0] in spec.parameters:
+            raise InvalidInput(field, f"is {DERIVED_PATHS[path][0]} measured from {DERIVED_PATHS[path][1]}: "
+                                      "fit one of the two")
         if path in OPTIONAL_STARTS and get_path(doc, path) is None:
             # Off in the base: fitting it switches it on, from its neutral value or mid-range.
             start = OPTIONAL_STARTS[path]
@@ -404,9 +426,7 @@ def _recording(texts: Mapping[str, str], name: str, field: str, ts: float) -> Re
 
 
 def _with(doc: dict[str, Any], params: Sequence[Param], theta: Sequence[float] | NDArray[np.float64]) -> dict[str, Any]:
-    for prm, v in zip(params, theta, strict=True):
-        doc = set_path(doc, prm.path, float(v))
-    return doc
+    return set_paths(doc, [(prm.path, float(v)) for prm, v in zip(params, theta, strict=True)])
 
 
 def _affine_map(

@@ -59,6 +59,7 @@ from tuner.calibrate import (
     DELAY_PATH,
     LATENCY_PATH,
     POLISH_RATIO,
+    STATIC_EXCESS_PATH,
     StopFn,
     Stopped,
     prefetch_fits,
@@ -236,6 +237,14 @@ LINKAGE_PLAY_PARAMETERS: dict[str, dict[str, Any]] = {
 }
 
 
+# The friction box of `common_parameters`: the Coulomb force and the static force's excess over it,
+# each in [0, FRICTION_BOX x the base's static force]. Until 2026-12-25 the box was Fc in [0, Fs]
+# and Fs in [Fs, 3 Fs] of the base's Fs: a rig with less stiction than the base (unseen-50m-sag-asym,
+# 500 N against 600) fitted at that bound with an interval of +-2 N, the draws varied nothing, and
+# round 0's gains chattered on the rig.
+FRICTION_BOX = 2.0
+
+
 def common_parameters(base: Scenario) -> dict[str, dict[str, Any]]:
     """What every candidate structure fits: the truth factors the runs can see, friction, the dead
     band, the time-varying loads' amplitudes, the supply and direction effects
@@ -250,9 +259,9 @@ def common_parameters(base: Scenario) -> dict[str, dict[str, Any]]:
     }
     out |= SUPPLY_DIRECTION_PARAMETERS | LINKAGE_PLAY_PARAMETERS
     fr = base.friction
-    if fr.active:  # a box inside Fs >= Fc: coulomb up to the base's static force, static above it
-        out["friction.coulomb_n"] = {"low": 0.0, "high": max(fr.static_n, 1.0)}
-        out["friction.static_n"] = {"low": fr.static_n, "high": max(3.0 * fr.static_n, fr.static_n + 1.0)}
+    if fr.active:  # Fc and Fs - Fc, each up to twice the base's static force: Fs >= Fc, either way from the base's
+        out["friction.coulomb_n"] = {"low": 0.0, "high": max(FRICTION_BOX * fr.static_n, 1.0)}
+        out[STATIC_EXCESS_PATH] = {"low": 0.0, "high": max(FRICTION_BOX * fr.static_n, 1.0)}
     else:
         out["friction.static_n"] = {"low": 0.0, "high": 3000.0}
     for i, term in enumerate(base.load):
@@ -1133,26 +1142,28 @@ def report_md(n: int, cal: Mapping[str, Any], gainset: Mapping[str, Any], struct
 
 
 def bound_advice(cal: Mapping[str, Any]) -> list[str]:
-    """What to change in the campaign's base when a fit ended at a bound that the base sets
-    (`common_parameters`: the Coulomb force in [0, Fs] and the static force in [Fs, 3 Fs] of the
-    base's static force Fs): such an estimate and its interval say nothing of the rig (on
-    unseen-50m-sag-asym, 500 N of static friction against a base's 600, the fit ended at 600 N with
-    an interval of +-2 N, the draws varied nothing, and round 0's gains chattered on the rig). The
-    runs often do not excite the breakaway force at all (the bench's fits ended at the base's 600 N
-    on rigs with 600 and 700 N too), so the advice is conditional."""
+    """What to change in the campaign's base when a friction fit ended at a bound that the base
+    sets (`common_parameters`: the Coulomb force and the static force's excess over it, each up to
+    `FRICTION_BOX` x the base's static force; in results from before that box, the static force
+    at its lower bound, the base's static force, or the Coulomb force at its upper one, that
+    force): such an estimate and its interval say nothing of the rig. The runs often do not excite
+    the breakaway force at all, so the advice is conditional."""
     params = cal.get("parameters") or {}
+    larger = ("the rig's friction may be larger than the box the base sets allows, or the fit absorbed another "
+              "effect into it. If the seals' forces are known to be larger, give the base a larger `friction.static_n`")
     out = []
     for path, end, what in (("friction.static_n", 0, "the rig's breakaway (static) force may be lower than the "
                              "base's, or the runs do not excite it. If the seals' breakaway force is known to be lower, "
                              "give the base a smaller `friction.static_n`"),
-                            ("friction.coulomb_n", 1, "the rig's running (Coulomb) force may be higher than the base's "
-                             "static force allows. If so, give the base a larger `friction.static_n`")):
+                            ("friction.coulomb_n", 1, larger), (STATIC_EXCESS_PATH, 1, larger)):
         prm = params.get(path) or {}
         bounds = prm.get("bounds")
-        if prm.get("at_bound") and bounds and abs(prm["estimate"] - bounds[end]) <= 1e-6 * max(1.0, abs(bounds[end])):
+        if (prm.get("at_bound") and bounds and (end == 1 or bounds[0] > 0)
+                and abs(prm["estimate"] - bounds[end]) <= 1e-6 * max(1.0, abs(bounds[end]))):
             out.append(f"**{path} ended at its {'lower' if end == 0 else 'upper'} bound, {_f(float(bounds[end]))} N, "
-                       f"the base's static friction; its interval says nothing of the rig**: {what}, between the "
-                       "seals' running and breakaway forces, and run the round again (docs/campaign.md, step 2).")
+                       f"which the base's static friction sets; its interval says nothing of the rig**: {what}, "
+                       "between the seals' running and breakaway forces, and run the round again (docs/campaign.md, "
+                       "step 2).")
     return out
 
 

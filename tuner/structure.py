@@ -43,12 +43,13 @@ from typing import Any
 
 from models.scenario import Scenario
 from tuner.adequacy import floors
-from tuner.calibrate import INTEGER_PATHS
+from tuner.calibrate import INTEGER_PATHS, STATIC_EXCESS_PATH
 
 SIMPLER_WITHIN = 0.05  # a simpler candidate within 5 % of the best score wins
 UNSEEN_EFFECTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # effect -> (the paths whose intervals must all hold 0, the paths no longer fitted without it)
-    "friction": (("friction.coulomb_n", "friction.static_n"), ("friction.coulomb_n", "friction.static_n")),
+    "friction": (("friction.coulomb_n", "friction.static_n", STATIC_EXCESS_PATH),
+                 ("friction.coulomb_n", "friction.static_n", STATIC_EXCESS_PATH)),
     "dead band": (("valve.deadband_fraction",), ("valve.deadband_fraction",)),
     "linkage play": (("kinematics.linkage_play_deg",),
                      ("kinematics.linkage_play_deg", "kinematics.linkage_play_smoothing_force_n")),

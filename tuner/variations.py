@@ -65,7 +65,7 @@ def draw_from_calibration(mc: MonteCarlo, label: str) -> list[Scenario]:
     """`mc.draws` scenarios around a calibration's fitted scenario: every fitted parameter drawn
     uniformly (and independently) from its 95 % interval, clipped to its fit bounds; an integer
     (the delay, whose interval is one value) kept; a fresh sensor noise seed per draw."""
-    from tuner.calibrate import set_path
+    from tuner.calibrate import set_paths
 
     assert mc.from_calibration is not None
     cal = resolve_calibration(mc.from_calibration, f"{label}.from_calibration")
@@ -76,11 +76,12 @@ def draw_from_calibration(mc: MonteCarlo, label: str) -> list[Scenario]:
               if not (isinstance(p.get("estimate"), int) and not isinstance(p.get("estimate"), bool))]
     for i in range(mc.draws):
         for _ in range(MAX_REDRAWS):  # a draw breaking a scenario rule (e.g. Fs >= Fc) is redrawn
-            doc = base
+            values = []
             for path, p in fitted:  # searched integers (the delay) keep the fitted value
                 lo, hi = (float(v) for v in p["ci95"])
                 bounds = p.get("bounds") or [lo, hi]
-                doc = set_path(doc, path, float(np.clip(rng.uniform(lo, hi), bounds[0], bounds[1])))
+                values.append((path, float(np.clip(rng.uniform(lo, hi), bounds[0], bounds[1]))))
+            doc = set_paths(base, values)  # a derived path (friction.static_excess_n) after its fields
             doc = {**doc, "name": f"{label}-{i}", "sensors": {**doc["sensors"], "noise_seed": int(rng.integers(0, 2**31 - 1))}}
             try:
                 out.append(scenario_from_document(doc, prefix=f"{label}.{i}"))

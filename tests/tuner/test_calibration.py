@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
@@ -208,3 +209,54 @@ def test_race_costs_stop_the_continuation_after_a_stage_lost() -> None:
     assert beaten["search"]["raced_out_at_stage"] is None
     assert beaten["parameters"] == full["parameters"] and beaten["search"]["stage_costs"] == full["search"]["stage_costs"]
     assert spec_error(SMALL["parameters"], race_costs=[1.0, -1.0]).startswith("race_costs.1:")
+
+
+def test_the_static_excess_keeps_fs_above_fc_in_a_box_and_moves_either_way() -> None:
+    """`friction.static_excess_n` (Fs - Fc) fitted beside `friction.coulomb_n`: the plant map's
+    Coulomb column moves both forces, the excess's only the static one; on runs of a rig with less
+    stiction than the base (rig-30m's 400/600 N, the rig's 300/500 N) the fit finds both forces,
+    where the box on `static_n` from the base's up ends at 600 N with an interval of nothing; the
+    draws from its intervals keep Fs >= Fc; naming it beside `friction.static_n` is refused."""
+    from models.scenario import load_scenario, scenario_from_document
+    from tuner.calibrate import STATIC_EXCESS_PATH, set_paths
+    from tuner.gains import DEFAULT_GAINS
+    from tuner.jobspec import MonteCarlo
+    from tuner.recordings import record_run
+    from tuner.variations import draw_from_calibration
+
+    doc = {"friction": {"coulomb_n": 400.0, "static_n": 600.0}}
+    assert get_path(doc, STATIC_EXCESS_PATH) == 200.0
+    # the derived path after its field, whatever the order given
+    assert set_paths(doc, [(STATIC_EXCESS_PATH, 50.0), ("friction.coulomb_n", 300.0)])["friction"] == {
+        "coulomb_n": 300.0, "static_n": 350.0}
+    rig = load_scenario("rig-30m").model_dump(mode="json")
+    rig["friction"] = {**rig["friction"], "coulomb_n": 300.0, "static_n": 500.0}
+    truth = scenario_from_document(rig)
+    texts = {name: "\n".join(record_run(truth, DEFAULT_GAINS[c], c).splitlines()[:2001]) + "\n"
+             for name, c in (("a.csv", "absmc"), ("b.csv", "pi"))}
+    spec = {"base": "rig-30m", "runs": ["a.csv"], "holdout": ["b.csv"], "starts": 1,
+            "parameters": {"friction.coulomb_n": {"low": 0, "high": 1200}, STATIC_EXCESS_PATH: {"low": 0, "high": 1200},
+                           "truth_factors.bulk_modulus": {"low": 0.4, "high": 2.0}}}
+    prob = prepare_problem(parse_spec(spec), texts)
+    assert [p.path for p in prob.params] == ["friction.coulomb_n", STATIC_EXCESS_PATH, "truth_factors.bulk_modulus"]
+    assert prob.params[1].initial == 200.0  # rig-30m: 600 - 400
+    (fs_row,) = np.flatnonzero(prob.B[:, 1])  # the excess moves one plant entry, Fs, one for one
+    assert prob.B[fs_row, 1] == pytest.approx(1.0, rel=1e-9)
+    moved = np.flatnonzero(prob.B[:, 0])  # the Coulomb force moves Fc and Fs together
+    assert len(moved) == 2 and fs_row in moved and np.allclose(prob.B[moved, 0], 1.0, rtol=1e-9)
+    result = run_calibration(spec, texts)
+    fr, p = result["scenario"]["friction"], result["parameters"]
+    assert fr["static_n"] == pytest.approx(p["friction.coulomb_n"]["estimate"] + p[STATIC_EXCESS_PATH]["estimate"],
+                                           rel=1e-12)
+    assert fr["coulomb_n"] == pytest.approx(300.0, rel=0.01) and fr["static_n"] == pytest.approx(500.0, rel=0.02)
+    assert p[STATIC_EXCESS_PATH]["ci95"][0] <= 200.0 <= p[STATIC_EXCESS_PATH]["ci95"][1]
+    old = run_calibration({**spec, "parameters": {**{k: v for k, v in spec["parameters"].items() if k != STATIC_EXCESS_PATH},
+                                                  "friction.coulomb_n": {"low": 0, "high": 600},
+                                                  "friction.static_n": {"low": 600, "high": 1800}}}, texts)
+    assert old["parameters"]["friction.static_n"]["at_bound"]  # the box the campaign had until 2026-12-25
+    draws = draw_from_calibration(MonteCarlo(draws=20, seed=1, from_calibration=result), "variations")
+    assert all(d.friction.static_n >= d.friction.coulomb_n for d in draws)
+    assert len({d.friction.static_n for d in draws}) == 20
+    with pytest.raises(InvalidInput, match=rf"^parameters.{STATIC_EXCESS_PATH}: is friction.static_n measured"):
+        prepare_problem(parse_spec({**spec, "parameters": {**spec["parameters"],
+                                                          "friction.static_n": {"low": 0, "high": 900}}}), texts)

@@ -953,3 +953,17 @@ def test_the_report_says_what_to_change_when_the_friction_ends_at_the_bases_boun
     assert bound_advice(cal(1800.0, 300.0)) == []  # the static force's upper bound is not the base's
     assert bound_advice(cal(700.0, 300.0)) == [] and "at its bound" not in report_md(0, cal(700.0, 300.0), gs,
                                                                                          structure, [])
+    # The box since 2026-12-25: the Coulomb force and the excess each in [0, 2 x the base's 600 N]
+    # (common_parameters); at 0 they are the physics' ends (no friction, no stiction peak), no advice.
+
+    def box(coulomb: float, excess: float) -> dict:
+        def prm(est: float) -> dict:
+            return {"estimate": est, "ci95": [est - 1.0, est + 1.0], "bounds": [0.0, 1200.0],
+                    "at_bound": est in (0.0, 1200.0)}
+        return {"parameters": {"friction.coulomb_n": prm(coulomb), "friction.static_excess_n": prm(excess)}}
+
+    assert common_parameters(preset("rig-30m"))["friction.static_excess_n"] == {"low": 0.0, "high": 1200.0}
+    assert "friction.static_n" not in common_parameters(preset("rig-30m"))
+    assert bound_advice(box(300.0, 0.0)) == [] == bound_advice(box(0.0, 0.0)) == bound_advice(box(300.0, 200.0))
+    (line,) = bound_advice(box(300.0, 1200.0))
+    assert "friction.static_excess_n ended at its upper bound, 1200 N" in line and "larger `friction.static_n`" in line
