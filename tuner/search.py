@@ -161,6 +161,9 @@ class Search:
         self._gap_measured = False
         self.finalists: list[Evaluation] = []  # the local phase's results (`_polish`)
         self.converged_pick: dict[str, Any] = {}
+        # Points `_substep_gap` simulated at converged substeps that met every constraint there,
+        # with their converged objective: the final pick's fallback (`_converged_pick`).
+        self.verified: list[tuple[Evaluation, float]] = []
 
     # -- bookkeeping -------------------------------------------------------------------------
     def _better(self, e: Evaluation) -> bool:
@@ -526,10 +529,16 @@ class Search:
         if not pts:
             return
         gaps: list[float] = []
-        for k, conv in enumerate(self._at_converged(pts)):
+        per = self._at_converged(pts)
+        for k, conv in enumerate(per):
             diffs = [float(c["max_deg"]) - float(p.metrics[k]["max_deg"]) for c, p in zip(conv, pts, strict=True)
                      if not c.get("diverged") and c.get("max_deg") is not None and p.metrics[k].get("max_deg") is not None]
             gaps.append(max(diffs, default=0.0))
+        zero = [0.0] * len(per)
+        for j, e in enumerate(pts):
+            judged = self.obj.score(e.gains, [ms[j] for ms in per], zero)
+            if judged.feasible and judged.objective is not None:
+                self.verified.append((e, float(judged.objective)))
         offsets = [g + GAP_SLACK_DEG if g > 0 else 0.0 for g in gaps]
         self.substep_gap = {"points": len(pts), "gap_deg": [round(g, 6) for g in gaps],
                             "offsets_deg": [round(o, 6) for o in offsets]}
@@ -552,7 +561,10 @@ class Search:
         be past it converged (`_substep_gap` narrows that, this decides it). Only when the job
         leaves the substeps to convergence; counted in the budget at the substeps' cost (reserved
         by the local phase, `_converged_count`)."""
-        if self.spec.substeps is not None or self.best is None or not self.best.feasible:
+        if self.spec.substeps is not None or self.best is None:
+            return
+        if not self.best.feasible:
+            self._verified_fallback()
             return
         pool: list[Evaluation] = []
         for e in [self.best, *sorted([*self.finalists, *self.top], key=lambda e: e.penalised)]:
@@ -570,10 +582,28 @@ class Search:
         self.converged_pick = {"candidates": len(pool), "feasible": [c.feasible for c in judged],
                                "objective": [c.objective for c in judged], "kept": None}
         if not ok:
+            self._verified_fallback()
             return
         pick = 0 if 0 in ok else min(ok, key=lambda j: judged[j].penalised)
         self.converged_pick["kept"] = pick
         self._settle(pool[pick])
+        self._report()
+
+    def _verified_fallback(self) -> None:
+        """When no final candidate meets every constraint at converged substeps: the best point
+        `_substep_gap` found to meet them there (its converged objective; judged again at the
+        search's substeps and margins, which it must still meet), if any. On spool55-latency-sag-drift
+        (2026-12-25) the local phase moved past a cliff the gap measurement did not see (8e-5 deg
+        at the points measured, 0.4 deg over the limit at the gains picked): every finalist missed
+        converged and the search returned gains it could not call safe, although it had simulated
+        gains that held."""
+        ok = [(f, obj) for e, obj in self.verified if (f := self.obj.rescore(e)).feasible]
+        self.converged_pick["verified_fallback"] = None
+        if not ok:
+            return
+        e, obj = min(ok, key=lambda eo: eo[1])
+        self.converged_pick["verified_fallback"] = {"candidates": len(self.verified), "objective": obj}
+        self._settle(e)
         self._report()
 
     def _settle(self, e: Evaluation) -> None:

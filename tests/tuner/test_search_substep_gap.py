@@ -83,3 +83,31 @@ def test_the_final_pick_is_made_at_the_substeps_the_gain_set_reports():
     search.best, search.top = b, [a, b]
     search._converged_pick()
     assert search.best.gains == b.gains and search.converged_pick["kept"] == 0
+
+
+def test_when_no_finalist_holds_converged_the_best_point_measured_to_hold_there_is_kept():
+    """The gap measurement simulated `PAPER` at converged substeps (it held every constraint);
+    the local phase's finalist `sharp` is past the limit converged: the search returns the point
+    known to hold (`Search._verified_fallback`), not gains it cannot call safe."""
+    sharp = dict(PAPER, k1=2.5 * PAPER["k1"], k2=2.5 * PAPER["k2"])
+    coarse = simulate_many("rig-30m", [sharp], substeps=2)[0]["max_deg"]
+    conv = simulate_many("rig-30m", [sharp])[0]["max_deg"]
+    doc = load_scenario("rig-30m").document()
+    sc = doc | {"name": "tight", "limits": doc["limits"] | {"max_angle_deg": (coarse + conv) / 2}}
+    spec = job(scenarios=[sc])
+    obj = Objective(spec.controller, tuning_scenarios(spec), spec.aggregation, spec.constraints)
+    search = Search(spec, obj)
+    a, b = obj.evaluate([sharp, PAPER])
+    search.best = b
+    search._substep_gap([b])
+    assert [e.gains for e, _ in search.verified] == [b.gains]
+    search.best, search.top, search.finalists = a, [a], []
+    search._converged_pick()
+    assert search.converged_pick["feasible"] == [False]
+    assert search.best.gains == b.gains and search.best.feasible
+    assert search.converged_pick["verified_fallback"]["objective"] == search.verified[0][1]
+    # nothing measured to hold: the pick stays, and says so
+    search = Search(spec, obj)
+    search.best, search.top = a, [a]
+    search._converged_pick()
+    assert search.best.gains == a.gains and search.converged_pick["verified_fallback"] is None
