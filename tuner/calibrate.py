@@ -20,7 +20,8 @@ from `starts` starting points: the base's values and seeded random points inside
 each delay in range. Every (delay, start) pair gets a short screening fit; the best (at most
 `POLISH`, within `POLISH_RATIO` of the best screen) are run side by side over growing prefixes of
 the runs, a finalist over `STAGE_RATIO` x the best cost of a stage not carried to the next, and
-the survivors to convergence. Same spec and seed -> same result.
+the survivors to convergence; of those, the (delay, latency) pair that cost least on the most
+prefixes is kept (`stage_wins`), the whole runs' cost breaking ties. Same spec and seed -> same result.
 
 Uncertainty: `cov = s^2 (J^T J)^-1` at the optimum with `s^2 = sum(r^2) / (m - n)` (the
 Gauss-Newton covariance scaled by the residual variance); see docs/calibration.md for what that
@@ -705,10 +706,11 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
             lead = min(c for c, *_ in staged)
             staged = [s for s in staged if s[0] <= STAGE_RATIO * lead]
         alive = [(d, k, sol.x) for _c, d, k, sol in staged]
+    wins = stage_wins(stage_costs, {d for _c, d, _k, _s in staged})
     for cost_d, d, _k, sol in staged:
         shift_costs[d] = cost_d if d not in polished else min(shift_costs[d], cost_d)
         polished.add(d)
-        if final is None or cost_d < final[0]:
+        if final is None or (-wins[d], cost_d) < (-wins[final[1]], final[0]):
             final = (cost_d, d, sol.x, int(sol.nfev))
     assert final is not None
     cost, d, z, nfev = final
@@ -717,6 +719,27 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
         progress(counter.replays + counter.jacobians, best[0], phase="done")
     return FitResult(theta, d[0], cost, shift_costs, counter, time.monotonic() - t0, nfev, d[1], screen_costs,
                      stage_costs, stages, raced_out)
+
+
+def stage_wins(stage_costs: Mapping[tuple[int, int], Sequence[float]],
+               reached: set[tuple[int, int]]) -> dict[tuple[int, int], int]:
+    """Per (delay, latency) pair that reached the whole runs (`reached`): on how many of the
+    continuation's prefixes it cost least of the pairs fitted there. The fit keeps the pair
+    with the most, the whole runs' cost breaking ties. The integers show in the transients,
+    where the command jumps; an open-loop replay's misfit grows over the run with what the model
+    lacks (on spool80-sag-drift the per-sample cost grew tenfold from the first second to the
+    whole 8 s), and the whole run's cost then rewards a pair that absorbs that drift: there the
+    rig's 2 samples of delay cost least on the first 1, 2 and 4 s, 3 samples on the whole 8 s,
+    and the model with 3 made the gains tuned on the rig chatter (`u_tv` 1.4 against 0.03 on
+    the rig; with 2: 0.0414 deg against the rig's 0.0427). On a model that explains the runs the
+    prefixes agree."""
+    wins = dict.fromkeys(reached, 0)
+    for i in range(max((len(v) for v in stage_costs.values()), default=0)):
+        there = {d: v[i] for d, v in stage_costs.items() if len(v) > i}
+        lead = min(there, key=lambda d: (there[d], d))
+        if lead in wins:
+            wins[lead] += 1
+    return wins
 
 
 def _shift_label(prob: Problem, shift: tuple[int, int]) -> str:

@@ -260,3 +260,20 @@ def test_the_static_excess_keeps_fs_above_fc_in_a_box_and_moves_either_way() -> 
     with pytest.raises(InvalidInput, match=rf"^parameters.{STATIC_EXCESS_PATH}: is friction.static_n measured"):
         prepare_problem(parse_spec({**spec, "parameters": {**spec["parameters"],
                                                           "friction.static_n": {"low": 0, "high": 900}}}), texts)
+
+
+def test_the_delay_is_the_pair_that_fits_most_prefixes_best() -> None:
+    """`stage_wins`: spool80-sag-drift's first-fold costs (round 0 of the bench, 2026-12-25): the
+    rig's 2 samples of delay cost least on the first 1, 2 and 4 s, 3 samples on the whole 8 s;
+    the fit keeps 2. A pair raced out early counts where it was fitted but cannot be kept; on
+    prefixes that agree, the whole runs' lowest cost is kept as before."""
+    from tuner.calibrate import stage_wins
+
+    costs = {(2, 0): [32202.4, 178444.8, 469551.2, 2716144.7], (2, 1): [148635.7],
+             (3, 0): [64322.0, 207503.0, 627379.6, 2108411.5]}
+    wins = stage_wins(costs, {(2, 0), (3, 0)})
+    assert wins == {(2, 0): 3, (3, 0): 1}
+    assert max(wins, key=lambda d: (wins[d], -costs[d][-1])) == (2, 0)
+    assert stage_wins({(1, 0): [5.0, 9.0], (1, 1): [1.0]}, {(1, 0)}) == {(1, 0): 1}
+    agree = stage_wins({(2, 0): [1.0, 2.0, 3.0], (3, 0): [2.0, 4.0, 6.0]}, {(2, 0), (3, 0)})
+    assert agree == {(2, 0): 3, (3, 0): 0}
