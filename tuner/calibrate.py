@@ -706,11 +706,14 @@ def _fit(prob: Problem, jac: str, progress: ProgressFn | None, should_stop: Stop
             lead = min(c for c, *_ in staged)
             staged = [s for s in staged if s[0] <= STAGE_RATIO * lead]
         alive = [(d, k, sol.x) for _c, d, k, sol in staged]
-    wins = stage_wins(stage_costs, {d for _c, d, _k, _s in staged})
+    whole: dict[tuple[int, int], float] = {}
+    for cost_d, d, _k, _sol in staged:
+        whole[d] = min(whole.get(d, math.inf), cost_d)
+    kept = kept_pair(whole, stage_costs)
     for cost_d, d, _k, sol in staged:
         shift_costs[d] = cost_d if d not in polished else min(shift_costs[d], cost_d)
         polished.add(d)
-        if final is None or (-wins[d], cost_d) < (-wins[final[1]], final[0]):
+        if d == kept and (final is None or cost_d < final[0]):
             final = (cost_d, d, sol.x, int(sol.nfev))
     assert final is not None
     cost, d, z, nfev = final
@@ -740,6 +743,17 @@ def stage_wins(stage_costs: Mapping[tuple[int, int], Sequence[float]],
         if lead in wins:
             wins[lead] += 1
     return wins
+
+
+def kept_pair(whole: Mapping[tuple[int, int], float],
+              stage_costs: Mapping[tuple[int, int], Sequence[float]]) -> tuple[int, int]:
+    """The (delay, latency) pair a fit keeps, of those fitted on the whole runs (`whole`: pair ->
+    its cost there): the most `stage_wins` among those within `STAGE_RATIO` of the lowest
+    whole-run cost (a pair that fits the prefixes but misses the whole runs by more is not
+    kept), then the lowest whole-run cost."""
+    low = min(whole.values())
+    wins = stage_wins(stage_costs, {d for d, c in whole.items() if c <= STAGE_RATIO * low})
+    return min(whole, key=lambda d: (-wins.get(d, -1), whole[d], d))
 
 
 def _shift_label(prob: Problem, shift: tuple[int, int]) -> str:

@@ -277,3 +277,17 @@ def test_the_delay_is_the_pair_that_fits_most_prefixes_best() -> None:
     assert stage_wins({(1, 0): [5.0, 9.0], (1, 1): [1.0]}, {(1, 0)}) == {(1, 0): 1}
     agree = stage_wins({(2, 0): [1.0, 2.0, 3.0], (3, 0): [2.0, 4.0, 6.0]}, {(2, 0), (3, 0)})
     assert agree == {(2, 0): 3, (3, 0): 0}
+
+
+def test_a_pair_much_worse_on_the_whole_runs_is_not_kept_for_its_prefixes() -> None:
+    """`kept_pair`: the prefixes' winner is kept while its whole-run cost is within `STAGE_RATIO`
+    of the lowest (spool80's 1.29x); at 3x the lowest whole-run cost is kept; a tie in wins goes
+    to the lower whole-run cost."""
+    from tuner.calibrate import kept_pair
+
+    spool80 = {(2, 0): [32202.4, 178444.8, 469551.2, 2716144.7], (3, 0): [64322.0, 207503.0, 627379.6, 2108411.5]}
+    assert kept_pair({d: v[-1] for d, v in spool80.items()}, spool80) == (2, 0)
+    far = {(2, 0): [1.0, 2.0, 3.0, 30.0], (3, 0): [2.0, 4.0, 6.0, 10.0]}
+    assert kept_pair({d: v[-1] for d, v in far.items()}, far) == (3, 0)
+    tie = {(1, 0): [1.0, 5.0], (1, 1): [2.0, 4.0]}
+    assert kept_pair({d: v[-1] for d, v in tie.items()}, tie) == (1, 1)
