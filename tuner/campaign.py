@@ -1150,20 +1150,21 @@ def bound_advice(cal: Mapping[str, Any]) -> list[str]:
     the breakaway force at all, so the advice is conditional."""
     params = cal.get("parameters") or {}
     larger = ("the rig's friction may be larger than the box the base sets allows, or the fit absorbed another "
-              "effect into it. If the seals' forces are known to be larger, give the base a larger `friction.static_n`")
+              "effect into it. If the seals' forces are known to be larger, give the base a larger `friction.static_n` "
+              "(the box is twice it)")
+    smaller = ("the rig's breakaway (static) force may be lower than the base's, or the runs do not excite it. If the "
+               "seals' breakaway force is known to be lower, give the base a smaller `friction.static_n`, between the "
+               "seals' running and breakaway forces")
     out = []
-    for path, end, what in (("friction.static_n", 0, "the rig's breakaway (static) force may be lower than the "
-                             "base's, or the runs do not excite it. If the seals' breakaway force is known to be lower, "
-                             "give the base a smaller `friction.static_n`"),
-                            ("friction.coulomb_n", 1, larger), (STATIC_EXCESS_PATH, 1, larger)):
+    for path, end, what in (("friction.static_n", 0, smaller), ("friction.coulomb_n", 1, larger),
+                            (STATIC_EXCESS_PATH, 1, larger)):
         prm = params.get(path) or {}
         bounds = prm.get("bounds")
         if (prm.get("at_bound") and bounds and (end == 1 or bounds[0] > 0)
                 and abs(prm["estimate"] - bounds[end]) <= 1e-6 * max(1.0, abs(bounds[end]))):
             out.append(f"**{path} ended at its {'lower' if end == 0 else 'upper'} bound, {_f(float(bounds[end]))} N, "
-                       f"which the base's static friction sets; its interval says nothing of the rig**: {what}, "
-                       "between the seals' running and breakaway forces, and run the round again (docs/campaign.md, "
-                       "step 2).")
+                       f"which the base's static friction sets; its interval says nothing of the rig**: {what}, and "
+                       "run the round again (docs/campaign.md, step 2).")
     return out
 
 

@@ -593,10 +593,10 @@ class Search:
         """When no final candidate meets every constraint at converged substeps: the best point
         `_substep_gap` found to meet them there (its converged objective; judged again at the
         search's substeps and margins, which it must still meet), if any. On spool55-latency-sag-drift
-        (2026-12-25) the local phase moved past a cliff the gap measurement did not see (8e-5 deg
-        at the points measured, 0.4 deg over the limit at the gains picked): every finalist missed
-        converged and the search returned gains it could not call safe, although it had simulated
-        gains that held."""
+        (2026-12-25, evening) the gap measurement saw 8e-5 deg at the points it measured while the
+        gains the search picked reached 95.50 deg converged on a corner: the gap is not uniform
+        over the gains, and without this the search returns gains it cannot call safe even when
+        it has simulated some that hold."""
         ok = [(f, obj) for e, obj in self.verified if (f := self.obj.rescore(e)).feasible]
         self.converged_pick["verified_fallback"] = None
         if not ok:
